@@ -1,0 +1,109 @@
+//! `tracker eval`: the file-reading shell around [`crate::eval`].
+
+use std::path::PathBuf;
+
+use thiserror::Error;
+
+use crate::eval::prepare::PrepareError;
+use crate::eval::report::{EvalReport, NamedMetrics};
+use crate::eval::rules::{self, EvalClass, RulesError};
+use crate::eval::{score_sequence, SequenceScores};
+use crate::formats::layout::{pair_sequences, DataFormat, LayoutError, Pairing, SequenceFiles};
+use crate::formats::{kitti, mot, FormatError};
+
+/// A validated `tracker eval` invocation.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EvalConfig {
+    pub gt: PathBuf,
+    pub results: PathBuf,
+    pub format: DataFormat,
+    pub class: EvalClass,
+    pub seqs: Option<Vec<String>>,
+    /// IoU at which a tracker box counts as a match (CLEAR and identity metrics).
+    pub iou_threshold: f64,
+}
+
+#[derive(Debug, Error)]
+pub enum EvalError {
+    #[error(transparent)]
+    Layout(#[from] LayoutError),
+    #[error(transparent)]
+    Format(#[from] FormatError),
+    #[error("sequence {sequence}: {source}")]
+    Rules {
+        sequence: String,
+        #[source]
+        source: RulesError,
+    },
+    #[error("sequence {sequence}: {source}")]
+    Prepare {
+        sequence: String,
+        #[source]
+        source: PrepareError,
+    },
+}
+
+/// What an evaluation found: the report and the sequences it could not pair.
+pub struct EvalOutcome {
+    pub report: EvalReport,
+    pub pairing: Pairing,
+}
+
+pub fn run(config: &EvalConfig) -> Result<EvalOutcome, EvalError> {
+    let pairing = pair_sequences(
+        &config.gt,
+        &config.results,
+        config.format,
+        config.seqs.as_deref(),
+    )?;
+    let mut scores = Vec::with_capacity(pairing.sequences.len());
+    for files in &pairing.sequences {
+        scores.push(score_files(config, files)?);
+    }
+    let combined = SequenceScores::combine(&scores).metrics();
+    let sequences = pairing
+        .sequences
+        .iter()
+        .zip(&scores)
+        .map(|(files, s)| NamedMetrics {
+            name: files.name.clone(),
+            metrics: s.metrics(),
+        })
+        .collect();
+    Ok(EvalOutcome {
+        report: EvalReport {
+            sequences,
+            combined,
+        },
+        pairing,
+    })
+}
+
+fn score_files(config: &EvalConfig, files: &SequenceFiles) -> Result<SequenceScores, EvalError> {
+    let results = mot::read_results(&files.results)?;
+    let rules_error = |source| EvalError::Rules {
+        sequence: files.name.clone(),
+        source,
+    };
+    let (frames, unmatched, frame_base) = match config.format {
+        DataFormat::Mot => {
+            let gt = mot::read_ground_truth(&files.gt)?;
+            let n = rules::mot_frame_count(&gt, &results, files.seq_length);
+            let (frames, unmatched) = rules::mot_frames(&gt, &results, n).map_err(rules_error)?;
+            (frames, unmatched, 1)
+        }
+        DataFormat::Kitti => {
+            let labels = kitti::read_labels(&files.gt)?;
+            let n = rules::kitti_frame_count(&labels, &results);
+            let (frames, unmatched) =
+                rules::kitti_frames(&labels, &results, config.class, n).map_err(rules_error)?;
+            (frames, unmatched, 0)
+        }
+    };
+    score_sequence(&frames, unmatched, config.iou_threshold, frame_base).map_err(|source| {
+        EvalError::Prepare {
+            sequence: files.name.clone(),
+            source,
+        }
+    })
+}

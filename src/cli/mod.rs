@@ -1,0 +1,137 @@
+//! The command line: raw flags (clap) → validated configurations → the commands.
+//!
+//! Nothing below this module sees an `Option` that validation could have settled, and nothing
+//! here does the work itself.
+
+pub mod eval;
+
+use std::io::Write;
+use std::path::PathBuf;
+
+use anyhow::{bail, Result};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+
+use crate::eval::rules::EvalClass;
+use crate::formats::layout::DataFormat;
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "tracker",
+    version,
+    about = "Uncertainty-aware multi-object tracking: replay, scoring and (soon) a tracking service"
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Score tracker results against ground truth (CLEAR MOT, IDF1, HOTA; MOTChallenge or KITTI rules).
+    Eval(EvalArgs),
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum FormatArg {
+    /// MOTChallenge: gt `<seq>/gt/gt.txt` or `<seq>.txt`, 1-based frames.
+    Mot,
+    /// KITTI tracking: gt `label_02/<seq>.txt`, 0-based frames; results frame = KITTI frame + 1.
+    Kitti,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum ClassArg {
+    Car,
+    Pedestrian,
+    Cyclist,
+}
+
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// Ground truth: one file, or a directory of sequences.
+    #[arg(long)]
+    pub gt: PathBuf,
+    /// Tracker results in MOTChallenge text: one file, or a directory of `<seq>.txt`.
+    #[arg(long)]
+    pub results: PathBuf,
+    #[arg(long, value_enum, default_value = "mot")]
+    pub format: FormatArg,
+    /// Class to score [default: car for KITTI; MOTChallenge scores pedestrians only].
+    #[arg(long, value_enum)]
+    pub class: Option<ClassArg>,
+    /// Only these sequences (comma-separated names).
+    #[arg(long, value_delimiter = ',')]
+    pub seqs: Option<Vec<String>>,
+    /// IoU at which a tracker box matches a ground-truth box (CLEAR and IDF1; HOTA uses all of 0.05..0.95).
+    #[arg(long, default_value_t = 0.5)]
+    pub iou: f64,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+impl EvalArgs {
+    pub fn validate(&self) -> Result<eval::EvalConfig> {
+        let format = match self.format {
+            FormatArg::Mot => DataFormat::Mot,
+            FormatArg::Kitti => DataFormat::Kitti,
+        };
+        let class = match (format, self.class) {
+            (DataFormat::Mot, None | Some(ClassArg::Pedestrian)) => EvalClass::Pedestrian,
+            (DataFormat::Mot, Some(other)) => {
+                bail!("--class {other:?} is not available for --format mot: MOTChallenge scores pedestrians only")
+            }
+            (DataFormat::Kitti, None | Some(ClassArg::Car)) => EvalClass::Car,
+            (DataFormat::Kitti, Some(ClassArg::Pedestrian)) => EvalClass::Pedestrian,
+            (DataFormat::Kitti, Some(ClassArg::Cyclist)) => EvalClass::Cyclist,
+        };
+        if !(self.iou > 0.0 && self.iou <= 1.0) {
+            bail!("--iou {} is outside (0, 1]", self.iou);
+        }
+        if let Some(seqs) = &self.seqs {
+            if seqs.iter().any(String::is_empty) {
+                bail!("--seqs has an empty name");
+            }
+        }
+        Ok(eval::EvalConfig {
+            gt: self.gt.clone(),
+            results: self.results.clone(),
+            format,
+            class,
+            seqs: self.seqs.clone(),
+            iou_threshold: self.iou,
+        })
+    }
+}
+
+/// Runs a parsed command line, writing results to `stdout` and notes to `stderr`.
+pub fn run(cli: Cli, stdout: &mut impl Write, stderr: &mut impl Write) -> Result<()> {
+    match cli.command {
+        Command::Eval(args) => {
+            let config = args.validate()?;
+            let outcome = eval::run(&config)?;
+            let pairing = &outcome.pairing;
+            if !pairing.gt_without_results.is_empty() {
+                writeln!(
+                    stderr,
+                    "note: no results for {} (not evaluated)",
+                    pairing.gt_without_results.join(", ")
+                )?;
+            }
+            if !pairing.results_without_gt.is_empty() {
+                writeln!(
+                    stderr,
+                    "note: no ground truth for results {} (not evaluated)",
+                    pairing.results_without_gt.join(", ")
+                )?;
+            }
+            if args.json {
+                serde_json::to_writer(&mut *stdout, &outcome.report)?;
+                writeln!(stdout)?;
+            } else {
+                write!(stdout, "{}", outcome.report.table())?;
+            }
+            Ok(())
+        }
+    }
+}

@@ -1,0 +1,224 @@
+//! HOTA (Luiten et al., IJCV 2021) as TrackEval computes it, at the 19 localisation thresholds
+//! α = 0.05, 0.10, …, 0.95: per frame a matching that maximises IoU weighted by each pair's
+//! global alignment score, then detection accuracy (DetA), association accuracy (AssA) and
+//! localisation accuracy (LocA) per α. The reported HOTA, DetA, AssA and LocA are the means over α.
+
+use super::prepare::EvalSequence;
+use super::solve_max;
+use crate::core::assignment::AssignmentSolver;
+use crate::core::geometry::EPS;
+use crate::core::matrix::Matrix;
+
+pub const NUM_ALPHAS: usize = 19;
+
+/// α_k = 0.05 + 0.05·k, computed as `numpy.arange(0.05, 0.99, 0.05)` does, so threshold
+/// comparisons agree to the last bit.
+pub fn alphas() -> [f64; NUM_ALPHAS] {
+    std::array::from_fn(|k| 0.05 + k as f64 * 0.05)
+}
+
+/// Per-α counts and averages of one sequence, or of several combined.
+#[derive(Clone, Debug, PartialEq)]
+pub struct HotaCounts {
+    pub tp: [f64; NUM_ALPHAS],
+    pub fn_: [f64; NUM_ALPHAS],
+    pub fp: [f64; NUM_ALPHAS],
+    pub assa: [f64; NUM_ALPHAS],
+    pub loca: [f64; NUM_ALPHAS],
+}
+
+impl Default for HotaCounts {
+    fn default() -> Self {
+        HotaCounts {
+            tp: [0.0; NUM_ALPHAS],
+            fn_: [0.0; NUM_ALPHAS],
+            fp: [0.0; NUM_ALPHAS],
+            assa: [0.0; NUM_ALPHAS],
+            loca: [1.0; NUM_ALPHAS],
+        }
+    }
+}
+
+impl HotaCounts {
+    pub fn deta(&self) -> [f64; NUM_ALPHAS] {
+        std::array::from_fn(|a| self.tp[a] / (self.tp[a] + self.fn_[a] + self.fp[a]).max(1.0))
+    }
+
+    pub fn hota(&self) -> [f64; NUM_ALPHAS] {
+        let deta = self.deta();
+        std::array::from_fn(|a| (deta[a] * self.assa[a]).sqrt())
+    }
+
+    /// Sums the counts; AssA and LocA are averages weighted by each part's true positives.
+    pub fn combine(parts: &[HotaCounts]) -> HotaCounts {
+        let mut res = HotaCounts::default();
+        for a in 0..NUM_ALPHAS {
+            res.tp[a] = parts.iter().map(|p| p.tp[a]).sum();
+            res.fn_[a] = parts.iter().map(|p| p.fn_[a]).sum();
+            res.fp[a] = parts.iter().map(|p| p.fp[a]).sum();
+            let assa_weighted: f64 = parts.iter().map(|p| p.assa[a] * p.tp[a]).sum();
+            res.assa[a] = assa_weighted / res.tp[a].max(1.0);
+            let loca_weighted: f64 = parts.iter().map(|p| p.loca[a] * p.tp[a]).sum();
+            res.loca[a] = loca_weighted.max(1e-10) / res.tp[a].max(1e-10);
+        }
+        res
+    }
+}
+
+pub fn evaluate(seq: &EvalSequence) -> HotaCounts {
+    let mut res = HotaCounts::default();
+    if seq.num_tracker_dets == 0 {
+        res.fn_ = [seq.num_gt_dets as f64; NUM_ALPHAS];
+        return res;
+    }
+    if seq.num_gt_dets == 0 {
+        res.fp = [seq.num_tracker_dets as f64; NUM_ALPHAS];
+        return res;
+    }
+    let (ng, nt) = (seq.num_gt_ids, seq.num_tracker_ids);
+
+    // Soft co-occurrence of each identity pair, normalised per frame by how much each box
+    // overlaps everything else.
+    let mut potential_matches = Matrix::zeros(ng, nt);
+    let mut gt_frames = vec![0.0f64; ng];
+    let mut tracker_frames = vec![0.0f64; nt];
+    let mut column_sums = Vec::new();
+    for frame in &seq.frames {
+        let sim = &frame.similarity;
+        column_sums.clear();
+        column_sums.resize(sim.cols(), 0.0);
+        for r in 0..sim.rows() {
+            for (c, sum) in column_sums.iter_mut().enumerate() {
+                *sum += sim.get(r, c);
+            }
+        }
+        for (r, &g) in frame.gt_ids.iter().enumerate() {
+            let row_sum = numpy_sum(sim.row(r));
+            for (c, &t) in frame.tracker_ids.iter().enumerate() {
+                let s = sim.get(r, c);
+                let denominator = column_sums[c] + row_sum - s;
+                if denominator > EPS {
+                    potential_matches.add(g, t, s / denominator);
+                }
+            }
+        }
+        for &g in &frame.gt_ids {
+            gt_frames[g] += 1.0;
+        }
+        for &t in &frame.tracker_ids {
+            tracker_frames[t] += 1.0;
+        }
+    }
+    let alignment = Matrix::from_fn(ng, nt, |g, t| {
+        let p = potential_matches.get(g, t);
+        p / (gt_frames[g] + tracker_frames[t] - p)
+    });
+
+    let alphas = alphas();
+    let mut matches: Vec<Matrix> = (0..NUM_ALPHAS).map(|_| Matrix::zeros(ng, nt)).collect();
+    let mut loca_sum = [0.0f64; NUM_ALPHAS];
+    let mut solver = AssignmentSolver::new();
+    let mut pairs = Vec::new();
+    let mut score = Vec::new();
+    for frame in &seq.frames {
+        let (rows, cols) = (frame.gt_ids.len(), frame.tracker_ids.len());
+        if rows == 0 || cols == 0 {
+            for a in 0..NUM_ALPHAS {
+                res.fp[a] += cols as f64;
+                res.fn_[a] += rows as f64;
+            }
+            continue;
+        }
+        score.clear();
+        for (r, &g) in frame.gt_ids.iter().enumerate() {
+            for (c, &t) in frame.tracker_ids.iter().enumerate() {
+                score.push(alignment.get(g, t) * frame.similarity.get(r, c));
+            }
+        }
+        solve_max(&mut solver, rows, cols, &score, &mut pairs);
+        for (a, &alpha) in alphas.iter().enumerate() {
+            let mut matched = 0usize;
+            for &(r, c) in &pairs {
+                let s = frame.similarity.get(r, c);
+                if s >= alpha - EPS {
+                    matched += 1;
+                    loca_sum[a] += s;
+                    matches[a].add(frame.gt_ids[r], frame.tracker_ids[c], 1.0);
+                }
+            }
+            res.tp[a] += matched as f64;
+            res.fn_[a] += (rows - matched) as f64;
+            res.fp[a] += (cols - matched) as f64;
+        }
+    }
+
+    for a in 0..NUM_ALPHAS {
+        let m = &matches[a];
+        let mut weighted = 0.0;
+        for g in 0..ng {
+            for t in 0..nt {
+                let count = m.get(g, t);
+                if count > 0.0 {
+                    weighted += count * count / (gt_frames[g] + tracker_frames[t] - count).max(1.0);
+                }
+            }
+        }
+        res.assa[a] = weighted / res.tp[a].max(1.0);
+        res.loca[a] = loca_sum[a].max(1e-10) / res.tp[a].max(1e-10);
+    }
+    res
+}
+
+/// Sum in the order `numpy.sum` uses for a contiguous row (pairwise, eight accumulators past
+/// seven elements), so that per-frame normalisers match the reference bit for bit.
+fn numpy_sum(values: &[f64]) -> f64 {
+    const BLOCK: usize = 128;
+    let n = values.len();
+    if n < 8 {
+        let mut res = -0.0;
+        for &v in values {
+            res += v;
+        }
+        res
+    } else if n <= BLOCK {
+        let mut r = [0.0f64; 8];
+        r.copy_from_slice(&values[..8]);
+        let mut i = 8;
+        while i < n - n % 8 {
+            for (j, acc) in r.iter_mut().enumerate() {
+                *acc += values[i + j];
+            }
+            i += 8;
+        }
+        let mut res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]));
+        for &v in &values[i..] {
+            res += v;
+        }
+        res
+    } else {
+        let half = (n / 2) - (n / 2) % 8;
+        numpy_sum(&values[..half]) + numpy_sum(&values[half..])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn alphas_match_numpy_arange() {
+        let a = alphas();
+        assert_eq!(a[0], 0.05);
+        assert_eq!(a[2], 0.15000000000000002);
+        assert_eq!(a[18], 0.9500000000000001);
+    }
+
+    #[test]
+    fn numpy_sum_is_a_sum() {
+        for n in [0usize, 1, 7, 8, 9, 17, 130, 300] {
+            let values: Vec<f64> = (0..n).map(|i| i as f64 * 0.5).collect();
+            let expected: f64 = values.iter().sum();
+            assert!((numpy_sum(&values) - expected).abs() < 1e-9, "{n}");
+        }
+    }
+}

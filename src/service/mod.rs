@@ -1,0 +1,5 @@
+//! The running service: per-session tracker state and queues, Zenoh publishers and
+//! subscribers, the HTTP API.
+//!
+//! Boundary: async code lives here and only here; tracking work runs off the async runtime.
+//! Empty until the service issue (#6).
