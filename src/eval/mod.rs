@@ -45,6 +45,8 @@ pub struct SequenceScores {
     pub gt_ids: u64,
     /// Frames (timesteps) in the sequence.
     pub frames: u64,
+    /// True for a row made by [`SequenceScores::combine`].
+    pub combined: bool,
 }
 
 impl SequenceScores {
@@ -60,6 +62,7 @@ impl SequenceScores {
             hota: HotaCounts::combine(&hota),
             gt_ids: parts.iter().map(|p| p.gt_ids).sum(),
             frames: parts.iter().map(|p| p.frames).sum(),
+            combined: true,
         }
     }
 
@@ -83,6 +86,7 @@ pub fn score_sequence(
         hota: hota::evaluate(&seq),
         gt_ids: seq.num_gt_ids as u64,
         frames: frames.len() as u64,
+        combined: false,
     })
 }
 

@@ -57,8 +57,15 @@ impl Metrics {
         let gt = tp + fn_;
         let id = &s.identity;
         let (idtp, idfp, idfn) = (id.idtp as f64, id.idfp as f64, id.idfn as f64);
+        // TrackEval reports MOTA 0 for a single sequence without ground truth (whatever its
+        // false positives); a combined row uses the formula. Kept for agreement.
+        let mota = if !s.combined && gt == 0.0 {
+            0.0
+        } else {
+            ratio(tp - fp - idsw, gt)
+        };
         Metrics {
-            mota: ratio(tp - fp - idsw, gt),
+            mota,
             motp: ratio(c.motp_sum, tp),
             miss: ratio(fn_, gt),
             mismatch: ratio(idsw, gt),

@@ -60,6 +60,13 @@ pub enum LayoutError {
     UnknownSequence(String),
     #[error("--seqs names `{0}`, which has ground truth but no results file")]
     MissingResults(String),
+    #[error("sequence `{name}` is in {} twice: as {} and as {}", dir.display(), first.display(), second.display())]
+    AmbiguousSequence {
+        dir: PathBuf,
+        name: String,
+        first: PathBuf,
+        second: PathBuf,
+    },
     #[error("no sequence has both ground truth and results")]
     NothingToEvaluate,
     #[error("{}: {reason}", path.display())]
@@ -143,17 +150,29 @@ pub fn read_seq_length(ini: &Path) -> Result<Option<u32>, LayoutError> {
 
 /// Ground-truth sequences of a directory, by name.
 fn gt_sequences(dir: &Path, format: DataFormat) -> Result<BTreeMap<String, PathBuf>, LayoutError> {
-    let mut found = BTreeMap::new();
+    let mut found: BTreeMap<String, PathBuf> = BTreeMap::new();
     for entry in list_dir(dir)? {
-        if let Some(name) = txt_stem(&entry) {
-            found.insert(name, entry);
+        let sequence = if let Some(name) = txt_stem(&entry) {
+            Some((name, entry))
         } else if format == DataFormat::Mot && entry.is_dir() {
             let gt = entry.join("gt").join("gt.txt");
-            if gt.is_file() {
-                if let Some(name) = entry.file_name() {
-                    found.insert(name.to_string_lossy().into_owned(), gt);
-                }
+            match entry.file_name() {
+                Some(name) if gt.is_file() => Some((name.to_string_lossy().into_owned(), gt)),
+                _ => None,
             }
+        } else {
+            None
+        };
+        if let Some((name, path)) = sequence {
+            if let Some(first) = found.get(&name) {
+                return Err(LayoutError::AmbiguousSequence {
+                    dir: dir.to_path_buf(),
+                    name,
+                    first: first.clone(),
+                    second: path,
+                });
+            }
+            found.insert(name, path);
         }
     }
     if found.is_empty() {
@@ -298,6 +317,11 @@ mod tests {
         assert!(matches!(
             pair_sequences(&gt, &res, DataFormat::Mot, Some(&only)),
             Err(LayoutError::UnknownSequence(_))
+        ));
+        touch(&gt.join("C.txt"));
+        assert!(matches!(
+            pair_sequences(&gt, &res, DataFormat::Mot, None),
+            Err(LayoutError::AmbiguousSequence { .. })
         ));
     }
 

@@ -1,0 +1,54 @@
+//! Helpers shared by the integration tests.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+/// The `tracker` binary built for this test run.
+pub fn tracker() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_tracker"))
+}
+
+pub fn run(args: &[&str]) -> Output {
+    tracker().args(args).output().expect("tracker binary runs")
+}
+
+pub fn stdout(output: &Output) -> String {
+    String::from_utf8_lossy(&output.stdout).into_owned()
+}
+
+pub fn stderr(output: &Output) -> String {
+    String::from_utf8_lossy(&output.stderr).into_owned()
+}
+
+/// The public datasets shared beside the repository (`../shared/data`, or
+/// `$TRACKER_SHARED_DATA`). `None`, with a message saying why the test is skipped, when absent:
+/// those files are licensed for non-commercial use and never live in this repository.
+pub fn shared_data(test: &str) -> Option<PathBuf> {
+    let dir = std::env::var_os("TRACKER_SHARED_DATA")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data"));
+    if dir.is_dir() {
+        Some(dir)
+    } else {
+        eprintln!(
+            "SKIPPED {test}: shared data not found at {} (set TRACKER_SHARED_DATA)",
+            dir.display()
+        );
+        None
+    }
+}
+
+/// Parses `tracker eval --json` output.
+pub fn eval_json(args: &[&str]) -> serde_json::Value {
+    let mut full = vec!["eval"];
+    full.extend_from_slice(args);
+    full.push("--json");
+    let output = run(&full);
+    assert!(
+        output.status.success(),
+        "tracker eval failed: {}",
+        stderr(&output)
+    );
+    serde_json::from_slice(&output.stdout).expect("eval --json prints JSON")
+}
