@@ -3,11 +3,11 @@
 //! global alignment score, then detection accuracy (DetA), association accuracy (AssA) and
 //! localisation accuracy (LocA) per α. The reported HOTA, DetA, AssA and LocA are the means over α.
 
+use super::pairs::PairTable;
 use super::prepare::EvalSequence;
 use super::solve_max;
 use crate::core::assignment::AssignmentSolver;
 use crate::core::geometry::EPS;
-use crate::core::matrix::Matrix;
 
 pub const NUM_ALPHAS: usize = 19;
 
@@ -79,7 +79,7 @@ pub fn evaluate(seq: &EvalSequence) -> HotaCounts {
 
     // Soft co-occurrence of each identity pair, normalised per frame by how much each box
     // overlaps everything else.
-    let mut potential_matches = Matrix::zeros(ng, nt);
+    let mut pairs_table: PairTable<PairStats> = PairTable::new();
     let mut gt_frames = vec![0.0f64; ng];
     let mut tracker_frames = vec![0.0f64; nt];
     let mut column_sums = Vec::new();
@@ -97,8 +97,9 @@ pub fn evaluate(seq: &EvalSequence) -> HotaCounts {
             for (c, &t) in frame.tracker_ids.iter().enumerate() {
                 let s = sim.get(r, c);
                 let denominator = column_sums[c] + row_sum - s;
-                if denominator > EPS {
-                    potential_matches.add(g, t, s / denominator);
+                // Pairs that never overlap add exactly 0 and need no entry.
+                if denominator > EPS && s != 0.0 {
+                    pairs_table.entry(g, t).potential += s / denominator;
                 }
             }
         }
@@ -109,13 +110,12 @@ pub fn evaluate(seq: &EvalSequence) -> HotaCounts {
             tracker_frames[t] += 1.0;
         }
     }
-    let alignment = Matrix::from_fn(ng, nt, |g, t| {
-        let p = potential_matches.get(g, t);
+    let alignment = |table: &PairTable<PairStats>, g: usize, t: usize| {
+        let p = table.get(g, t).map_or(0.0, |stats| stats.potential);
         p / (gt_frames[g] + tracker_frames[t] - p)
-    });
+    };
 
     let alphas = alphas();
-    let mut matches: Vec<Matrix> = (0..NUM_ALPHAS).map(|_| Matrix::zeros(ng, nt)).collect();
     let mut loca_sum = [0.0f64; NUM_ALPHAS];
     let mut solver = AssignmentSolver::new();
     let mut pairs = Vec::new();
@@ -132,7 +132,7 @@ pub fn evaluate(seq: &EvalSequence) -> HotaCounts {
         score.clear();
         for (r, &g) in frame.gt_ids.iter().enumerate() {
             for (c, &t) in frame.tracker_ids.iter().enumerate() {
-                score.push(alignment.get(g, t) * frame.similarity.get(r, c));
+                score.push(alignment(&pairs_table, g, t) * frame.similarity.get(r, c));
             }
         }
         solve_max(&mut solver, rows, cols, &score, &mut pairs);
@@ -143,7 +143,9 @@ pub fn evaluate(seq: &EvalSequence) -> HotaCounts {
                 if s >= alpha - EPS {
                     matched += 1;
                     loca_sum[a] += s;
-                    matches[a].add(frame.gt_ids[r], frame.tracker_ids[c], 1.0);
+                    pairs_table
+                        .entry(frame.gt_ids[r], frame.tracker_ids[c])
+                        .matches[a] += 1.0;
                 }
             }
             res.tp[a] += matched as f64;
@@ -152,21 +154,28 @@ pub fn evaluate(seq: &EvalSequence) -> HotaCounts {
         }
     }
 
-    for a in 0..NUM_ALPHAS {
-        let m = &matches[a];
-        let mut weighted = 0.0;
-        for g in 0..ng {
-            for t in 0..nt {
-                let count = m.get(g, t);
-                if count > 0.0 {
-                    weighted += count * count / (gt_frames[g] + tracker_frames[t] - count).max(1.0);
-                }
+    let mut weighted = [0.0f64; NUM_ALPHAS];
+    for ((g, t), stats) in pairs_table.into_sorted() {
+        for (a, &count) in stats.matches.iter().enumerate() {
+            if count > 0.0 {
+                weighted[a] += count * count / (gt_frames[g] + tracker_frames[t] - count).max(1.0);
             }
         }
-        res.assa[a] = weighted / res.tp[a].max(1.0);
+    }
+    for a in 0..NUM_ALPHAS {
+        res.assa[a] = weighted[a] / res.tp[a].max(1.0);
         res.loca[a] = loca_sum[a].max(1e-10) / res.tp[a].max(1e-10);
     }
     res
+}
+
+/// What HOTA accumulates per identity pair.
+#[derive(Clone, Debug, Default)]
+struct PairStats {
+    /// Σ over frames of the pair's share of its boxes' overlaps.
+    potential: f64,
+    /// Frames in which the pair was matched, per α.
+    matches: [f64; NUM_ALPHAS],
 }
 
 /// Sum in the order `numpy.sum` uses for a contiguous row (pairwise, eight accumulators past

@@ -2,7 +2,9 @@
 //! ground-truth identities to tracker identities that maximises the number of frames in which a
 //! matched pair overlaps at IoU ≥ threshold, then IDTP/IDFP/IDFN over all frames.
 
+use super::pairs::PairTable;
 use super::prepare::EvalSequence;
+use super::solve_max;
 use crate::core::assignment::AssignmentSolver;
 use crate::core::matrix::Matrix;
 
@@ -25,9 +27,6 @@ impl IdentityCounts {
     }
 }
 
-/// Cost standing for "this pair is impossible" in the identity matching, as in the reference.
-const FORBIDDEN: f64 = 1e10;
-
 pub fn evaluate(seq: &EvalSequence, iou_threshold: f64) -> IdentityCounts {
     if seq.num_tracker_dets == 0 {
         return IdentityCounts {
@@ -41,76 +40,58 @@ pub fn evaluate(seq: &EvalSequence, iou_threshold: f64) -> IdentityCounts {
             ..Default::default()
         };
     }
-    let (ng, nt) = (seq.num_gt_ids, seq.num_tracker_ids);
     // Frames in which each (gt id, tracker id) pair overlaps enough; not one-to-one per frame.
-    let mut overlap_frames = Matrix::zeros(ng, nt);
-    let mut gt_frames = vec![0.0f64; ng];
-    let mut tracker_frames = vec![0.0f64; nt];
+    let mut overlap_frames: PairTable<f64> = PairTable::new();
+    let mut gt_total = 0.0f64;
     for frame in &seq.frames {
         for (r, &g) in frame.gt_ids.iter().enumerate() {
             for (c, &t) in frame.tracker_ids.iter().enumerate() {
                 if frame.similarity.get(r, c) >= iou_threshold {
-                    overlap_frames.add(g, t, 1.0);
+                    *overlap_frames.entry(g, t) += 1.0;
                 }
             }
         }
-        for &g in &frame.gt_ids {
-            gt_frames[g] += 1.0;
-        }
-        for &t in &frame.tracker_ids {
-            tracker_frames[t] += 1.0;
-        }
+        gt_total += frame.gt_ids.len() as f64;
     }
+    let tracker_total = seq.num_tracker_dets as f64;
 
-    // Square (ng + nt) problem: row g < ng is a gt id, column t < nt a tracker id; row ng + t is
-    // "tracker id t unmatched", column nt + g "gt id g unmatched".
-    let size = ng + nt;
-    let mut fn_cost = Matrix::zeros(size, size);
-    let mut fp_cost = Matrix::zeros(size, size);
-    for r in ng..size {
-        for c in 0..nt {
-            fp_cost.set(r, c, FORBIDDEN);
-        }
+    // The reference solves a square (gt + tracker ids)² problem in which matching g to t costs
+    // (frames of g − overlap) + (frames of t − overlap) and leaving either unmatched costs its
+    // frames. Its optimum is Σ frames(gt) + Σ frames(tracker) − 2·(maximum total overlap of a
+    // one-to-one matching), and IDFN, IDFP follow from that maximum alone, whichever optimal
+    // matching is picked. So the same numbers come from a maximum-overlap matching restricted
+    // to the ids that overlap at all: far smaller when trackers spawn many short tracks.
+    let overlap = overlap_frames.into_sorted();
+    let gts = dense_index(overlap.iter().map(|((g, _), _)| *g));
+    let trackers = dense_index(overlap.iter().map(|((_, t), _)| *t));
+    let mut weights = Matrix::zeros(gts.len(), trackers.len());
+    for ((g, t), frames) in &overlap {
+        weights.set(position(&gts, *g), position(&trackers, *t), *frames);
     }
-    for r in 0..ng {
-        for c in nt..size {
-            fn_cost.set(r, c, FORBIDDEN);
-        }
-    }
-    for g in 0..ng {
-        for t in 0..nt {
-            fn_cost.set(g, t, gt_frames[g]);
-        }
-        fn_cost.set(g, nt + g, gt_frames[g]);
-    }
-    for t in 0..nt {
-        for g in 0..ng {
-            fp_cost.set(g, t, tracker_frames[t]);
-        }
-        fp_cost.set(ng + t, t, tracker_frames[t]);
-    }
-    for g in 0..ng {
-        for t in 0..nt {
-            fn_cost.add(g, t, -overlap_frames.get(g, t));
-            fp_cost.add(g, t, -overlap_frames.get(g, t));
-        }
-    }
-    let total: Vec<f64> = fn_cost
-        .as_slice()
-        .iter()
-        .zip(fp_cost.as_slice())
-        .map(|(a, b)| a + b)
-        .collect();
     let mut pairs = Vec::new();
-    AssignmentSolver::new()
-        .solve(size, size, &total, &mut pairs)
-        .expect("identity costs are finite counts");
-    let idfn: f64 = pairs.iter().map(|&(r, c)| fn_cost.get(r, c)).sum();
-    let idfp: f64 = pairs.iter().map(|&(r, c)| fp_cost.get(r, c)).sum();
-    let gt_total: f64 = gt_frames.iter().sum();
+    solve_max(
+        &mut AssignmentSolver::new(),
+        weights.rows(),
+        weights.cols(),
+        weights.as_slice(),
+        &mut pairs,
+    );
+    let idtp: f64 = pairs.iter().map(|&(r, c)| weights.get(r, c)).sum();
     IdentityCounts {
-        idtp: (gt_total - idfn) as u64,
-        idfp: idfp as u64,
-        idfn: idfn as u64,
+        idtp: idtp as u64,
+        idfp: (tracker_total - idtp) as u64,
+        idfn: (gt_total - idtp) as u64,
     }
+}
+
+/// Sorted distinct values.
+fn dense_index(values: impl Iterator<Item = usize>) -> Vec<usize> {
+    let mut v: Vec<usize> = values.collect();
+    v.sort_unstable();
+    v.dedup();
+    v
+}
+
+fn position(sorted: &[usize], value: usize) -> usize {
+    sorted.binary_search(&value).expect("value was indexed")
 }

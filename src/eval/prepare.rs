@@ -284,7 +284,7 @@ mod tests {
             ],
             ignore_regions: vec![bx(310.0, 0.0, 500.0, 100.0)],
         };
-        let seq = prepare(&[frame.clone()], UnmatchedRules::KITTI, 0).unwrap();
+        let seq = prepare(std::slice::from_ref(&frame), UnmatchedRules::KITTI, 0).unwrap();
         assert_eq!(seq.frames[0].tracker_ids, vec![0, 1, 2]);
         assert_eq!(seq.num_tracker_dets, 3);
         // The same frame under MOTChallenge rules keeps everything.

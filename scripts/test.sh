@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# The test suite, as the README gives it and as CI runs it.
+#
+# 1. Sets up what the tests need that cargo does not bring: the reference metric tools
+#    (TrackEval, py-motmetrics) in their own venv, from PyPI (tools/setup_reference.sh).
+# 2. Runs every test: unit, integration and doc tests, in debug.
+#
+# Tests that read the shared public datasets (../shared/data, or $TRACKER_SHARED_DATA) skip
+# with a message when those are absent; nothing else is optional.
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+
+TRACKER_REF_PYTHON=$(tools/setup_reference.sh | tail -n 1)
+export TRACKER_REF_PYTHON
+
+cargo test --locked "$@"
