@@ -260,3 +260,48 @@ fn sequence_without_ground_truth_reports_mota_zero_but_combined_uses_the_formula
     close(m.mota, (2.0 - 2.0) / 2.0);
     close(m.precision, 0.5);
 }
+
+mod properties {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// Rows `frame,id,x,y,w,h` on a small grid, so overlaps and exact ties are frequent.
+    fn rows(max_frames: u32) -> impl Strategy<Value = String> {
+        proptest::collection::vec(
+            (1..=max_frames, 1u64..6, 0u32..6, 0u32..3, 1u32..4, 1u32..4),
+            0..40,
+        )
+        .prop_map(|rows| {
+            let mut seen = std::collections::BTreeSet::new();
+            rows.into_iter()
+                .filter(|(f, id, ..)| seen.insert((*f, *id)))
+                .map(|(f, id, x, y, w, h)| {
+                    format!(
+                        "{f},{id},{},{},{},{},1,-1,-1,-1\n",
+                        x * 10,
+                        y * 10,
+                        w * 10,
+                        h * 10
+                    )
+                })
+                .collect()
+        })
+    }
+
+    proptest! {
+        #[test]
+        fn metrics_are_consistent_on_any_input(gt in rows(6), results in rows(6)) {
+            let m = mot(&gt, &results);
+            for v in [m.motp, m.idf1, m.idp, m.idr, m.recall, m.precision, m.hota, m.deta, m.assa, m.loca, m.miss, m.mismatch] {
+                prop_assert!(v.is_finite() && (0.0..=1.0).contains(&v), "{m:?}");
+            }
+            prop_assert!(m.mota.is_finite() && m.mota <= 1.0);
+            prop_assert_eq!(m.tp + m.fn_, m.gt);
+            prop_assert_eq!(m.mt + m.pt + m.ml, m.gt_ids);
+            prop_assert!(m.idsw <= m.tp);
+            prop_assert!(m.hota <= m.deta.max(m.assa) + 1e-12);
+            let boxes = results.lines().count() as u64;
+            prop_assert_eq!(m.tp + m.fp, boxes);
+        }
+    }
+}

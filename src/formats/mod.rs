@@ -178,3 +178,38 @@ pub(crate) fn data_lines(text: &str) -> impl Iterator<Item = (usize, &str)> {
         .map(|(i, line)| (i + 1, line.trim()))
         .filter(|(_, line)| !line.is_empty())
 }
+
+#[cfg(test)]
+mod fuzz {
+    //! Readers take outside input: whatever the bytes, they return rows or an error, never
+    //! panic.
+    use std::path::Path;
+
+    use proptest::prelude::*;
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(512))]
+        #[test]
+        fn readers_never_panic(text in "[-0-9.,eE+infNaCrDotpsPedx_ \t\n]{0,300}") {
+            let path = Path::new("fuzz.txt");
+            let _ = super::mot::parse_detections(&text, path);
+            let _ = super::mot::parse_ground_truth(&text, path);
+            let _ = super::mot::parse_results(&text, path);
+            let _ = super::kitti::parse_labels(&text, path);
+            let _ = super::kitti::parse_detections(&text, path);
+        }
+
+        #[test]
+        fn numeric_lines_never_panic(fields in proptest::collection::vec(
+            prop_oneof![Just("-1".to_string()), Just("1e308".to_string()), Just("4294967296".to_string()),
+                        Just("9e18".to_string()), Just("-0".to_string()), Just("0.5".to_string()),
+                        Just("Car".to_string()), Just("".to_string()), "[0-9]{1,4}"], 0..20)) {
+            let text = fields.join(",") + "\n" + &fields.join(" ");
+            let path = Path::new("fuzz.txt");
+            let _ = super::mot::parse_ground_truth(&text, path);
+            let _ = super::mot::parse_results(&text, path);
+            let _ = super::kitti::parse_labels(&text, path);
+            let _ = super::kitti::parse_detections(&text, path);
+        }
+    }
+}
