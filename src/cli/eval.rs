@@ -4,11 +4,12 @@ use std::path::PathBuf;
 
 use thiserror::Error;
 
-use crate::eval::prepare::PrepareError;
+use crate::eval::prepare::{FrameInput, PrepareError, UnmatchedRules};
 use crate::eval::report::{EvalReport, NamedMetrics};
 use crate::eval::rules::{self, EvalClass, RulesError};
 use crate::eval::{score_sequence, SequenceScores};
 use crate::formats::layout::{pair_sequences, DataFormat, LayoutError, Pairing, SequenceFiles};
+use crate::formats::mot::MotTrackBox;
 use crate::formats::{kitti, mot, FormatError};
 
 /// A validated `tracker eval` invocation.
@@ -81,29 +82,59 @@ pub fn run(config: &EvalConfig) -> Result<EvalOutcome, EvalError> {
 
 fn score_files(config: &EvalConfig, files: &SequenceFiles) -> Result<SequenceScores, EvalError> {
     let results = mot::read_results(&files.results)?;
+    let frames = sequence_frames(config.format, config.class, files, &results)?;
+    score_sequence(
+        &frames.frames,
+        frames.unmatched,
+        config.iou_threshold,
+        frames.frame_base,
+    )
+    .map_err(|source| EvalError::Prepare {
+        sequence: files.name.clone(),
+        source,
+    })
+}
+
+/// One sequence's ground truth read from disk and combined with tracker (or detector) boxes
+/// under the benchmark's rules.
+pub(crate) struct SequenceFrames {
+    pub frames: Vec<FrameInput>,
+    pub unmatched: UnmatchedRules,
+    /// Frame number of the first timestep as the files write it.
+    pub frame_base: usize,
+}
+
+pub(crate) fn sequence_frames(
+    format: DataFormat,
+    class: EvalClass,
+    files: &SequenceFiles,
+    boxes: &[MotTrackBox],
+) -> Result<SequenceFrames, EvalError> {
     let rules_error = |source| EvalError::Rules {
         sequence: files.name.clone(),
         source,
     };
-    let (frames, unmatched, frame_base) = match config.format {
+    Ok(match format {
         DataFormat::Mot => {
             let gt = mot::read_ground_truth(&files.gt)?;
-            let n = rules::mot_frame_count(&gt, &results, files.seq_length);
-            let (frames, unmatched) = rules::mot_frames(&gt, &results, n).map_err(rules_error)?;
-            (frames, unmatched, 1)
+            let n = rules::mot_frame_count(&gt, boxes, files.seq_length);
+            let (frames, unmatched) = rules::mot_frames(&gt, boxes, n).map_err(rules_error)?;
+            SequenceFrames {
+                frames,
+                unmatched,
+                frame_base: 1,
+            }
         }
         DataFormat::Kitti => {
             let labels = kitti::read_labels(&files.gt)?;
-            let n = rules::kitti_frame_count(&labels, &results);
+            let n = rules::kitti_frame_count(&labels, boxes);
             let (frames, unmatched) =
-                rules::kitti_frames(&labels, &results, config.class, n).map_err(rules_error)?;
-            (frames, unmatched, 0)
-        }
-    };
-    score_sequence(&frames, unmatched, config.iou_threshold, frame_base).map_err(|source| {
-        EvalError::Prepare {
-            sequence: files.name.clone(),
-            source,
+                rules::kitti_frames(&labels, boxes, class, n).map_err(rules_error)?;
+            SequenceFrames {
+                frames,
+                unmatched,
+                frame_base: 0,
+            }
         }
     })
 }

@@ -3,6 +3,7 @@
 //! Nothing below this module sees an `Option` that validation could have settled, and nothing
 //! here does the work itself.
 
+pub mod calibrate;
 pub mod eval;
 
 use std::io::Write;
@@ -12,6 +13,7 @@ use anyhow::{bail, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
 use crate::eval::rules::EvalClass;
+use crate::formats::calibration::Method;
 use crate::formats::layout::DataFormat;
 
 #[derive(Debug, Parser)]
@@ -29,6 +31,108 @@ pub struct Cli {
 pub enum Command {
     /// Score tracker results against ground truth (CLEAR MOT, IDF1, HOTA; MOTChallenge or KITTI rules).
     Eval(EvalArgs),
+    /// Fit a detector-score calibration (score → P(box is real)) on labelled sequences.
+    Calibrate(CalibrateArgs),
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum MethodArg {
+    /// Monotone piecewise-linear map (pool adjacent violators).
+    Isotonic,
+    /// σ(a·score + b) (Platt scaling).
+    Logistic,
+}
+
+#[derive(Debug, Args)]
+pub struct CalibrateArgs {
+    /// Ground truth: a directory of sequences (or one file), as for `eval`.
+    #[arg(long)]
+    pub gt: PathBuf,
+    /// Detector output: KITTI PointRCNN CSVs `<seq>.txt`; MOTChallenge `<seq>/det/det.txt` or `<seq>.txt`.
+    #[arg(long)]
+    pub detections: PathBuf,
+    #[arg(long, value_enum)]
+    pub format: FormatArg,
+    /// Class to calibrate [default: car for KITTI; pedestrian for MOTChallenge].
+    #[arg(long, value_enum)]
+    pub class: Option<ClassArg>,
+    /// Only these sequences (comma-separated).
+    #[arg(long, value_delimiter = ',')]
+    pub seqs: Option<Vec<String>>,
+    /// Sequences to report on but not fit on (comma-separated).
+    #[arg(long, value_delimiter = ',')]
+    pub holdout: Vec<String>,
+    /// Map the written file selects for trackers (both are fitted and written).
+    #[arg(long, value_enum, default_value = "logistic")]
+    pub method: MethodArg,
+    /// IoU at which a detection matches a ground-truth box.
+    #[arg(long, default_value_t = 0.5)]
+    pub iou: f64,
+    /// Where to write the calibration (TOML).
+    #[arg(long)]
+    pub output: PathBuf,
+    /// Print the report as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+fn data_format(format: FormatArg) -> DataFormat {
+    match format {
+        FormatArg::Mot => DataFormat::Mot,
+        FormatArg::Kitti => DataFormat::Kitti,
+    }
+}
+
+/// The class a format scores: KITTI's three, MOTChallenge's pedestrians.
+fn eval_class(format: DataFormat, class: Option<ClassArg>) -> Result<EvalClass> {
+    Ok(match (format, class) {
+        (DataFormat::Mot, None | Some(ClassArg::Pedestrian)) => EvalClass::Pedestrian,
+        (DataFormat::Mot, Some(other)) => {
+            bail!("--class {other:?} is not available for --format mot: MOTChallenge scores pedestrians only")
+        }
+        (DataFormat::Kitti, None | Some(ClassArg::Car)) => EvalClass::Car,
+        (DataFormat::Kitti, Some(ClassArg::Pedestrian)) => EvalClass::Pedestrian,
+        (DataFormat::Kitti, Some(ClassArg::Cyclist)) => EvalClass::Cyclist,
+    })
+}
+
+fn check_iou(iou: f64) -> Result<()> {
+    if !(iou > 0.0 && iou <= 1.0) {
+        bail!("--iou {iou} is outside (0, 1]");
+    }
+    Ok(())
+}
+
+fn check_names(flag: &str, names: &[String]) -> Result<()> {
+    if names.iter().any(String::is_empty) {
+        bail!("{flag} has an empty name");
+    }
+    Ok(())
+}
+
+impl CalibrateArgs {
+    pub fn validate(&self) -> Result<calibrate::CalibrateConfig> {
+        let format = data_format(self.format);
+        check_iou(self.iou)?;
+        check_names("--holdout", &self.holdout)?;
+        if let Some(seqs) = &self.seqs {
+            check_names("--seqs", seqs)?;
+        }
+        Ok(calibrate::CalibrateConfig {
+            gt: self.gt.clone(),
+            detections: self.detections.clone(),
+            format,
+            class: eval_class(format, self.class)?,
+            seqs: self.seqs.clone(),
+            holdout: self.holdout.clone(),
+            method: match self.method {
+                MethodArg::Isotonic => Method::Isotonic,
+                MethodArg::Logistic => Method::Logistic,
+            },
+            iou_threshold: self.iou,
+            output: self.output.clone(),
+        })
+    }
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -72,32 +176,16 @@ pub struct EvalArgs {
 
 impl EvalArgs {
     pub fn validate(&self) -> Result<eval::EvalConfig> {
-        let format = match self.format {
-            FormatArg::Mot => DataFormat::Mot,
-            FormatArg::Kitti => DataFormat::Kitti,
-        };
-        let class = match (format, self.class) {
-            (DataFormat::Mot, None | Some(ClassArg::Pedestrian)) => EvalClass::Pedestrian,
-            (DataFormat::Mot, Some(other)) => {
-                bail!("--class {other:?} is not available for --format mot: MOTChallenge scores pedestrians only")
-            }
-            (DataFormat::Kitti, None | Some(ClassArg::Car)) => EvalClass::Car,
-            (DataFormat::Kitti, Some(ClassArg::Pedestrian)) => EvalClass::Pedestrian,
-            (DataFormat::Kitti, Some(ClassArg::Cyclist)) => EvalClass::Cyclist,
-        };
-        if !(self.iou > 0.0 && self.iou <= 1.0) {
-            bail!("--iou {} is outside (0, 1]", self.iou);
-        }
+        let format = data_format(self.format);
+        check_iou(self.iou)?;
         if let Some(seqs) = &self.seqs {
-            if seqs.iter().any(String::is_empty) {
-                bail!("--seqs has an empty name");
-            }
+            check_names("--seqs", seqs)?;
         }
         Ok(eval::EvalConfig {
             gt: self.gt.clone(),
             results: self.results.clone(),
             format,
-            class,
+            class: eval_class(format, self.class)?,
             seqs: self.seqs.clone(),
             iou_threshold: self.iou,
         })
@@ -130,6 +218,17 @@ pub fn run(cli: Cli, stdout: &mut impl Write, stderr: &mut impl Write) -> Result
                 writeln!(stdout)?;
             } else {
                 write!(stdout, "{}", outcome.report.table())?;
+            }
+            Ok(())
+        }
+        Command::Calibrate(args) => {
+            let config = args.validate()?;
+            let report = calibrate::run(&config)?;
+            if args.json {
+                serde_json::to_writer(&mut *stdout, &report)?;
+                writeln!(stdout)?;
+            } else {
+                write!(stdout, "{}", report.table())?;
             }
             Ok(())
         }

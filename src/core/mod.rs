@@ -6,5 +6,6 @@
 //! same inputs and seed give the same outputs bit for bit.
 
 pub mod assignment;
+pub mod calibration;
 pub mod geometry;
 pub mod matrix;

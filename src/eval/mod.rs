@@ -24,6 +24,7 @@
 pub mod clear;
 pub mod hota;
 pub mod identity;
+pub mod labels;
 mod pairs;
 pub mod prepare;
 pub mod report;

@@ -101,6 +101,8 @@ pub struct EvalSequence {
     pub num_tracker_ids: usize,
     pub num_gt_dets: usize,
     pub num_tracker_dets: usize,
+    /// Original id of each dense tracker id.
+    pub tracker_raw_ids: Vec<u64>,
 }
 
 #[derive(Debug, Error, PartialEq)]
@@ -215,6 +217,7 @@ pub fn prepare(
         num_tracker_ids: tracker_map.len(),
         num_gt_dets,
         num_tracker_dets,
+        tracker_raw_ids: tracker_map,
     })
 }
 

@@ -13,6 +13,24 @@ use std::path::{Path, PathBuf};
 
 use thiserror::Error;
 
+/// What is paired with the ground truth.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Side {
+    /// Tracker results: `<dir>/<seq>.txt`.
+    Results,
+    /// Detector output: `<dir>/<seq>.txt`, or MOTChallenge's `<dir>/<seq>/det/det.txt`.
+    Detections,
+}
+
+impl Side {
+    fn name(self) -> &'static str {
+        match self {
+            Side::Results => "results",
+            Side::Detections => "detections",
+        }
+    }
+}
+
 /// On-disk conventions of a benchmark.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum DataFormat {
@@ -54,12 +72,16 @@ pub enum LayoutError {
         dir: PathBuf,
         expected: &'static str,
     },
-    #[error("results {} name sequence `{name}`, which the ground truth does not have", path.display())]
-    ResultsWithoutGroundTruth { path: PathBuf, name: String },
+    #[error("{side} {} name sequence `{name}`, which the ground truth does not have", path.display())]
+    ResultsWithoutGroundTruth {
+        side: &'static str,
+        path: PathBuf,
+        name: String,
+    },
     #[error("--seqs names `{0}`, which has no ground truth")]
     UnknownSequence(String),
-    #[error("--seqs names `{0}`, which has ground truth but no results file")]
-    MissingResults(String),
+    #[error("--seqs names `{name}`, which has ground truth but no {side} file")]
+    MissingResults { side: &'static str, name: String },
     #[error("sequence `{name}` is in {} twice: as {} and as {}", dir.display(), first.display(), second.display())]
     AmbiguousSequence {
         dir: PathBuf,
@@ -67,8 +89,8 @@ pub enum LayoutError {
         first: PathBuf,
         second: PathBuf,
     },
-    #[error("no sequence has both ground truth and results")]
-    NothingToEvaluate,
+    #[error("no sequence has both ground truth and {0}")]
+    NothingToEvaluate(&'static str),
     #[error("{}: {reason}", path.display())]
     BadSeqinfo { path: PathBuf, reason: String },
 }
@@ -196,6 +218,37 @@ pub fn pair_sequences(
     format: DataFormat,
     only: Option<&[String]>,
 ) -> Result<Pairing, LayoutError> {
+    pair_with(gt, results, format, Side::Results, only)
+}
+
+/// Files of the other side in a directory, by sequence name.
+fn side_sequences(
+    dir: &Path,
+    format: DataFormat,
+    side: Side,
+) -> Result<BTreeMap<String, PathBuf>, LayoutError> {
+    let mut found = BTreeMap::new();
+    for entry in list_dir(dir)? {
+        if let Some(name) = txt_stem(&entry) {
+            found.insert(name, entry);
+        } else if side == Side::Detections && format == DataFormat::Mot && entry.is_dir() {
+            let det = entry.join("det").join("det.txt");
+            if let (true, Some(name)) = (det.is_file(), entry.file_name()) {
+                found.insert(name.to_string_lossy().into_owned(), det);
+            }
+        }
+    }
+    Ok(found)
+}
+
+/// Pairs ground truth with tracker results or detector output (see [`pair_sequences`]).
+pub fn pair_with(
+    gt: &Path,
+    results: &Path,
+    format: DataFormat,
+    side: Side,
+    only: Option<&[String]>,
+) -> Result<Pairing, LayoutError> {
     exists(gt)?;
     exists(results)?;
     let gt_seqs = if gt.is_dir() {
@@ -204,14 +257,12 @@ pub fn pair_sequences(
         BTreeMap::from([(gt_file_name(gt), gt.to_path_buf())])
     };
     let results_seqs: BTreeMap<String, PathBuf> = if results.is_dir() {
-        list_dir(results)?
-            .into_iter()
-            .filter_map(|p| txt_stem(&p).map(|name| (name, p)))
-            .collect()
+        side_sequences(results, format, side)?
     } else if gt.is_dir() {
         let name = gt_file_name(results);
         if !gt_seqs.contains_key(&name) {
             return Err(LayoutError::ResultsWithoutGroundTruth {
+                side: side.name(),
                 path: results.to_path_buf(),
                 name,
             });
@@ -231,7 +282,10 @@ pub fn pair_sequences(
                 return Err(LayoutError::UnknownSequence(name.clone()));
             }
             if !results_seqs.contains_key(name) {
-                return Err(LayoutError::MissingResults(name.clone()));
+                return Err(LayoutError::MissingResults {
+                    side: side.name(),
+                    name: name.clone(),
+                });
             }
         }
     }
@@ -264,7 +318,7 @@ pub fn pair_sequences(
         .cloned()
         .collect();
     if pairing.sequences.is_empty() {
-        return Err(LayoutError::NothingToEvaluate);
+        return Err(LayoutError::NothingToEvaluate(side.name()));
     }
     Ok(pairing)
 }
@@ -311,7 +365,7 @@ mod tests {
         let only = vec!["C".to_string()];
         assert!(matches!(
             pair_sequences(&gt, &res, DataFormat::Mot, Some(&only)),
-            Err(LayoutError::MissingResults(_))
+            Err(LayoutError::MissingResults { .. })
         ));
         let only = vec!["Q".to_string()];
         assert!(matches!(
@@ -351,7 +405,7 @@ mod tests {
         touch(&res.join("0007.txt"));
         assert!(matches!(
             pair_sequences(&gt, &res, DataFormat::Kitti, None),
-            Err(LayoutError::NothingToEvaluate)
+            Err(LayoutError::NothingToEvaluate(_))
         ));
         assert!(matches!(
             pair_sequences(&gt, &res.join("0007.txt"), DataFormat::Kitti, None),

@@ -4,6 +4,7 @@
 //! field, never a silently skipped row. Parsing is split from reading, so the parsers work on
 //! `&str` (fuzzable, testable without files) and the `read_*` functions only add the path.
 
+pub mod calibration;
 pub mod kitti;
 pub mod layout;
 pub mod mot;
