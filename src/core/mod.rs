@@ -9,3 +9,5 @@ pub mod assignment;
 pub mod calibration;
 pub mod geometry;
 pub mod matrix;
+pub mod occupancy;
+pub mod rng;

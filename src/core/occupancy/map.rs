@@ -1,0 +1,157 @@
+//! Per-pixel occupancy probability maps and the uncertainty map derived from them.
+
+use thiserror::Error;
+
+/// A `width × height` map of P(pixel is occupied), row-major, origin top-left.
+#[derive(Clone, Debug, PartialEq)]
+pub struct OccupancyMap {
+    width: usize,
+    height: usize,
+    probability: Vec<f32>,
+}
+
+#[derive(Debug, Error, PartialEq)]
+pub enum MapError {
+    #[error("map is {width} × {height}: both sides must be at least 1")]
+    Empty { width: usize, height: usize },
+    #[error("map of {width} × {height} needs {expected} values, got {got}")]
+    Size {
+        width: usize,
+        height: usize,
+        expected: usize,
+        got: usize,
+    },
+    #[error("pixel ({x}, {y}) is not a number")]
+    NotFinite { x: usize, y: usize },
+    #[error("pixel ({x}, {y}) is {value}, outside [0, 1]")]
+    OutOfRange { x: usize, y: usize, value: f32 },
+}
+
+impl OccupancyMap {
+    /// Checks the size and that every value is a probability.
+    pub fn new(width: usize, height: usize, probability: Vec<f32>) -> Result<Self, MapError> {
+        if width == 0 || height == 0 {
+            return Err(MapError::Empty { width, height });
+        }
+        let expected = width
+            .checked_mul(height)
+            .ok_or(MapError::Empty { width, height })?;
+        if probability.len() != expected {
+            return Err(MapError::Size {
+                width,
+                height,
+                expected,
+                got: probability.len(),
+            });
+        }
+        for (i, &p) in probability.iter().enumerate() {
+            if p.is_nan() {
+                return Err(MapError::NotFinite {
+                    x: i % width,
+                    y: i / width,
+                });
+            }
+            if !(0.0..=1.0).contains(&p) {
+                return Err(MapError::OutOfRange {
+                    x: i % width,
+                    y: i / width,
+                    value: p,
+                });
+            }
+        }
+        Ok(OccupancyMap {
+            width,
+            height,
+            probability,
+        })
+    }
+
+    pub fn width(&self) -> usize {
+        self.width
+    }
+
+    pub fn height(&self) -> usize {
+        self.height
+    }
+
+    /// The probabilities, row-major.
+    pub fn probabilities(&self) -> &[f32] {
+        &self.probability
+    }
+
+    pub fn get(&self, x: usize, y: usize) -> f32 {
+        self.probability[y * self.width + x]
+    }
+
+    /// The paper's uncertainty u of every pixel, 8-bit (0 = certain, 255 = u of 1), row-major.
+    pub fn uncertainty_u8(&self) -> Vec<u8> {
+        self.probability
+            .iter()
+            .map(|&p| uncertainty_u8(p))
+            .collect()
+    }
+}
+
+/// The paper's change of variable p → (o, u): o = 1 if p ≥ 0.5; u = 2(1 − p) if o = 1, else 2p.
+pub fn occupancy_and_uncertainty(p: f32) -> (bool, f32) {
+    if p >= 0.5 {
+        (true, 2.0 * (1.0 - p))
+    } else {
+        (false, 2.0 * p)
+    }
+}
+
+/// u quantised to 8 bits: round(255 · u).
+pub fn uncertainty_u8(p: f32) -> u8 {
+    let (_, u) = occupancy_and_uncertainty(p);
+    (u * 255.0).round().clamp(0.0, 255.0) as u8
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn change_of_variable() {
+        assert_eq!(occupancy_and_uncertainty(1.0), (true, 0.0));
+        assert_eq!(occupancy_and_uncertainty(0.0), (false, 0.0));
+        assert_eq!(occupancy_and_uncertainty(0.5), (true, 1.0));
+        assert_eq!(occupancy_and_uncertainty(0.25), (false, 0.5));
+        assert_eq!(uncertainty_u8(0.5), 255);
+        assert_eq!(uncertainty_u8(0.0), 0);
+        assert_eq!(uncertainty_u8(0.75), 128);
+    }
+
+    #[test]
+    fn invalid_maps_are_rejected() {
+        assert_eq!(
+            OccupancyMap::new(0, 3, vec![]),
+            Err(MapError::Empty {
+                width: 0,
+                height: 3
+            })
+        );
+        assert!(matches!(
+            OccupancyMap::new(2, 2, vec![0.0; 3]),
+            Err(MapError::Size {
+                expected: 4,
+                got: 3,
+                ..
+            })
+        ));
+        assert_eq!(
+            OccupancyMap::new(2, 1, vec![0.0, f32::NAN]),
+            Err(MapError::NotFinite { x: 1, y: 0 })
+        );
+        assert!(matches!(
+            OccupancyMap::new(1, 2, vec![0.0, 1.5]),
+            Err(MapError::OutOfRange { x: 0, y: 1, .. })
+        ));
+        assert!(matches!(
+            OccupancyMap::new(1, 1, vec![f32::INFINITY]),
+            Err(MapError::OutOfRange { .. })
+        ));
+        let map = OccupancyMap::new(2, 1, vec![0.1, 0.9]).unwrap();
+        assert_eq!(map.get(1, 0), 0.9);
+    }
+}
