@@ -1,0 +1,224 @@
+//! Clusters of occupied pixels.
+//!
+//! Two occupied pixels belong to the same cluster when a chain of occupied pixels joins them
+//! with steps of L∞ length at most `1 + gap_px` (neighbours, "or nearly neighbouring" across a
+//! gap of up to `gap_px` unoccupied pixels). Every occupied pixel is in exactly one cluster.
+//! Clusters are found on horizontal runs of occupied pixels, so the cost is one pass over the
+//! map plus work proportional to the number of runs.
+
+/// Occupied pixels `x1..x2` of row `y`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Run {
+    pub y: u32,
+    pub x1: u32,
+    pub x2: u32,
+}
+
+/// One cluster: its runs (in raster order) and bounding box (half-open pixel ranges).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Cluster {
+    pub runs: Vec<Run>,
+    pub x1: u32,
+    pub y1: u32,
+    pub x2: u32,
+    pub y2: u32,
+    pub pixels: usize,
+}
+
+/// Appends the runs of occupied pixels (`occupied(code)`) of a row-major map to `out`.
+pub fn find_runs(codes: &[u16], width: usize, occupied: impl Fn(u16) -> bool, out: &mut Vec<Run>) {
+    out.clear();
+    for (y, row) in codes.chunks_exact(width).enumerate() {
+        let mut x = 0;
+        while x < width {
+            if occupied(row[x]) {
+                let start = x;
+                while x < width && occupied(row[x]) {
+                    x += 1;
+                }
+                out.push(Run {
+                    y: y as u32,
+                    x1: start as u32,
+                    x2: x as u32,
+                });
+            } else {
+                x += 1;
+            }
+        }
+    }
+}
+
+fn find(parent: &mut [usize], mut i: usize) -> usize {
+    while parent[i] != i {
+        parent[i] = parent[parent[i]];
+        i = parent[i];
+    }
+    i
+}
+
+fn union(parent: &mut [usize], a: usize, b: usize) {
+    let (ra, rb) = (find(parent, a), find(parent, b));
+    if ra != rb {
+        // The smaller index stays root, so cluster order follows raster order.
+        let (lo, hi) = if ra < rb { (ra, rb) } else { (rb, ra) };
+        parent[hi] = lo;
+    }
+}
+
+/// Groups raster-ordered runs into clusters (ordered by their first pixel in raster order).
+pub fn cluster_runs(runs: &[Run], gap_px: u32) -> Vec<Cluster> {
+    let mut parent: Vec<usize> = (0..runs.len()).collect();
+    // Index of the first run of each row seen so far, to look back `gap_px + 1` rows.
+    let mut row_starts: Vec<(u32, usize)> = Vec::new();
+    for i in 0..runs.len() {
+        let run = runs[i];
+        if row_starts.last().is_none_or(|&(y, _)| y != run.y) {
+            row_starts.push((run.y, i));
+        }
+        // Same row: the previous run, across a gap of at most gap_px.
+        if i > 0 && runs[i - 1].y == run.y && run.x1 - runs[i - 1].x2 <= gap_px {
+            union(&mut parent, i, i - 1);
+        }
+        // Earlier rows within reach.
+        let current_row = row_starts.len() - 1;
+        for &(y, start) in row_starts[..current_row].iter().rev() {
+            if run.y - y > gap_px + 1 {
+                break;
+            }
+            let mut j = start;
+            while j < runs.len() && runs[j].y == y {
+                let other = runs[j];
+                if other.x1 <= run.x2 + gap_px && run.x1 <= other.x2 + gap_px {
+                    union(&mut parent, i, j);
+                }
+                j += 1;
+            }
+        }
+    }
+    let mut index_of_root: Vec<usize> = vec![usize::MAX; runs.len()];
+    let mut clusters: Vec<Cluster> = Vec::new();
+    for i in 0..runs.len() {
+        let root = find(&mut parent, i);
+        let run = runs[i];
+        if index_of_root[root] == usize::MAX {
+            index_of_root[root] = clusters.len();
+            clusters.push(Cluster {
+                runs: Vec::new(),
+                x1: run.x1,
+                y1: run.y,
+                x2: run.x2,
+                y2: run.y + 1,
+                pixels: 0,
+            });
+        }
+        let c = &mut clusters[index_of_root[root]];
+        c.runs.push(run);
+        c.x1 = c.x1.min(run.x1);
+        c.x2 = c.x2.max(run.x2);
+        c.y2 = c.y2.max(run.y + 1);
+        c.pixels += (run.x2 - run.x1) as usize;
+    }
+    clusters
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::rng::Rng;
+
+    /// Reference: flood fill over occupied pixels with steps of L∞ length ≤ 1 + gap.
+    fn flood_labels(
+        occupied: &[bool],
+        width: usize,
+        height: usize,
+        gap: i64,
+    ) -> Vec<Option<usize>> {
+        let mut label = vec![None; occupied.len()];
+        let mut next = 0;
+        for start in 0..occupied.len() {
+            if !occupied[start] || label[start].is_some() {
+                continue;
+            }
+            let mut stack = vec![start];
+            label[start] = Some(next);
+            while let Some(i) = stack.pop() {
+                let (x, y) = ((i % width) as i64, (i / width) as i64);
+                for dy in -(gap + 1)..=(gap + 1) {
+                    for dx in -(gap + 1)..=(gap + 1) {
+                        let (nx, ny) = (x + dx, y + dy);
+                        if nx < 0 || ny < 0 || nx >= width as i64 || ny >= height as i64 {
+                            continue;
+                        }
+                        let j = ny as usize * width + nx as usize;
+                        if occupied[j] && label[j].is_none() {
+                            label[j] = Some(next);
+                            stack.push(j);
+                        }
+                    }
+                }
+            }
+            next += 1;
+        }
+        label
+    }
+
+    #[test]
+    fn clusters_match_a_flood_fill_and_cover_every_occupied_pixel_once() {
+        let mut rng = Rng::seed_from_u64(9);
+        for gap in [0u32, 1, 2, 4] {
+            for density in [0.02, 0.1, 0.3] {
+                let (w, h) = (40 + rng.below(30) as usize, 20 + rng.below(30) as usize);
+                let occupied: Vec<bool> = (0..w * h).map(|_| rng.chance(density)).collect();
+                let codes: Vec<u16> = occupied.iter().map(|&o| if o { 256 } else { 0 }).collect();
+                let mut runs = Vec::new();
+                find_runs(&codes, w, |c| c >= 256, &mut runs);
+                let clusters = cluster_runs(&runs, gap);
+                let mut owner: Vec<Option<usize>> = vec![None; w * h];
+                for (k, c) in clusters.iter().enumerate() {
+                    let mut count = 0;
+                    for r in &c.runs {
+                        for x in r.x1..r.x2 {
+                            let i = r.y as usize * w + x as usize;
+                            assert!(owner[i].is_none(), "pixel in two clusters");
+                            owner[i] = Some(k);
+                            count += 1;
+                            assert!(x >= c.x1 && x < c.x2 && r.y >= c.y1 && r.y < c.y2);
+                        }
+                    }
+                    assert_eq!(count, c.pixels);
+                }
+                let reference = flood_labels(&occupied, w, h, i64::from(gap));
+                for i in 0..w * h {
+                    assert_eq!(owner[i].is_some(), occupied[i]);
+                }
+                // Same partition: labels correspond one to one.
+                let mut map = std::collections::HashMap::new();
+                for i in 0..w * h {
+                    if let (Some(a), Some(b)) = (owner[i], reference[i]) {
+                        assert_eq!(*map.entry(a).or_insert(b), b, "gap {gap} density {density}");
+                    }
+                }
+                assert_eq!(map.len(), clusters.len());
+                assert_eq!(
+                    clusters.len(),
+                    reference.iter().flatten().max().map_or(0, |m| m + 1)
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn a_gap_of_two_joins_across_two_empty_pixels_only() {
+        // Row: X . . X . . . X
+        let codes: Vec<u16> = [1, 0, 0, 1, 0, 0, 0, 1].iter().map(|&o| o * 256).collect();
+        let mut runs = Vec::new();
+        find_runs(&codes, 8, |c| c >= 256, &mut runs);
+        let clusters = cluster_runs(&runs, 2);
+        assert_eq!(clusters.len(), 2);
+        assert_eq!(
+            (clusters[0].x1, clusters[0].x2, clusters[0].pixels),
+            (0, 4, 2)
+        );
+        assert_eq!(cluster_runs(&runs, 3).len(), 1);
+    }
+}

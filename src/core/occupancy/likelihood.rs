@@ -1,0 +1,441 @@
+//! The pixel likelihood and its fast evaluation over many candidate boxes.
+//!
+//! Model (the paper's, with the typo fixed; see `docs/OCCUPANCY.md`), for a pixel with
+//! occupancy o and uncertainty u at distance d from a box:
+//! `p(o=1,u|d) = [p_fp + (p_tp − p_fp)·exp(−d²/2σ²)]·(1 − u) + u/2`, `p(o=0,u|d) = 1 − p(o=1,u|d)`,
+//! and with no object, `p(o=1,u|∅) = p_fp·(1 − u) + u/2`.
+//!
+//! Choices that make the evaluation exact *and* cheap:
+//! - u is the published 8-bit uncertainty (u = k/255), so every log-likelihood is a table entry;
+//! - d is the L∞ distance from the pixel's centre to the box, with box edges snapped to whole
+//!   pixels: 0 for the pixels the box covers, k − ½ for the k-th ring of pixels around it. The
+//!   pixels at one distance form a rectangular ring, so the sum over any ring is four
+//!   summed-area-table reads. (Measured from the pixel's unit square instead, the pixels
+//!   touching the box would count as inside and the best-fitting box would come out two pixels
+//!   too small; Euclidean distance would differ only in the corners of the band.)
+//! - beyond `rings` rings the exp term is below 1e-14 and the ∅ value is used.
+//!
+//! A particle's log-likelihood over a measurement (a set of pixels) is
+//! `Σ_pixels log p(o,u|∅) + Σ_d Σ_{ring d} [log p(o,u|d) − log p(o,u|∅)]`; the first sum is
+//! shared by all particles, the second is `rings + 1` rectangle sums.
+
+use thiserror::Error;
+
+/// Exp term below which a pixel counts as far from the box: e^(−d²/2σ²) at d = 8σ is 1.3e-14.
+const FAR_SIGMAS: f64 = 7.0;
+
+/// Parameters of the pixel likelihood.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PixelModel {
+    /// P(pixel reads occupied | no object there, certain).
+    pub p_false_positive: f64,
+    /// P(pixel reads occupied | inside the object, certain).
+    pub p_true_positive: f64,
+    /// Fall-off of the object's footprint beyond its box, pixels.
+    pub sigma_px: f64,
+}
+
+impl Default for PixelModel {
+    /// The paper's figure values.
+    fn default() -> Self {
+        PixelModel {
+            p_false_positive: 0.2,
+            p_true_positive: 0.75,
+            sigma_px: 1.0,
+        }
+    }
+}
+
+#[derive(Debug, Error, PartialEq)]
+pub enum ModelError {
+    #[error("pixel model needs 0 < p_false_positive < p_true_positive < 1 (got {0} and {1})")]
+    Probabilities(f64, f64),
+    #[error("pixel model sigma_px must be in (0, 20], got {0}")]
+    Sigma(f64),
+}
+
+impl PixelModel {
+    pub fn validate(&self) -> Result<(), ModelError> {
+        let (fp, tp) = (self.p_false_positive, self.p_true_positive);
+        if !(fp > 0.0 && fp < tp && tp < 1.0) {
+            return Err(ModelError::Probabilities(fp, tp));
+        }
+        if !(self.sigma_px > 0.0 && self.sigma_px <= 20.0) {
+            return Err(ModelError::Sigma(self.sigma_px));
+        }
+        Ok(())
+    }
+
+    /// p(o = 1, u | d); `distance_px = None` for "no object".
+    pub fn occupied_probability(&self, distance_px: Option<f64>, u: f64) -> f64 {
+        let base = match distance_px {
+            Some(d) => {
+                let g = (-d * d / (2.0 * self.sigma_px * self.sigma_px)).exp();
+                self.p_false_positive + (self.p_true_positive - self.p_false_positive) * g
+            }
+            None => self.p_false_positive,
+        };
+        base * (1.0 - u) + u / 2.0
+    }
+
+    /// p(o, u | d).
+    pub fn likelihood(&self, occupied: bool, u: f64, distance_px: Option<f64>) -> f64 {
+        let p1 = self.occupied_probability(distance_px, u);
+        if occupied {
+            p1
+        } else {
+            1.0 - p1
+        }
+    }
+
+    /// Number of rings of pixels around a box evaluated explicitly (ring k at d = k − ½).
+    pub fn rings(&self) -> usize {
+        (FAR_SIGMAS * self.sigma_px).ceil() as usize + 1
+    }
+
+    /// Distance of ring k (0 = the pixels inside the box).
+    pub fn ring_distance(ring: usize) -> f64 {
+        if ring == 0 {
+            0.0
+        } else {
+            ring as f64 - 0.5
+        }
+    }
+}
+
+/// Number of pixel codes: o (1 bit) × u (8 bits).
+pub const CODES: usize = 512;
+
+/// A pixel's code: `o·256 + round(255·u)`.
+pub fn pixel_code(p: f32) -> u16 {
+    let (occupied, _) = super::map::occupancy_and_uncertainty(p);
+    (u16::from(occupied) << 8) | u16::from(super::map::uncertainty_u8(p))
+}
+
+fn decode(code: u16) -> (bool, f64) {
+    (code >= 256, f64::from(code & 0xFF) / 255.0)
+}
+
+/// Log-likelihood tables for every pixel code and distance.
+#[derive(Clone, Debug)]
+pub struct LogTables {
+    rings: usize,
+    /// log p(o,u|∅) per code.
+    absent: Vec<f64>,
+    /// log p(o,u|d) − log p(o,u|∅), per code, d = 0 ..= rings (row-major by code).
+    gain: Vec<f64>,
+}
+
+impl LogTables {
+    pub fn new(model: &PixelModel) -> Self {
+        let rings = model.rings();
+        let mut absent = Vec::with_capacity(CODES);
+        let mut gain = Vec::with_capacity(CODES * (rings + 1));
+        for code in 0..CODES as u16 {
+            let (o, u) = decode(code);
+            let a = model.likelihood(o, u, None).ln();
+            absent.push(a);
+            for ring in 0..=rings {
+                gain.push(
+                    model
+                        .likelihood(o, u, Some(PixelModel::ring_distance(ring)))
+                        .ln()
+                        - a,
+                );
+            }
+        }
+        LogTables {
+            rings,
+            absent,
+            gain,
+        }
+    }
+
+    pub fn rings(&self) -> usize {
+        self.rings
+    }
+
+    pub fn absent(&self, code: u16) -> f64 {
+        self.absent[code as usize]
+    }
+
+    pub fn gain(&self, code: u16, distance: usize) -> f64 {
+        self.gain[code as usize * (self.rings + 1) + distance]
+    }
+}
+
+/// A box with whole-pixel edges: columns `x1..x2`, rows `y1..y2` (half-open), in image pixels.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct PixelBox {
+    pub x1: i64,
+    pub y1: i64,
+    pub x2: i64,
+    pub y2: i64,
+}
+
+impl PixelBox {
+    /// Snaps a continuous box (centre, size in pixels) to whole-pixel edges, at least 1 × 1.
+    pub fn snap(cx: f64, cy: f64, w: f64, h: f64) -> PixelBox {
+        let clamp = |v: f64| v.clamp(-1.0e6, 1.0e6);
+        let x1 = clamp(cx - w / 2.0).round() as i64;
+        let y1 = clamp(cy - h / 2.0).round() as i64;
+        let x2 = (clamp(cx + w / 2.0).round() as i64).max(x1 + 1);
+        let y2 = (clamp(cy + h / 2.0).round() as i64).max(y1 + 1);
+        PixelBox { x1, y1, x2, y2 }
+    }
+
+    /// Ring of pixel (x, y): 0 inside the box, k for the k-th ring of pixels around it; the
+    /// pixel's centre is at L∞ distance [`PixelModel::ring_distance`]`(k)` from the box.
+    pub fn ring(&self, x: i64, y: i64) -> usize {
+        let gx = (self.x1 - x).max(x + 1 - self.x2).max(0);
+        let gy = (self.y1 - y).max(y + 1 - self.y2).max(0);
+        gx.max(gy) as usize
+    }
+}
+
+/// A set of pixels a track is scored on (a cluster with its margin, or the unoccupied pixels
+/// near a track), with per-ring summed-area tables over its bounding region.
+#[derive(Clone, Debug, Default)]
+pub struct Measurement {
+    /// Region of the image covered, half-open pixel ranges.
+    pub x0: i64,
+    pub y0: i64,
+    width: usize,
+    height: usize,
+    /// Σ over the pixels of log p(o,u|∅).
+    pub absent_total: f64,
+    /// Number of pixels in the set.
+    pub pixels: usize,
+    /// Layer k < rings: SAT of gain_k − gain_{k+1}; layer `rings`: SAT of gain_rings. Each
+    /// `(width + 1) × (height + 1)`, row-major.
+    layers: Vec<Vec<f64>>,
+}
+
+impl Measurement {
+    /// Builds the tables for the pixels of the region `x0..x0+width, y0..y0+height` for which
+    /// `member(x, y)` is true; `code(x, y)` gives each pixel's code.
+    pub fn build(
+        tables: &LogTables,
+        x0: i64,
+        y0: i64,
+        width: usize,
+        height: usize,
+        mut member: impl FnMut(i64, i64) -> bool,
+        code: impl Fn(i64, i64) -> u16,
+    ) -> Measurement {
+        let rings = tables.rings();
+        let stride = width + 1;
+        let mut layers = vec![vec![0.0f64; stride * (height + 1)]; rings + 1];
+        let mut absent_total = 0.0;
+        let mut pixels = 0;
+        let mut row_gain = vec![0.0f64; rings + 1];
+        for ry in 0..height {
+            let y = y0 + ry as i64;
+            let mut running = vec![0.0f64; rings + 1];
+            for rx in 0..width {
+                let x = x0 + rx as i64;
+                if member(x, y) {
+                    let c = code(x, y);
+                    absent_total += tables.absent(c);
+                    pixels += 1;
+                    for (d, g) in row_gain.iter_mut().enumerate() {
+                        *g = tables.gain(c, d);
+                    }
+                    for k in 0..rings {
+                        running[k] += row_gain[k] - row_gain[k + 1];
+                    }
+                    running[rings] += row_gain[rings];
+                }
+                let at = (ry + 1) * stride + rx + 1;
+                for (layer, &r) in layers.iter_mut().zip(&running) {
+                    layer[at] = layer[at - stride] + r;
+                }
+            }
+        }
+        Measurement {
+            x0,
+            y0,
+            width,
+            height,
+            absent_total,
+            pixels,
+            layers,
+        }
+    }
+
+    /// Sum of `layer` over image pixels `x1..x2, y1..y2`, clipped to the region.
+    fn rect_sum(&self, layer: &[f64], x1: i64, y1: i64, x2: i64, y2: i64) -> f64 {
+        let clip = |v: i64, origin: i64, len: usize| (v - origin).clamp(0, len as i64) as usize;
+        let (a, b) = (clip(x1, self.x0, self.width), clip(x2, self.x0, self.width));
+        let (c, d) = (
+            clip(y1, self.y0, self.height),
+            clip(y2, self.y0, self.height),
+        );
+        if a >= b || c >= d {
+            return 0.0;
+        }
+        let stride = self.width + 1;
+        layer[d * stride + b] - layer[c * stride + b] - layer[d * stride + a]
+            + layer[c * stride + a]
+    }
+
+    /// Σ over the measurement's pixels of log p(o,u | box) − log p(o,u | ∅).
+    pub fn gain(&self, b: &PixelBox) -> f64 {
+        // Pixels of ring ≤ k form the box grown by k on each side.
+        let mut total = 0.0;
+        for (k, layer) in self.layers.iter().enumerate() {
+            let grow = k as i64;
+            total += self.rect_sum(layer, b.x1 - grow, b.y1 - grow, b.x2 + grow, b.y2 + grow);
+        }
+        total
+    }
+
+    /// Log-likelihood of the measurement given the box.
+    pub fn log_likelihood(&self, b: &PixelBox) -> f64 {
+        self.absent_total + self.gain(b)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::rng::Rng;
+
+    #[test]
+    fn likelihood_limits() {
+        let m = PixelModel::default();
+        // u → 1: a coin flip, whatever the distance.
+        for d in [Some(0.0), Some(3.0), None] {
+            assert!((m.occupied_probability(d, 1.0) - 0.5).abs() < 1e-15);
+        }
+        // u = 0, inside: p_tp.
+        assert_eq!(m.occupied_probability(Some(0.0), 0.0), 0.75);
+        // d → ∞ gives the no-object value.
+        assert!(
+            (m.occupied_probability(Some(1e3), 0.3) - m.occupied_probability(None, 0.3)).abs()
+                < 1e-15
+        );
+        assert_eq!(m.occupied_probability(None, 0.0), 0.2);
+        assert!(
+            (m.likelihood(false, 0.2, Some(1.0)) + m.likelihood(true, 0.2, Some(1.0)) - 1.0).abs()
+                < 1e-15
+        );
+        assert!(PixelModel {
+            p_false_positive: 0.8,
+            ..m
+        }
+        .validate()
+        .is_err());
+        assert!(PixelModel { sigma_px: 0.0, ..m }.validate().is_err());
+    }
+
+    #[test]
+    fn rings_are_l_infinity_from_pixel_centres() {
+        let b = PixelBox {
+            x1: 10,
+            y1: 10,
+            x2: 20,
+            y2: 15,
+        };
+        assert_eq!(b.ring(10, 10), 0); // inside
+        assert_eq!(b.ring(19, 14), 0); // last pixel inside
+        assert_eq!(b.ring(9, 12), 1); // centre 0.5 px left of the box
+        assert_eq!(b.ring(20, 14), 1);
+        assert_eq!(b.ring(8, 12), 2);
+        assert_eq!(b.ring(22, 18), 4); // max(3, 4)
+        assert_eq!(PixelModel::ring_distance(4), 3.5);
+        assert_eq!(
+            PixelBox::snap(15.2, 12.4, 10.0, 5.0),
+            PixelBox {
+                x1: 10,
+                y1: 10,
+                x2: 20,
+                y2: 15
+            }
+        );
+        assert_eq!(
+            PixelBox::snap(0.0, 0.0, 0.1, 0.1),
+            PixelBox {
+                x1: 0,
+                y1: 0,
+                x2: 1,
+                y2: 1
+            }
+        );
+    }
+
+    /// The naive product: every pixel of the set, its exact distance, the model evaluated
+    /// directly (no tables, no truncation).
+    fn naive_log_likelihood(
+        model: &PixelModel,
+        codes: &[u16],
+        width: usize,
+        member: &[bool],
+        b: &PixelBox,
+    ) -> f64 {
+        let mut total = 0.0;
+        for (i, &c) in codes.iter().enumerate() {
+            if !member[i] {
+                continue;
+            }
+            let (x, y) = ((i % width) as i64, (i / width) as i64);
+            let (o, u) = decode(c);
+            // The exact L∞ distance from the pixel centre to the box.
+            let (px, py) = (x as f64 + 0.5, y as f64 + 0.5);
+            let dx = (b.x1 as f64 - px).max(px - b.x2 as f64).max(0.0);
+            let dy = (b.y1 as f64 - py).max(py - b.y2 as f64).max(0.0);
+            total += model.likelihood(o, u, Some(dx.max(dy))).ln();
+        }
+        total
+    }
+
+    #[test]
+    fn fast_path_equals_the_naive_product() {
+        let mut rng = Rng::seed_from_u64(3);
+        for sigma in [0.7, 1.0, 2.5] {
+            let model = PixelModel {
+                sigma_px: sigma,
+                ..PixelModel::default()
+            };
+            let tables = LogTables::new(&model);
+            for _ in 0..20 {
+                let (w, h) = (30 + rng.below(60) as usize, 20 + rng.below(40) as usize);
+                let codes: Vec<u16> = (0..w * h)
+                    .map(|_| pixel_code(rng.uniform() as f32))
+                    .collect();
+                let member: Vec<bool> = (0..w * h).map(|_| rng.chance(0.7)).collect();
+                // A region offset in the image, as measurements are.
+                let (x0, y0) = (rng.below(100) as i64, rng.below(100) as i64);
+                let m = Measurement::build(
+                    &tables,
+                    x0,
+                    y0,
+                    w,
+                    h,
+                    |x, y| member[((y - y0) as usize) * w + (x - x0) as usize],
+                    |x, y| codes[((y - y0) as usize) * w + (x - x0) as usize],
+                );
+                for _ in 0..20 {
+                    let bw = 1.0 + rng.uniform() * w as f64;
+                    let bh = 1.0 + rng.uniform() * h as f64;
+                    // Boxes inside, straddling and outside the region.
+                    let cx = x0 as f64 + rng.uniform_in(-20.0, w as f64 + 20.0);
+                    let cy = y0 as f64 + rng.uniform_in(-20.0, h as f64 + 20.0);
+                    let b = PixelBox::snap(cx, cy, bw, bh);
+                    let local = PixelBox {
+                        x1: b.x1 - x0,
+                        y1: b.y1 - y0,
+                        x2: b.x2 - x0,
+                        y2: b.y2 - y0,
+                    };
+                    let naive = naive_log_likelihood(&model, &codes, w, &member, &local);
+                    let fast = m.log_likelihood(&b);
+                    assert!(
+                        (fast - naive).abs() <= 1e-9 * naive.abs(),
+                        "sigma {sigma}: fast {fast} naive {naive}"
+                    );
+                }
+            }
+        }
+    }
+}

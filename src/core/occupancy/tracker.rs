@@ -1,0 +1,931 @@
+//! The occupancy tracker: clusters of occupied pixels ↔ tracks, a particle update per track
+//! scored by the pixel likelihood, and a likelihood-ratio existence test.
+//!
+//! Per frame (`step`):
+//! 1. every pixel's code (o, 8-bit u) — which is also the published uncertainty map;
+//! 2. clusters of occupied pixels ([`super::cluster`]);
+//! 3. each track predicted with a constant-velocity model, its existence odds scaled by the
+//!    survival probability;
+//! 4. greedy association, best IoU first, of predicted boxes with cluster bounding boxes;
+//! 5. a matched track draws `particles` boxes from its prediction, weighs each by the likelihood
+//!    of its cluster (the occupied pixels plus a margin of unoccupied ones), refits its Gaussian
+//!    to the weighted particles and multiplies its likelihood ratio by the mean weight over the
+//!    no-object likelihood; an unmatched track does the same on the unoccupied pixels around its
+//!    predicted box (evidence of absence) without moving;
+//! 6. unmatched clusters large enough start tracks; tracks whose existence falls below the kill
+//!    level, or that duplicate a more certain track, end.
+//!
+//! Pixels near p = 0.5 have u ≈ 1 and likelihood ≈ ½ whatever the hypothesis, so they move the
+//! likelihood ratio by almost nothing: an uncertain region neither confirms a new track nor kills
+//! an existing one quickly, which is the point of the method.
+
+use thiserror::Error;
+
+use super::cluster::{cluster_runs, find_runs, Cluster, Run};
+use super::likelihood::{pixel_code, LogTables, Measurement, ModelError, PixelBox, PixelModel};
+use super::map::OccupancyMap;
+use crate::core::rng::Rng;
+
+/// State dimension: centre x, centre y, width, height (pixels) and their rates (pixels/s).
+pub const STATE: usize = 8;
+type Vector = [f64; STATE];
+type Covariance = [[f64; STATE]; STATE];
+
+/// Tracker parameters (see `configs/occupancy.toml` and `docs/OCCUPANCY.md`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct OccupancyConfig {
+    pub pixel: PixelModel,
+    /// Unoccupied pixels a cluster may bridge.
+    pub gap_px: u32,
+    /// Unoccupied pixels around a cluster that belong to its measurement.
+    pub margin_px: u32,
+    /// Particles per track per frame.
+    pub particles: usize,
+    /// Smallest cluster that starts a track.
+    pub min_birth_pixels: usize,
+    /// Smallest IoU of a predicted box with a cluster's bounding box for an association.
+    pub association_min_iou: f64,
+    /// Existence probability of a new track.
+    pub birth_existence: f64,
+    /// Probability that a track survives one frame (applied to its existence before the update).
+    pub survival: f64,
+    /// Tracks below this existence probability end.
+    pub kill_existence: f64,
+    /// Tracks at or above this existence probability are reported.
+    pub report_existence: f64,
+    /// Bound on |log likelihood ratio|, so that certainty can always be revised.
+    pub max_log_odds: f64,
+    /// Acceleration noise of centre and size, as a fraction of the box size per s².
+    pub acceleration_std_fraction: f64,
+    /// Standard deviation of a new track's rates, pixels/s.
+    pub birth_rate_std_px_s: f64,
+    /// Floor on the standard deviation of position and size after an update, pixels.
+    pub position_floor_px: f64,
+    /// Floor on the standard deviation of rates after an update, pixels/s.
+    pub rate_floor_px_s: f64,
+    /// Of two tracks whose boxes overlap more than this IoU, the less certain ends.
+    pub duplicate_iou: f64,
+    /// Pixels around a predicted box scanned for evidence of absence.
+    pub absence_margin_px: u32,
+}
+
+impl Default for OccupancyConfig {
+    fn default() -> Self {
+        OccupancyConfig {
+            pixel: PixelModel::default(),
+            gap_px: 2,
+            margin_px: 3,
+            particles: 500,
+            min_birth_pixels: 25,
+            association_min_iou: 0.1,
+            birth_existence: 0.1,
+            survival: 0.98,
+            kill_existence: 0.005,
+            report_existence: 0.5,
+            max_log_odds: 20.0,
+            acceleration_std_fraction: 3.0,
+            birth_rate_std_px_s: 40.0,
+            position_floor_px: 0.5,
+            rate_floor_px_s: 3.0,
+            duplicate_iou: 0.6,
+            absence_margin_px: 3,
+        }
+    }
+}
+
+#[derive(Debug, Error, PartialEq)]
+pub enum ConfigError {
+    #[error(transparent)]
+    Pixel(#[from] ModelError),
+    #[error("{name} must be {expected}, got {value}")]
+    Range {
+        name: &'static str,
+        expected: &'static str,
+        value: f64,
+    },
+}
+
+impl OccupancyConfig {
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        self.pixel.validate()?;
+        let probability = |name, value: f64, lo_open: bool| {
+            let ok = if lo_open {
+                value > 0.0 && value < 1.0
+            } else {
+                (0.0..=1.0).contains(&value)
+            };
+            if ok {
+                Ok(())
+            } else {
+                Err(ConfigError::Range {
+                    name,
+                    expected: if lo_open { "in (0, 1)" } else { "in [0, 1]" },
+                    value,
+                })
+            }
+        };
+        probability("birth_existence", self.birth_existence, true)?;
+        probability("survival", self.survival, false)?;
+        probability("kill_existence", self.kill_existence, true)?;
+        probability("report_existence", self.report_existence, false)?;
+        probability("association_min_iou", self.association_min_iou, false)?;
+        probability("duplicate_iou", self.duplicate_iou, false)?;
+        let positive = |name, value: f64| {
+            if value > 0.0 && value.is_finite() {
+                Ok(())
+            } else {
+                Err(ConfigError::Range {
+                    name,
+                    expected: "positive and finite",
+                    value,
+                })
+            }
+        };
+        positive("particles", self.particles as f64)?;
+        positive("max_log_odds", self.max_log_odds)?;
+        positive("acceleration_std_fraction", self.acceleration_std_fraction)?;
+        positive("birth_rate_std_px_s", self.birth_rate_std_px_s)?;
+        positive("position_floor_px", self.position_floor_px)?;
+        positive("rate_floor_px_s", self.rate_floor_px_s)?;
+        if self.particles > 100_000 {
+            return Err(ConfigError::Range {
+                name: "particles",
+                expected: "at most 100000",
+                value: self.particles as f64,
+            });
+        }
+        if self.gap_px > 64 || self.margin_px > 64 || self.absence_margin_px > 64 {
+            return Err(ConfigError::Range {
+                name: "gap_px, margin_px, absence_margin_px",
+                expected: "at most 64",
+                value: 65.0,
+            });
+        }
+        Ok(())
+    }
+}
+
+/// One reported track.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrackReport {
+    /// Stable id, unique within the tracker's life.
+    pub id: u64,
+    /// Box centre and size, pixels.
+    pub cx: f64,
+    pub cy: f64,
+    pub w: f64,
+    pub h: f64,
+    /// Covariance of (cx, cy, w, h), pixels², row-major.
+    pub box_covariance: [[f64; 4]; 4],
+    /// Velocity of the centre, pixels/s.
+    pub vx: f64,
+    pub vy: f64,
+    pub existence: f64,
+    /// Frames since the track started.
+    pub age: u32,
+}
+
+/// What one step produces.
+#[derive(Clone, Debug, PartialEq)]
+pub struct OccupancyOutput {
+    pub tracks: Vec<TrackReport>,
+    /// The frame's uncertainty map, 8-bit, row-major (0 = certain, 255 = u of 1).
+    pub uncertainty: Vec<u8>,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+struct Track {
+    id: u64,
+    mean: Vector,
+    cov: Covariance,
+    log_odds: f64,
+    age: u32,
+}
+
+fn logit(p: f64) -> f64 {
+    (p / (1.0 - p)).ln()
+}
+
+fn sigmoid(x: f64) -> f64 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// Lower-triangular Cholesky factor, with diagonal jitter when rounding made `a` indefinite.
+fn cholesky(a: &Covariance) -> Covariance {
+    let mut jitter = 0.0;
+    loop {
+        let mut l = [[0.0; STATE]; STATE];
+        let mut ok = true;
+        'outer: for i in 0..STATE {
+            for j in 0..=i {
+                let mut sum = a[i][j] + if i == j { jitter } else { 0.0 };
+                for k in 0..j {
+                    sum -= l[i][k] * l[j][k];
+                }
+                if i == j {
+                    if sum <= 0.0 || !sum.is_finite() {
+                        ok = false;
+                        break 'outer;
+                    }
+                    l[i][i] = sum.sqrt();
+                } else {
+                    l[i][j] = sum / l[j][j];
+                }
+            }
+        }
+        if ok {
+            return l;
+        }
+        jitter = if jitter == 0.0 { 1e-9 } else { jitter * 10.0 };
+    }
+}
+
+fn box_iou(a: (f64, f64, f64, f64), b: (f64, f64, f64, f64)) -> f64 {
+    let (ax1, ay1, ax2, ay2) = a;
+    let (bx1, by1, bx2, by2) = b;
+    let iw = (ax2.min(bx2) - ax1.max(bx1)).max(0.0);
+    let ih = (ay2.min(by2) - ay1.max(by1)).max(0.0);
+    let inter = iw * ih;
+    let union = (ax2 - ax1) * (ay2 - ay1) + (bx2 - bx1) * (by2 - by1) - inter;
+    if union > 0.0 {
+        inter / union
+    } else {
+        0.0
+    }
+}
+
+fn corners(mean: &Vector) -> (f64, f64, f64, f64) {
+    (
+        mean[0] - mean[2] / 2.0,
+        mean[1] - mean[3] / 2.0,
+        mean[0] + mean[2] / 2.0,
+        mean[1] + mean[3] / 2.0,
+    )
+}
+
+/// Reused per-frame buffers.
+#[derive(Debug, Default)]
+struct Scratch {
+    codes: Vec<u16>,
+    runs: Vec<Run>,
+    particles: Vec<Vector>,
+    gains: Vec<f64>,
+    /// Cluster indicator and its summed-area table over a measurement region.
+    indicator: Vec<u32>,
+}
+
+/// The occupancy tracker of one session and class.
+#[derive(Debug)]
+pub struct OccupancyTracker {
+    config: OccupancyConfig,
+    tables: LogTables,
+    tracks: Vec<Track>,
+    next_id: u64,
+    scratch: Scratch,
+}
+
+impl OccupancyTracker {
+    pub fn new(config: OccupancyConfig) -> Result<Self, ConfigError> {
+        config.validate()?;
+        Ok(OccupancyTracker {
+            tables: LogTables::new(&config.pixel),
+            config,
+            tracks: Vec::new(),
+            next_id: 1,
+            scratch: Scratch::default(),
+        })
+    }
+
+    pub fn config(&self) -> &OccupancyConfig {
+        &self.config
+    }
+
+    /// Advances by one map taken `dt_s` seconds after the previous one.
+    pub fn step(&mut self, map: &OccupancyMap, dt_s: f64, rng: &mut Rng) -> OccupancyOutput {
+        let (width, height) = (map.width(), map.height());
+        let dt_s = if dt_s.is_finite() && dt_s > 0.0 {
+            dt_s
+        } else {
+            0.0
+        };
+        let mut scratch = std::mem::take(&mut self.scratch);
+        scratch.codes.clear();
+        scratch
+            .codes
+            .extend(map.probabilities().iter().map(|&p| pixel_code(p)));
+        let uncertainty: Vec<u8> = scratch.codes.iter().map(|&c| (c & 0xFF) as u8).collect();
+        find_runs(&scratch.codes, width, |c| c >= 256, &mut scratch.runs);
+        let clusters = cluster_runs(&scratch.runs, self.config.gap_px);
+
+        for track in &mut self.tracks {
+            predict(&self.config, track, dt_s);
+        }
+
+        // Greedy association, best IoU first; ties by track then cluster order.
+        let mut candidates: Vec<(f64, usize, usize)> = Vec::new();
+        for (t, track) in self.tracks.iter().enumerate() {
+            let predicted = corners(&track.mean);
+            for (c, cluster) in clusters.iter().enumerate() {
+                let cb = (
+                    f64::from(cluster.x1),
+                    f64::from(cluster.y1),
+                    f64::from(cluster.x2),
+                    f64::from(cluster.y2),
+                );
+                let iou = box_iou(predicted, cb);
+                if iou >= self.config.association_min_iou && iou > 0.0 {
+                    candidates.push((iou, t, c));
+                }
+            }
+        }
+        candidates.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
+        let mut cluster_of: Vec<Option<usize>> = vec![None; self.tracks.len()];
+        let mut cluster_taken = vec![false; clusters.len()];
+        for &(_, t, c) in &candidates {
+            if cluster_of[t].is_none() && !cluster_taken[c] {
+                cluster_of[t] = Some(c);
+                cluster_taken[c] = true;
+            }
+        }
+
+        for (t, track) in self.tracks.iter_mut().enumerate() {
+            let measurement = match cluster_of[t] {
+                Some(c) => cluster_measurement(
+                    &self.tables,
+                    &self.config,
+                    &clusters[c],
+                    &scratch.codes,
+                    width,
+                    height,
+                    &mut scratch.indicator,
+                ),
+                None => absence_measurement(
+                    &self.tables,
+                    &self.config,
+                    track,
+                    &scratch.codes,
+                    width,
+                    height,
+                ),
+            };
+            update(
+                &self.config,
+                track,
+                &measurement,
+                cluster_of[t].is_some(),
+                rng,
+                &mut scratch,
+            );
+            track.age += 1;
+        }
+
+        for (c, cluster) in clusters.iter().enumerate() {
+            if !cluster_taken[c] && cluster.pixels >= self.config.min_birth_pixels {
+                let track = self.birth(cluster);
+                self.tracks.push(track);
+            }
+        }
+
+        self.prune();
+        self.scratch = scratch;
+        OccupancyOutput {
+            tracks: self.report(),
+            uncertainty,
+        }
+    }
+
+    fn birth(&mut self, cluster: &Cluster) -> Track {
+        let (x1, y1, x2, y2) = (
+            f64::from(cluster.x1),
+            f64::from(cluster.y1),
+            f64::from(cluster.x2),
+            f64::from(cluster.y2),
+        );
+        let (w, h) = (x2 - x1, y2 - y1);
+        let mut cov = [[0.0; STATE]; STATE];
+        let position = [0.1 * w, 0.1 * h, 0.1 * w, 0.1 * h];
+        for (i, s) in position.iter().enumerate() {
+            cov[i][i] = s.max(self.config.position_floor_px).powi(2);
+            cov[i + 4][i + 4] = self.config.birth_rate_std_px_s.powi(2);
+        }
+        let id = self.next_id;
+        self.next_id += 1;
+        Track {
+            id,
+            mean: [(x1 + x2) / 2.0, (y1 + y2) / 2.0, w, h, 0.0, 0.0, 0.0, 0.0],
+            cov,
+            log_odds: logit(self.config.birth_existence),
+            age: 0,
+        }
+    }
+
+    fn prune(&mut self) {
+        let kill = logit(self.config.kill_existence);
+        self.tracks
+            .retain(|t| t.log_odds >= kill && t.mean.iter().all(|v| v.is_finite()));
+        // Duplicates: the more certain (then the older) track stays.
+        let mut order: Vec<usize> = (0..self.tracks.len()).collect();
+        order.sort_by(|&a, &b| {
+            let (ta, tb) = (&self.tracks[a], &self.tracks[b]);
+            tb.log_odds.total_cmp(&ta.log_odds).then(ta.id.cmp(&tb.id))
+        });
+        let mut keep = vec![true; self.tracks.len()];
+        for (i, &a) in order.iter().enumerate() {
+            if !keep[a] {
+                continue;
+            }
+            for &b in &order[i + 1..] {
+                if keep[b]
+                    && box_iou(corners(&self.tracks[a].mean), corners(&self.tracks[b].mean))
+                        > self.config.duplicate_iou
+                {
+                    keep[b] = false;
+                }
+            }
+        }
+        let mut k = 0;
+        self.tracks.retain(|_| {
+            k += 1;
+            keep[k - 1]
+        });
+    }
+
+    fn report(&self) -> Vec<TrackReport> {
+        self.tracks
+            .iter()
+            .filter(|t| sigmoid(t.log_odds) >= self.config.report_existence)
+            .map(|t| {
+                let mut box_covariance = [[0.0; 4]; 4];
+                for (i, row) in box_covariance.iter_mut().enumerate() {
+                    row.copy_from_slice(&t.cov[i][..4]);
+                }
+                TrackReport {
+                    id: t.id,
+                    cx: t.mean[0],
+                    cy: t.mean[1],
+                    w: t.mean[2],
+                    h: t.mean[3],
+                    box_covariance,
+                    vx: t.mean[4],
+                    vy: t.mean[5],
+                    existence: sigmoid(t.log_odds),
+                    age: t.age,
+                }
+            })
+            .collect()
+    }
+
+    /// Every live track, reported or not (for tests and diagnostics): (id, existence).
+    pub fn existence(&self) -> Vec<(u64, f64)> {
+        self.tracks
+            .iter()
+            .map(|t| (t.id, sigmoid(t.log_odds)))
+            .collect()
+    }
+}
+
+fn predict(config: &OccupancyConfig, track: &mut Track, dt: f64) {
+    let m = &mut track.mean;
+    for i in 0..4 {
+        m[i] += dt * m[i + 4];
+    }
+    m[2] = m[2].max(1.0);
+    m[3] = m[3].max(1.0);
+    // P ← F P Fᵀ with F = [[I, dt·I], [0, I]].
+    let p = track.cov;
+    let mut fp = p;
+    for i in 0..4 {
+        for j in 0..STATE {
+            fp[i][j] = p[i][j] + dt * p[i + 4][j];
+        }
+    }
+    let mut fpf = fp;
+    for i in 0..STATE {
+        for j in 0..4 {
+            fpf[i][j] = fp[i][j] + dt * fp[i][j + 4];
+        }
+    }
+    // Discrete white-noise acceleration, scaled by the box size.
+    let size = (m[2] * m[3]).sqrt();
+    let q = (config.acceleration_std_fraction * size).powi(2);
+    for i in 0..4 {
+        fpf[i][i] += q * dt.powi(4) / 4.0;
+        fpf[i][i + 4] += q * dt.powi(3) / 2.0;
+        fpf[i + 4][i] += q * dt.powi(3) / 2.0;
+        fpf[i + 4][i + 4] += q * dt * dt;
+    }
+    track.cov = fpf;
+    let p_exist = config.survival * sigmoid(track.log_odds);
+    track.log_odds = logit(p_exist.clamp(1e-300, 1.0 - 1e-16)).max(-config.max_log_odds);
+}
+
+/// The cluster's occupied pixels plus the unoccupied pixels within `margin_px` of them.
+fn cluster_measurement(
+    tables: &LogTables,
+    config: &OccupancyConfig,
+    cluster: &Cluster,
+    codes: &[u16],
+    width: usize,
+    height: usize,
+    indicator: &mut Vec<u32>,
+) -> Measurement {
+    let m = i64::from(config.margin_px);
+    let x0 = (i64::from(cluster.x1) - m).max(0);
+    let y0 = (i64::from(cluster.y1) - m).max(0);
+    let x1 = (i64::from(cluster.x2) + m).min(width as i64);
+    let y1 = (i64::from(cluster.y2) + m).min(height as i64);
+    let (rw, rh) = ((x1 - x0) as usize, (y1 - y0) as usize);
+    // Summed-area table of "pixel is in this cluster", for the margin test.
+    let stride = rw + 1;
+    indicator.clear();
+    indicator.resize(stride * (rh + 1), 0);
+    for run in &cluster.runs {
+        let ry = (i64::from(run.y) - y0) as usize + 1;
+        for x in run.x1..run.x2 {
+            indicator[ry * stride + (i64::from(x) - x0) as usize + 1] = 1;
+        }
+    }
+    for ry in 1..=rh {
+        let mut row = 0;
+        for rx in 1..=rw {
+            row += indicator[ry * stride + rx];
+            indicator[ry * stride + rx] = indicator[(ry - 1) * stride + rx] + row;
+        }
+    }
+    let count = |ax: i64, ay: i64, bx: i64, by: i64| {
+        let cx = |v: i64| (v - x0).clamp(0, rw as i64) as usize;
+        let cy = |v: i64| (v - y0).clamp(0, rh as i64) as usize;
+        let (a, b, c, d) = (cx(ax), cx(bx), cy(ay), cy(by));
+        indicator[d * stride + b] + indicator[c * stride + a]
+            - indicator[c * stride + b]
+            - indicator[d * stride + a]
+    };
+    let code = |x: i64, y: i64| codes[y as usize * width + x as usize];
+    Measurement::build(
+        tables,
+        x0,
+        y0,
+        rw,
+        rh,
+        |x, y| {
+            let in_cluster = count(x, y, x + 1, y + 1) > 0;
+            in_cluster || (code(x, y) < 256 && count(x - m, y - m, x + m + 1, y + m + 1) > 0)
+        },
+        code,
+    )
+}
+
+/// The unoccupied pixels around a track's predicted box: evidence that it is not there.
+fn absence_measurement(
+    tables: &LogTables,
+    config: &OccupancyConfig,
+    track: &Track,
+    codes: &[u16],
+    width: usize,
+    height: usize,
+) -> Measurement {
+    let b = PixelBox::snap(track.mean[0], track.mean[1], track.mean[2], track.mean[3]);
+    let m = i64::from(config.absence_margin_px);
+    let x0 = (b.x1 - m).clamp(0, width as i64);
+    let y0 = (b.y1 - m).clamp(0, height as i64);
+    let x1 = (b.x2 + m).clamp(0, width as i64);
+    let y1 = (b.y2 + m).clamp(0, height as i64);
+    let code = |x: i64, y: i64| codes[y as usize * width + x as usize];
+    Measurement::build(
+        tables,
+        x0,
+        y0,
+        (x1 - x0) as usize,
+        (y1 - y0) as usize,
+        |x, y| code(x, y) < 256,
+        code,
+    )
+}
+
+/// Particle update of one track.
+///
+/// The likelihood depends on the box (cx, cy, w, h) only, so particles are drawn in box space
+/// from the predicted box marginal, and the posterior of the rates follows from the prior's
+/// Gaussian conditional p(rates | box), which the pixels do not change: with the weighted
+/// particles' box mean m and covariance S, and K = P_xb P_bb⁻¹,
+/// mean = x̂ + K (m − b̂), cov = P − K P_bx + K S Kᵀ. (Refitting all eight dimensions to the
+/// particles directly would read the rates off the one or two particles a sharp likelihood
+/// keeps, which is noise.)
+fn update(
+    config: &OccupancyConfig,
+    track: &mut Track,
+    measurement: &Measurement,
+    refit: bool,
+    rng: &mut Rng,
+    scratch: &mut Scratch,
+) {
+    let n = config.particles;
+    let mut p_bb = [[0.0; 4]; 4];
+    for (i, row) in p_bb.iter_mut().enumerate() {
+        row.copy_from_slice(&track.cov[i][..4]);
+    }
+    let l = cholesky4(&p_bb);
+    scratch.particles.clear();
+    scratch.gains.clear();
+    for _ in 0..n {
+        let z = [rng.normal(), rng.normal(), rng.normal(), rng.normal()];
+        let mut x = [0.0; STATE];
+        for i in 0..4 {
+            x[i] = track.mean[i] + (0..=i).map(|j| l[i][j] * z[j]).sum::<f64>();
+        }
+        let b = PixelBox::snap(x[0], x[1], x[2].max(1.0), x[3].max(1.0));
+        scratch.gains.push(measurement.gain(&b));
+        scratch.particles.push(x);
+    }
+    let max_gain = scratch
+        .gains
+        .iter()
+        .copied()
+        .fold(f64::NEG_INFINITY, f64::max);
+    let weights: Vec<f64> = scratch.gains.iter().map(|g| (g - max_gain).exp()).collect();
+    let weight_sum: f64 = weights.iter().sum();
+    // Log of the mean weight over the no-object likelihood: the likelihood-ratio factor.
+    let log_factor = max_gain + (weight_sum / n as f64).ln();
+    if log_factor.is_finite() {
+        track.log_odds =
+            (track.log_odds + log_factor).clamp(-config.max_log_odds, config.max_log_odds);
+    }
+    if !refit || weight_sum.is_nan() || weight_sum <= 0.0 {
+        return;
+    }
+    let mut m = [0.0; 4];
+    for (x, w) in scratch.particles.iter().zip(&weights) {
+        for i in 0..4 {
+            m[i] += w * x[i];
+        }
+    }
+    for v in &mut m {
+        *v /= weight_sum;
+    }
+    let mut s = [[0.0; 4]; 4];
+    for (x, w) in scratch.particles.iter().zip(&weights) {
+        for i in 0..4 {
+            for j in 0..=i {
+                s[i][j] += w * (x[i] - m[i]) * (x[j] - m[j]);
+            }
+        }
+    }
+    for i in 0..4 {
+        for j in 0..=i {
+            s[i][j] /= weight_sum;
+            s[j][i] = s[i][j];
+        }
+        s[i][i] = s[i][i].max(config.position_floor_px.powi(2));
+    }
+    // K = P_xb P_bb⁻¹, one column of P_bx at a time through the Cholesky factor.
+    let mut k = [[0.0; 4]; STATE];
+    for (r, row) in k.iter_mut().enumerate() {
+        let p_rb = [
+            track.cov[r][0],
+            track.cov[r][1],
+            track.cov[r][2],
+            track.cov[r][3],
+        ];
+        *row = solve4(&l, &p_rb);
+    }
+    let innovation = [
+        m[0] - track.mean[0],
+        m[1] - track.mean[1],
+        m[2] - track.mean[2],
+        m[3] - track.mean[3],
+    ];
+    let mut mean = track.mean;
+    for r in 0..STATE {
+        mean[r] += (0..4).map(|j| k[r][j] * innovation[j]).sum::<f64>();
+    }
+    // cov = P − K P_bx + K S Kᵀ.
+    let mut cov = track.cov;
+    for r in 0..STATE {
+        for c in 0..STATE {
+            let kp: f64 = (0..4).map(|j| k[r][j] * track.cov[j][c]).sum();
+            let ksk: f64 = (0..4)
+                .map(|a| k[r][a] * (0..4).map(|b| s[a][b] * k[c][b]).sum::<f64>())
+                .sum();
+            cov[r][c] = track.cov[r][c] - kp + ksk;
+        }
+    }
+    for r in 0..STATE {
+        for c in 0..r {
+            let v = 0.5 * (cov[r][c] + cov[c][r]);
+            cov[r][c] = v;
+            cov[c][r] = v;
+        }
+    }
+    for i in 4..STATE {
+        cov[i][i] = cov[i][i].max(config.rate_floor_px_s.powi(2));
+    }
+    mean[2] = mean[2].max(1.0);
+    mean[3] = mean[3].max(1.0);
+    track.mean = mean;
+    track.cov = cov;
+}
+
+/// Cholesky factor of a 4 × 4 covariance (with jitter if rounding made it indefinite).
+fn cholesky4(a: &[[f64; 4]; 4]) -> [[f64; 4]; 4] {
+    let mut full = [[0.0; STATE]; STATE];
+    for i in 0..STATE {
+        full[i][i] = 1.0;
+    }
+    for i in 0..4 {
+        full[i][..4].copy_from_slice(&a[i]);
+    }
+    let l = cholesky(&full);
+    let mut out = [[0.0; 4]; 4];
+    for i in 0..4 {
+        out[i].copy_from_slice(&l[i][..4]);
+    }
+    out
+}
+
+/// Solves (L Lᵀ) x = b.
+fn solve4(l: &[[f64; 4]; 4], b: &[f64; 4]) -> [f64; 4] {
+    let mut y = [0.0; 4];
+    for i in 0..4 {
+        y[i] = (b[i] - (0..i).map(|j| l[i][j] * y[j]).sum::<f64>()) / l[i][i];
+    }
+    let mut x = [0.0; 4];
+    for i in (0..4).rev() {
+        x[i] = (y[i] - (i + 1..4).map(|j| l[j][i] * x[j]).sum::<f64>()) / l[i][i];
+    }
+    x
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 200 × 120 map: background p = 0.05, the given boxes at p = 0.95, and optional patches
+    /// of p in [0.45, 0.55] (uncertain).
+    fn scene(
+        boxes: &[(f64, f64, f64, f64)],
+        uncertain: &[(usize, usize, usize, usize)],
+    ) -> OccupancyMap {
+        let (w, h) = (200usize, 120usize);
+        let mut p = vec![0.05f32; w * h];
+        for &(x1, y1, x2, y2) in boxes {
+            for y in (y1.max(0.0) as usize)..(y2.min(h as f64) as usize) {
+                for x in (x1.max(0.0) as usize)..(x2.min(w as f64) as usize) {
+                    p[y * w + x] = 0.95;
+                }
+            }
+        }
+        let mut rng = Rng::seed_from_u64(boxes.len() as u64 * 31 + uncertain.len() as u64);
+        for &(x1, y1, x2, y2) in uncertain {
+            for y in y1..y2 {
+                for x in x1..x2 {
+                    p[y * w + x] = rng.uniform_in(0.45, 0.55) as f32;
+                }
+            }
+        }
+        OccupancyMap::new(w, h, p).unwrap()
+    }
+
+    fn tracker() -> OccupancyTracker {
+        OccupancyTracker::new(OccupancyConfig {
+            particles: 200,
+            ..OccupancyConfig::default()
+        })
+        .unwrap()
+    }
+
+    #[test]
+    fn follows_a_moving_box_with_one_id() {
+        let mut t = tracker();
+        let mut rng = Rng::seed_from_u64(1);
+        let mut ids = std::collections::BTreeSet::new();
+        for k in 0..30 {
+            let x = 20.0 + 3.0 * k as f64;
+            let out = t.step(&scene(&[(x, 40.0, x + 30.0, 70.0)], &[]), 0.1, &mut rng);
+            if k >= 3 {
+                assert_eq!(out.tracks.len(), 1, "frame {k}: {:?}", out.tracks);
+                let track = &out.tracks[0];
+                ids.insert(track.id);
+                assert!(
+                    (track.cx - (x + 15.0)).abs() < 2.0,
+                    "frame {k}: cx {} vs {}",
+                    track.cx,
+                    x + 15.0
+                );
+                // The σ = 1 px footprint makes the best box about a pixel smaller on each side
+                // than a sharp-edged object (docs/OCCUPANCY.md).
+                if k >= 8 {
+                    assert!(
+                        (track.w - 28.0).abs() < 3.0 && (track.h - 28.0).abs() < 3.0,
+                        "frame {k}: w {} h {}",
+                        track.w,
+                        track.h
+                    );
+                }
+            }
+            if k >= 15 {
+                let track = &out.tracks[0];
+                assert!((track.vx - 30.0).abs() < 15.0, "frame {k}: vx {}", track.vx);
+            }
+        }
+        assert_eq!(ids.len(), 1);
+    }
+
+    #[test]
+    fn an_uncertain_region_confirms_nothing_and_kills_slowly() {
+        let mut t = tracker();
+        let mut rng = Rng::seed_from_u64(2);
+        // A 40 × 40 patch of p = 0.5 for 20 frames: tracks may start there, none is reported.
+        for _ in 0..20 {
+            let out = t.step(&scene(&[], &[(100, 30, 140, 70)]), 0.1, &mut rng);
+            assert!(out.tracks.is_empty(), "{:?}", out.tracks);
+        }
+        // A confirmed track whose object turns uncertain keeps being reported for a while.
+        let mut t = tracker();
+        for _ in 0..10 {
+            t.step(&scene(&[(40.0, 40.0, 80.0, 80.0)], &[]), 0.1, &mut rng);
+        }
+        let mut reported = 0;
+        for _ in 0..10 {
+            // The network loses confidence over and around the object.
+            let out = t.step(&scene(&[], &[(32, 32, 88, 88)]), 0.1, &mut rng);
+            reported += usize::from(!out.tracks.is_empty());
+        }
+        assert!(
+            reported >= 8,
+            "reported in {reported} of 10 uncertain frames"
+        );
+        // The same object simply vanishing (certain background) ends it fast.
+        let mut t = tracker();
+        for _ in 0..10 {
+            t.step(&scene(&[(40.0, 40.0, 80.0, 80.0)], &[]), 0.1, &mut rng);
+        }
+        let out = t.step(&scene(&[], &[]), 0.1, &mut rng);
+        let out2 = t.step(&scene(&[], &[]), 0.1, &mut rng);
+        assert!(out.tracks.is_empty() || out2.tracks.is_empty());
+    }
+
+    #[test]
+    fn same_inputs_and_seed_give_identical_tracks() {
+        let run = |seed| {
+            let mut t = tracker();
+            let mut rng = Rng::seed_from_u64(seed);
+            (0..10)
+                .map(|k| {
+                    let x = 10.0 + 5.0 * k as f64;
+                    t.step(
+                        &scene(
+                            &[(x, 20.0, x + 25.0, 50.0), (150.0, 60.0, 180.0, 100.0)],
+                            &[],
+                        ),
+                        0.1,
+                        &mut rng,
+                    )
+                    .tracks
+                })
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(run(5), run(5));
+        assert_ne!(run(5), run(6));
+    }
+
+    #[test]
+    fn existence_ratio_rises_on_evidence_and_falls_on_absence() {
+        let mut t = tracker();
+        let mut rng = Rng::seed_from_u64(3);
+        t.step(&scene(&[(40.0, 40.0, 80.0, 80.0)], &[]), 0.1, &mut rng);
+        let born = t.existence()[0].1;
+        assert!(
+            (born - t.config().birth_existence).abs() < 1e-12,
+            "a birth is not its own evidence"
+        );
+        t.step(&scene(&[(40.0, 40.0, 80.0, 80.0)], &[]), 0.1, &mut rng);
+        let seen = t.existence()[0].1;
+        assert!(seen > 0.99, "{seen}");
+        t.step(&scene(&[], &[]), 0.1, &mut rng);
+        let missed = t.existence().first().map_or(0.0, |e| e.1);
+        assert!(missed < seen);
+    }
+
+    #[test]
+    fn invalid_configs_are_rejected() {
+        assert!(OccupancyTracker::new(OccupancyConfig {
+            particles: 0,
+            ..Default::default()
+        })
+        .is_err());
+        assert!(OccupancyTracker::new(OccupancyConfig {
+            survival: 1.5,
+            ..Default::default()
+        })
+        .is_err());
+        let pixel = PixelModel {
+            p_true_positive: 0.1,
+            ..PixelModel::default()
+        };
+        assert!(OccupancyTracker::new(OccupancyConfig {
+            pixel,
+            ..Default::default()
+        })
+        .is_err());
+    }
+}
