@@ -25,15 +25,20 @@ pub struct Cluster {
     pub pixels: usize,
 }
 
-/// Appends the runs of occupied pixels (`occupied(code)`) of a row-major map to `out`.
-pub fn find_runs(codes: &[u16], width: usize, occupied: impl Fn(u16) -> bool, out: &mut Vec<Run>) {
+/// Appends the runs of occupied pixels (codes ≥ 256, see [`super::map::pixel_code`]) of a
+/// row-major code map to `out`. Skips unoccupied stretches eight pixels at a time.
+pub fn find_runs(codes: &[u16], width: usize, out: &mut Vec<Run>) {
     out.clear();
     for (y, row) in codes.chunks_exact(width).enumerate() {
         let mut x = 0;
         while x < width {
-            if occupied(row[x]) {
+            if x + 8 <= width && row[x..x + 8].iter().fold(0u16, |acc, &c| acc | c) < 256 {
+                x += 8;
+                continue;
+            }
+            if row[x] >= 256 {
                 let start = x;
-                while x < width && occupied(row[x]) {
+                while x < width && row[x] >= 256 {
                     x += 1;
                 }
                 out.push(Run {
@@ -171,7 +176,7 @@ mod tests {
                 let occupied: Vec<bool> = (0..w * h).map(|_| rng.chance(density)).collect();
                 let codes: Vec<u16> = occupied.iter().map(|&o| if o { 256 } else { 0 }).collect();
                 let mut runs = Vec::new();
-                find_runs(&codes, w, |c| c >= 256, &mut runs);
+                find_runs(&codes, w, &mut runs);
                 let clusters = cluster_runs(&runs, gap);
                 let mut owner: Vec<Option<usize>> = vec![None; w * h];
                 for (k, c) in clusters.iter().enumerate() {
@@ -212,7 +217,7 @@ mod tests {
         // Row: X . . X . . . X
         let codes: Vec<u16> = [1, 0, 0, 1, 0, 0, 0, 1].iter().map(|&o| o * 256).collect();
         let mut runs = Vec::new();
-        find_runs(&codes, 8, |c| c >= 256, &mut runs);
+        find_runs(&codes, 8, &mut runs);
         let clusters = cluster_runs(&runs, 2);
         assert_eq!(clusters.len(), 2);
         assert_eq!(

@@ -21,8 +21,9 @@
 
 use thiserror::Error;
 
-/// Exp term below which a pixel counts as far from the box: e^(−d²/2σ²) at d = 8σ is 1.3e-14.
-const FAR_SIGMAS: f64 = 7.0;
+/// Rings evaluated reach ⌈6σ⌉ + ½ pixels; the first ring left out is at d ≥ 6σ + 1.5 px,
+/// where e^(−d²/2σ²) < 4e-10 (2e-12 at σ = 1) and the ∅ value is used.
+const FAR_SIGMAS: f64 = 6.0;
 
 /// Parameters of the pixel likelihood.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -103,14 +104,13 @@ impl PixelModel {
     }
 }
 
-/// Number of pixel codes: o (1 bit) × u (8 bits).
-pub const CODES: usize = 512;
+/// Number of pixel codes: o (1 bit) × u (8 bits), plus [`NOT_MEMBER`].
+pub const CODES: usize = 513;
 
-/// A pixel's code: `o·256 + round(255·u)`.
-pub fn pixel_code(p: f32) -> u16 {
-    let (occupied, _) = super::map::occupancy_and_uncertainty(p);
-    (u16::from(occupied) << 8) | u16::from(super::map::uncertainty_u8(p))
-}
+/// The code of a pixel that is not part of a measurement: contributes nothing.
+pub const NOT_MEMBER: u16 = 512;
+
+pub use super::map::pixel_code;
 
 fn decode(code: u16) -> (bool, f64) {
     (code >= 256, f64::from(code & 0xFF) / 255.0)
@@ -124,6 +124,9 @@ pub struct LogTables {
     absent: Vec<f64>,
     /// log p(o,u|d) − log p(o,u|∅), per code, d = 0 ..= rings (row-major by code).
     gain: Vec<f64>,
+    /// Per code, ring k < rings: gain_k − gain_{k+1}; ring `rings`: gain_rings. Summing these
+    /// over "the box grown by k" for every k telescopes to each pixel's own ring gain.
+    telescoped: Vec<f64>,
 }
 
 impl LogTables {
@@ -132,6 +135,11 @@ impl LogTables {
         let mut absent = Vec::with_capacity(CODES);
         let mut gain = Vec::with_capacity(CODES * (rings + 1));
         for code in 0..CODES as u16 {
+            if code == NOT_MEMBER {
+                absent.push(0.0);
+                gain.extend(std::iter::repeat_n(0.0, rings + 1));
+                continue;
+            }
             let (o, u) = decode(code);
             let a = model.likelihood(o, u, None).ln();
             absent.push(a);
@@ -144,11 +152,27 @@ impl LogTables {
                 );
             }
         }
+        let layers = rings + 1;
+        let mut telescoped = vec![0.0; CODES * layers];
+        for code in 0..CODES {
+            let g = &gain[code * layers..(code + 1) * layers];
+            let t = &mut telescoped[code * layers..(code + 1) * layers];
+            for k in 0..rings {
+                t[k] = g[k] - g[k + 1];
+            }
+            t[rings] = g[rings];
+        }
         LogTables {
             rings,
             absent,
             gain,
+            telescoped,
         }
+    }
+
+    fn telescoped(&self, code: u16) -> &[f64] {
+        let layers = self.rings + 1;
+        &self.telescoped[code as usize * layers..(code as usize + 1) * layers]
     }
 
     pub fn rings(&self) -> usize {
@@ -194,7 +218,8 @@ impl PixelBox {
 }
 
 /// A set of pixels a track is scored on (a cluster with its margin, or the unoccupied pixels
-/// near a track), with per-ring summed-area tables over its bounding region.
+/// near a track), with per-ring summed-area tables over its bounding region. Reusable: `build`
+/// keeps the storage of the previous measurement.
 #[derive(Clone, Debug, Default)]
 pub struct Measurement {
     /// Region of the image covered, half-open pixel ranges.
@@ -206,86 +231,85 @@ pub struct Measurement {
     pub absent_total: f64,
     /// Number of pixels in the set.
     pub pixels: usize,
-    /// Layer k < rings: SAT of gain_k − gain_{k+1}; layer `rings`: SAT of gain_rings. Each
-    /// `(width + 1) × (height + 1)`, row-major.
-    layers: Vec<Vec<f64>>,
+    layers: usize,
+    /// Summed-area tables of the telescoped gains, `(width + 1) × (height + 1)` cells of
+    /// `layers` values each (interleaved, so building them is one contiguous update per pixel).
+    sat: Vec<f64>,
+    running: Vec<f64>,
 }
 
 impl Measurement {
-    /// Builds the tables for the pixels of the region `x0..x0+width, y0..y0+height` for which
-    /// `member(x, y)` is true; `code(x, y)` gives each pixel's code.
+    /// Builds the tables for the region `x0..x0+width, y0..y0+height` from its pixels' codes
+    /// (row-major, `width × height`), [`NOT_MEMBER`] for pixels outside the set.
     pub fn build(
+        &mut self,
         tables: &LogTables,
         x0: i64,
         y0: i64,
         width: usize,
         height: usize,
-        mut member: impl FnMut(i64, i64) -> bool,
-        code: impl Fn(i64, i64) -> u16,
-    ) -> Measurement {
-        let rings = tables.rings();
-        let stride = width + 1;
-        let mut layers = vec![vec![0.0f64; stride * (height + 1)]; rings + 1];
+        codes: &[u16],
+    ) {
+        debug_assert_eq!(codes.len(), width * height);
+        let layers = tables.rings() + 1;
+        let stride = (width + 1) * layers;
+        self.x0 = x0;
+        self.y0 = y0;
+        self.width = width;
+        self.height = height;
+        self.layers = layers;
+        self.sat.clear();
+        self.sat.resize(stride * (height + 1), 0.0);
+        self.running.clear();
+        self.running.resize(layers, 0.0);
         let mut absent_total = 0.0;
         let mut pixels = 0;
-        let mut row_gain = vec![0.0f64; rings + 1];
-        for ry in 0..height {
-            let y = y0 + ry as i64;
-            let mut running = vec![0.0f64; rings + 1];
-            for rx in 0..width {
-                let x = x0 + rx as i64;
-                if member(x, y) {
-                    let c = code(x, y);
-                    absent_total += tables.absent(c);
-                    pixels += 1;
-                    for (d, g) in row_gain.iter_mut().enumerate() {
-                        *g = tables.gain(c, d);
-                    }
-                    for k in 0..rings {
-                        running[k] += row_gain[k] - row_gain[k + 1];
-                    }
-                    running[rings] += row_gain[rings];
-                }
-                let at = (ry + 1) * stride + rx + 1;
-                for (layer, &r) in layers.iter_mut().zip(&running) {
-                    layer[at] = layer[at - stride] + r;
+        for (ry, row_codes) in codes.chunks_exact(width.max(1)).enumerate().take(height) {
+            self.running.fill(0.0);
+            let (above, below) = self.sat.split_at_mut((ry + 1) * stride);
+            let above = &above[ry * stride + layers..];
+            let row = &mut below[layers..stride];
+            for ((&c, out), up) in row_codes
+                .iter()
+                .zip(row.chunks_exact_mut(layers))
+                .zip(above.chunks_exact(layers))
+            {
+                absent_total += tables.absent(c);
+                pixels += usize::from(c != NOT_MEMBER);
+                for (((r, t), o), u) in self
+                    .running
+                    .iter_mut()
+                    .zip(tables.telescoped(c))
+                    .zip(out.iter_mut())
+                    .zip(up)
+                {
+                    *r += t;
+                    *o = u + *r;
                 }
             }
         }
-        Measurement {
-            x0,
-            y0,
-            width,
-            height,
-            absent_total,
-            pixels,
-            layers,
-        }
-    }
-
-    /// Sum of `layer` over image pixels `x1..x2, y1..y2`, clipped to the region.
-    fn rect_sum(&self, layer: &[f64], x1: i64, y1: i64, x2: i64, y2: i64) -> f64 {
-        let clip = |v: i64, origin: i64, len: usize| (v - origin).clamp(0, len as i64) as usize;
-        let (a, b) = (clip(x1, self.x0, self.width), clip(x2, self.x0, self.width));
-        let (c, d) = (
-            clip(y1, self.y0, self.height),
-            clip(y2, self.y0, self.height),
-        );
-        if a >= b || c >= d {
-            return 0.0;
-        }
-        let stride = self.width + 1;
-        layer[d * stride + b] - layer[c * stride + b] - layer[d * stride + a]
-            + layer[c * stride + a]
+        self.absent_total = absent_total;
+        self.pixels = pixels;
     }
 
     /// Σ over the measurement's pixels of log p(o,u | box) − log p(o,u | ∅).
     pub fn gain(&self, b: &PixelBox) -> f64 {
+        let stride = (self.width + 1) * self.layers;
+        let clip_x = |v: i64| (v - self.x0).clamp(0, self.width as i64) as usize;
+        let clip_y = |v: i64| (v - self.y0).clamp(0, self.height as i64) as usize;
         // Pixels of ring ≤ k form the box grown by k on each side.
         let mut total = 0.0;
-        for (k, layer) in self.layers.iter().enumerate() {
+        for k in 0..self.layers {
             let grow = k as i64;
-            total += self.rect_sum(layer, b.x1 - grow, b.y1 - grow, b.x2 + grow, b.y2 + grow);
+            let (a, bx) = (clip_x(b.x1 - grow), clip_x(b.x2 + grow));
+            let (c, d) = (clip_y(b.y1 - grow), clip_y(b.y2 + grow));
+            if a >= bx || c >= d {
+                continue;
+            }
+            let (a, bx) = (a * self.layers + k, bx * self.layers + k);
+            total +=
+                self.sat[d * stride + bx] - self.sat[c * stride + bx] - self.sat[d * stride + a]
+                    + self.sat[c * stride + a];
         }
         total
     }
@@ -398,6 +422,7 @@ mod tests {
                 ..PixelModel::default()
             };
             let tables = LogTables::new(&model);
+            let mut m = Measurement::default();
             for _ in 0..20 {
                 let (w, h) = (30 + rng.below(60) as usize, 20 + rng.below(40) as usize);
                 let codes: Vec<u16> = (0..w * h)
@@ -406,15 +431,13 @@ mod tests {
                 let member: Vec<bool> = (0..w * h).map(|_| rng.chance(0.7)).collect();
                 // A region offset in the image, as measurements are.
                 let (x0, y0) = (rng.below(100) as i64, rng.below(100) as i64);
-                let m = Measurement::build(
-                    &tables,
-                    x0,
-                    y0,
-                    w,
-                    h,
-                    |x, y| member[((y - y0) as usize) * w + (x - x0) as usize],
-                    |x, y| codes[((y - y0) as usize) * w + (x - x0) as usize],
-                );
+                // One measurement reused across maps, as the tracker does.
+                let local: Vec<u16> = codes
+                    .iter()
+                    .zip(&member)
+                    .map(|(&c, &m)| if m { c } else { NOT_MEMBER })
+                    .collect();
+                m.build(&tables, x0, y0, w, h, &local);
                 for _ in 0..20 {
                     let bw = 1.0 + rng.uniform() * w as f64;
                     let bh = 1.0 + rng.uniform() * h as f64;

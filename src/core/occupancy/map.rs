@@ -101,10 +101,24 @@ pub fn occupancy_and_uncertainty(p: f32) -> (bool, f32) {
     }
 }
 
-/// u quantised to 8 bits: round(255 · u).
+/// u quantised to 8 bits: round(255 · u), halves rounded up.
 pub fn uncertainty_u8(p: f32) -> u8 {
-    let (_, u) = occupancy_and_uncertainty(p);
-    (u * 255.0).round().clamp(0.0, 255.0) as u8
+    (pixel_code(p) & 0xFF) as u8
+}
+
+/// A pixel's occupancy and 8-bit uncertainty in one number: `o·256 + round(255·u)`. Written
+/// without branches so that a pass over a map vectorises.
+#[inline]
+pub fn pixel_code(p: f32) -> u16 {
+    let occupied = p >= 0.5;
+    // 255·u = 510·(1 − p) or 510·p; 1 − p is exact for p in [0.5, 1].
+    let scaled = if occupied {
+        (1.0 - p) * 510.0
+    } else {
+        p * 510.0
+    };
+    let u = ((scaled + 0.5) as u16).min(255);
+    (u16::from(occupied) << 8) | u
 }
 
 #[cfg(test)]

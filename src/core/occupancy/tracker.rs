@@ -22,7 +22,9 @@
 use thiserror::Error;
 
 use super::cluster::{cluster_runs, find_runs, Cluster, Run};
-use super::likelihood::{pixel_code, LogTables, Measurement, ModelError, PixelBox, PixelModel};
+use super::likelihood::{
+    pixel_code, LogTables, Measurement, ModelError, PixelBox, PixelModel, NOT_MEMBER,
+};
 use super::map::OccupancyMap;
 use crate::core::rng::Rng;
 
@@ -270,8 +272,11 @@ struct Scratch {
     runs: Vec<Run>,
     particles: Vec<Vector>,
     gains: Vec<f64>,
-    /// Cluster indicator and its summed-area table over a measurement region.
-    indicator: Vec<u32>,
+    /// Which pixels of a measurement region belong to a cluster or its margin.
+    membership: Vec<u8>,
+    /// A measurement region's codes, `NOT_MEMBER` outside the pixel set.
+    local_codes: Vec<u16>,
+    measurement: Measurement,
 }
 
 /// The occupancy tracker of one session and class.
@@ -314,7 +319,7 @@ impl OccupancyTracker {
             .codes
             .extend(map.probabilities().iter().map(|&p| pixel_code(p)));
         let uncertainty: Vec<u8> = scratch.codes.iter().map(|&c| (c & 0xFF) as u8).collect();
-        find_runs(&scratch.codes, width, |c| c >= 256, &mut scratch.runs);
+        find_runs(&scratch.codes, width, &mut scratch.runs);
         let clusters = cluster_runs(&scratch.runs, self.config.gap_px);
 
         for track in &mut self.tracks {
@@ -348,26 +353,31 @@ impl OccupancyTracker {
             }
         }
 
+        let mut measurement = std::mem::take(&mut scratch.measurement);
         for (t, track) in self.tracks.iter_mut().enumerate() {
-            let measurement = match cluster_of[t] {
+            match cluster_of[t] {
                 Some(c) => cluster_measurement(
+                    &mut measurement,
                     &self.tables,
                     &self.config,
                     &clusters[c],
                     &scratch.codes,
                     width,
                     height,
-                    &mut scratch.indicator,
+                    &mut scratch.membership,
+                    &mut scratch.local_codes,
                 ),
                 None => absence_measurement(
+                    &mut measurement,
                     &self.tables,
                     &self.config,
                     track,
                     &scratch.codes,
                     width,
                     height,
+                    &mut scratch.local_codes,
                 ),
-            };
+            }
             update(
                 &self.config,
                 track,
@@ -378,6 +388,7 @@ impl OccupancyTracker {
             );
             track.age += 1;
         }
+        scratch.measurement = measurement;
 
         for (c, cluster) in clusters.iter().enumerate() {
             if !cluster_taken[c] && cluster.pixels >= self.config.min_birth_pixels {
@@ -519,87 +530,90 @@ fn predict(config: &OccupancyConfig, track: &mut Track, dt: f64) {
     track.log_odds = logit(p_exist.clamp(1e-300, 1.0 - 1e-16)).max(-config.max_log_odds);
 }
 
-/// The cluster's occupied pixels plus the unoccupied pixels within `margin_px` of them.
+/// The cluster's occupied pixels plus the unoccupied pixels within `margin_px` (L∞) of them.
+#[allow(clippy::too_many_arguments)]
 fn cluster_measurement(
+    out: &mut Measurement,
     tables: &LogTables,
     config: &OccupancyConfig,
     cluster: &Cluster,
     codes: &[u16],
     width: usize,
     height: usize,
-    indicator: &mut Vec<u32>,
-) -> Measurement {
+    membership: &mut Vec<u8>,
+    local: &mut Vec<u16>,
+) {
     let m = i64::from(config.margin_px);
     let x0 = (i64::from(cluster.x1) - m).max(0);
     let y0 = (i64::from(cluster.y1) - m).max(0);
     let x1 = (i64::from(cluster.x2) + m).min(width as i64);
     let y1 = (i64::from(cluster.y2) + m).min(height as i64);
     let (rw, rh) = ((x1 - x0) as usize, (y1 - y0) as usize);
-    // Summed-area table of "pixel is in this cluster", for the margin test.
-    let stride = rw + 1;
-    indicator.clear();
-    indicator.resize(stride * (rh + 1), 0);
+    // 2 = a pixel of this cluster; 1 = within the margin of one.
+    membership.clear();
+    membership.resize(rw * rh, 0);
     for run in &cluster.runs {
-        let ry = (i64::from(run.y) - y0) as usize + 1;
-        for x in run.x1..run.x2 {
-            indicator[ry * stride + (i64::from(x) - x0) as usize + 1] = 1;
+        let (rx1, rx2) = (
+            (i64::from(run.x1) - m - x0).max(0) as usize,
+            ((i64::from(run.x2) + m - x0) as usize).min(rw),
+        );
+        let ry = i64::from(run.y) - y0;
+        for dy in -m..=m {
+            let yy = ry + dy;
+            if yy < 0 || yy >= rh as i64 {
+                continue;
+            }
+            let row = &mut membership[yy as usize * rw..(yy as usize + 1) * rw];
+            for v in &mut row[rx1..rx2] {
+                *v = (*v).max(1);
+            }
+        }
+        let row = &mut membership[ry as usize * rw..(ry as usize + 1) * rw];
+        for v in &mut row[(i64::from(run.x1) - x0) as usize..(i64::from(run.x2) - x0) as usize] {
+            *v = 2;
         }
     }
-    for ry in 1..=rh {
-        let mut row = 0;
-        for rx in 1..=rw {
-            row += indicator[ry * stride + rx];
-            indicator[ry * stride + rx] = indicator[(ry - 1) * stride + rx] + row;
-        }
+    local.clear();
+    for ry in 0..rh {
+        let image_row = &codes[(y0 as usize + ry) * width + x0 as usize..][..rw];
+        let member_row = &membership[ry * rw..(ry + 1) * rw];
+        local.extend(image_row.iter().zip(member_row).map(|(&c, &m)| match m {
+            2 => c,
+            1 if c < 256 => c,
+            _ => NOT_MEMBER,
+        }));
     }
-    let count = |ax: i64, ay: i64, bx: i64, by: i64| {
-        let cx = |v: i64| (v - x0).clamp(0, rw as i64) as usize;
-        let cy = |v: i64| (v - y0).clamp(0, rh as i64) as usize;
-        let (a, b, c, d) = (cx(ax), cx(bx), cy(ay), cy(by));
-        indicator[d * stride + b] + indicator[c * stride + a]
-            - indicator[c * stride + b]
-            - indicator[d * stride + a]
-    };
-    let code = |x: i64, y: i64| codes[y as usize * width + x as usize];
-    Measurement::build(
-        tables,
-        x0,
-        y0,
-        rw,
-        rh,
-        |x, y| {
-            let in_cluster = count(x, y, x + 1, y + 1) > 0;
-            in_cluster || (code(x, y) < 256 && count(x - m, y - m, x + m + 1, y + m + 1) > 0)
-        },
-        code,
-    )
+    out.build(tables, x0, y0, rw, rh, local);
 }
 
 /// The unoccupied pixels around a track's predicted box: evidence that it is not there.
 fn absence_measurement(
+    out: &mut Measurement,
     tables: &LogTables,
     config: &OccupancyConfig,
     track: &Track,
     codes: &[u16],
     width: usize,
     height: usize,
-) -> Measurement {
+    local: &mut Vec<u16>,
+) {
     let b = PixelBox::snap(track.mean[0], track.mean[1], track.mean[2], track.mean[3]);
     let m = i64::from(config.absence_margin_px);
     let x0 = (b.x1 - m).clamp(0, width as i64);
     let y0 = (b.y1 - m).clamp(0, height as i64);
     let x1 = (b.x2 + m).clamp(0, width as i64);
     let y1 = (b.y2 + m).clamp(0, height as i64);
-    let code = |x: i64, y: i64| codes[y as usize * width + x as usize];
-    Measurement::build(
-        tables,
-        x0,
-        y0,
-        (x1 - x0) as usize,
-        (y1 - y0) as usize,
-        |x, y| code(x, y) < 256,
-        code,
-    )
+    let (rw, rh) = ((x1 - x0) as usize, (y1 - y0) as usize);
+    local.clear();
+    for ry in 0..rh {
+        let image_row = &codes[(y0 as usize + ry) * width + x0 as usize..][..rw];
+        local.extend(
+            image_row
+                .iter()
+                .map(|&c| if c < 256 { c } else { NOT_MEMBER }),
+        );
+    }
+    out.build(tables, x0, y0, rw, rh, local);
 }
 
 /// Particle update of one track.
