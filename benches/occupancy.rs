@@ -19,7 +19,9 @@ const OBJECTS: usize = 10;
 
 /// Frame `k` of ten boxes moving right at different speeds and rows, soft background noise.
 fn frame(k: usize, rng: &mut Rng) -> OccupancyMap {
-    let mut p: Vec<f32> = (0..WIDTH * HEIGHT).map(|_| rng.uniform_in(0.02, 0.1) as f32).collect();
+    let mut p: Vec<f32> = (0..WIDTH * HEIGHT)
+        .map(|_| rng.uniform_in(0.02, 0.1) as f32)
+        .collect();
     for i in 0..OBJECTS {
         let (w, h) = (40 + 7 * i, 30 + 5 * i);
         let x0 = (20 + 110 * i + 2 * k * (1 + i % 3)) % (WIDTH - w);
@@ -42,7 +44,10 @@ fn frames(n: usize) -> Vec<OccupancyMap> {
 fn track_1242x375_ten_objects(bencher: Bencher, particles: usize) {
     let maps = frames(40);
     // Warm up so all ten tracks exist and are confirmed before timing.
-    let config = OccupancyConfig { particles, ..OccupancyConfig::default() };
+    let config = OccupancyConfig {
+        particles,
+        ..OccupancyConfig::default()
+    };
     let mut tracker = OccupancyTracker::new(config).unwrap();
     let mut rng = Rng::seed_from_u64(1);
     for map in &maps[..10] {
@@ -51,21 +56,33 @@ fn track_1242x375_ten_objects(bencher: Bencher, particles: usize) {
     let live = tracker.existence().len();
     assert!(live >= OBJECTS, "{live} tracks after warm-up");
     let mut k = 10;
-    bencher.counter(divan::counter::ItemsCount::new(1usize)).bench_local(|| {
-        let out = tracker.step(black_box(&maps[k % maps.len()]), 0.1, &mut rng);
-        k += 1;
-        out.tracks.len()
-    });
+    bencher
+        .counter(divan::counter::ItemsCount::new(1usize))
+        .bench_local(|| {
+            let out = tracker.step(black_box(&maps[k % maps.len()]), 0.1, &mut rng);
+            k += 1;
+            out.tracks.len()
+        });
 }
 
 #[divan::bench]
 fn plain_pass_sum(bencher: Bencher) {
     let map = &frames(1)[0];
-    bencher.counter(divan::counter::ItemsCount::new(1usize)).bench(|| black_box(map).probabilities().iter().map(|&p| f64::from(p)).sum::<f64>());
+    bencher
+        .counter(divan::counter::ItemsCount::new(1usize))
+        .bench(|| {
+            black_box(map)
+                .probabilities()
+                .iter()
+                .map(|&p| f64::from(p))
+                .sum::<f64>()
+        });
 }
 
 #[divan::bench]
 fn plain_pass_uncertainty_map(bencher: Bencher) {
     let map = &frames(1)[0];
-    bencher.counter(divan::counter::ItemsCount::new(1usize)).bench(|| black_box(map).uncertainty_u8());
+    bencher
+        .counter(divan::counter::ItemsCount::new(1usize))
+        .bench(|| black_box(map).uncertainty_u8());
 }

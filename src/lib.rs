@@ -11,6 +11,7 @@
 //! - [`inference`] — ONNX Runtime detectors (Monte-Carlo dropout, variance propagation).
 //! - [`wire`] — the messages exchanged over Zenoh and HTTP (protobuf and JSON).
 //! - [`service`] — sessions, Zenoh and HTTP.
+//! - [`synth`] — seeded generators of test scenes (occupancy sequences with ground truth).
 //! - [`cli`] — flags → validated configurations → commands.
 //!
 //! Scoring a sequence from memory:
@@ -36,4 +37,5 @@ pub mod eval;
 pub mod formats;
 pub mod inference;
 pub mod service;
+pub mod synth;
 pub mod wire;

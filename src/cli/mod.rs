@@ -5,6 +5,8 @@
 
 pub mod calibrate;
 pub mod eval;
+pub mod replay;
+pub mod synth;
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -33,6 +35,51 @@ pub enum Command {
     Eval(EvalArgs),
     /// Fit a detector-score calibration (score → P(box is real)) on labelled sequences.
     Calibrate(CalibrateArgs),
+    /// Run a tracker over recorded sequences and write its tracks as MOT text.
+    Replay(ReplayArgs),
+    /// Generate test scenes with ground truth.
+    Synth {
+        #[command(subcommand)]
+        command: synth::SynthCommand,
+    },
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum ReplayFormatArg {
+    /// Folders of occupancy maps (8/16-bit grayscale PNG named by frame index).
+    Occupancy,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum TrackerArg {
+    /// The pixel-level occupancy tracker (the paper's Section V).
+    Occupancy,
+}
+
+#[derive(Debug, Args)]
+pub struct ReplayArgs {
+    /// A sequence folder, or a folder of sequence folders.
+    #[arg(long)]
+    pub input: PathBuf,
+    #[arg(long, value_enum)]
+    pub format: ReplayFormatArg,
+    #[arg(long, value_enum)]
+    pub tracker: TrackerArg,
+    /// Tracker configuration (TOML); defaults apply to every key it leaves out.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Seed of the tracker's random draws (same inputs, config and seed: same tracks).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Where to write `<seq>.txt` (MOT text).
+    #[arg(long)]
+    pub output: PathBuf,
+    /// Also write each frame's uncertainty map as `<DIR>/<seq>/<frame>.png`.
+    #[arg(long)]
+    pub uncertainty: Option<PathBuf>,
+    /// Print the speed figures as one JSON object.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -221,6 +268,27 @@ pub fn run(cli: Cli, stdout: &mut impl Write, stderr: &mut impl Write) -> Result
             }
             Ok(())
         }
+        Command::Replay(args) => {
+            use std::io::IsTerminal;
+            let (ReplayFormatArg::Occupancy, TrackerArg::Occupancy) = (args.format, args.tracker);
+            let config = replay::ReplayConfig {
+                input: args.input.clone(),
+                output: args.output.clone(),
+                uncertainty: args.uncertainty.clone(),
+                config: args.config.clone(),
+                seed: args.seed,
+                progress: std::io::stderr().is_terminal(),
+            };
+            let report = replay::run(&config)?;
+            if args.json {
+                serde_json::to_writer(&mut *stdout, &report)?;
+                writeln!(stdout)?;
+            } else {
+                write!(stdout, "{}", report.table())?;
+            }
+            Ok(())
+        }
+        Command::Synth { command } => synth::run(&command, stdout),
         Command::Calibrate(args) => {
             let config = args.validate()?;
             let report = calibrate::run(&config)?;

@@ -5,9 +5,11 @@
 //! `&str` (fuzzable, testable without files) and the `read_*` functions only add the path.
 
 pub mod calibration;
+pub mod config;
 pub mod kitti;
 pub mod layout;
 pub mod mot;
+pub mod occupancy;
 
 use std::fmt;
 use std::path::{Path, PathBuf};

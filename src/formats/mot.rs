@@ -161,6 +161,37 @@ pub fn write_results<W: Write>(mut out: W, boxes: &[MotTrackBox]) -> io::Result<
     Ok(())
 }
 
+/// Writes ground truth as `frame,id,x,y,w,h,consider,class,visibility,-1` (consider 1 or 0; a
+/// missing class or visibility as -1, so MOT15-style rows read `frame,id,x,y,w,h,1,-1,-1,-1`),
+/// numbers in their shortest exact decimal form.
+///
+/// [`parse_ground_truth`] reads every field back, except that a missing visibility comes back
+/// as `Some(-1.0)`: the reader keeps that column as written.
+pub fn write_ground_truth<W: Write>(mut out: W, boxes: &[MotGroundTruth]) -> io::Result<()> {
+    for g in boxes {
+        write!(
+            out,
+            "{},{},{},{},{},{},{},",
+            g.frame,
+            g.id,
+            g.bbox.x,
+            g.bbox.y,
+            g.bbox.w,
+            g.bbox.h,
+            u8::from(g.consider)
+        )?;
+        match g.class {
+            Some(class) => write!(out, "{class},")?,
+            None => write!(out, "-1,")?,
+        }
+        match g.visibility {
+            Some(visibility) => writeln!(out, "{visibility},-1")?,
+            None => writeln!(out, "-1,-1")?,
+        }
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -284,5 +315,66 @@ mod tests {
         write_results(&mut text, &boxes).unwrap();
         let back = parse_results(std::str::from_utf8(&text).unwrap(), path()).unwrap();
         assert_eq!(back, boxes);
+    }
+
+    #[test]
+    fn written_ground_truth_reads_back_identically() {
+        let bbox = BoxXywh {
+            x: 0.1 + 0.2,
+            y: 1e-7,
+            w: 123.456,
+            h: 7.0,
+        };
+        let rows = vec![
+            MotGroundTruth {
+                frame: 1,
+                id: 4,
+                bbox,
+                consider: true,
+                class: Some(7),
+                visibility: Some(0.25),
+            },
+            MotGroundTruth {
+                frame: 3,
+                id: 0,
+                bbox,
+                consider: false,
+                class: Some(1),
+                visibility: Some(1.0),
+            },
+        ];
+        let mut text = Vec::new();
+        write_ground_truth(&mut text, &rows).unwrap();
+        let back = parse_ground_truth(std::str::from_utf8(&text).unwrap(), path()).unwrap();
+        assert_eq!(back, rows);
+
+        // MOT15 rows: no class, no visibility.
+        let mot15 = MotGroundTruth {
+            frame: 2,
+            id: 9,
+            bbox: BoxXywh {
+                x: 10.0,
+                y: 20.0,
+                w: 30.0,
+                h: 40.0,
+            },
+            consider: false,
+            class: None,
+            visibility: None,
+        };
+        let mut text = Vec::new();
+        write_ground_truth(&mut text, std::slice::from_ref(&mot15)).unwrap();
+        assert_eq!(
+            std::str::from_utf8(&text).unwrap(),
+            "2,9,10,20,30,40,0,-1,-1,-1\n"
+        );
+        let back = parse_ground_truth(std::str::from_utf8(&text).unwrap(), path()).unwrap();
+        assert_eq!(
+            back,
+            [MotGroundTruth {
+                visibility: Some(-1.0),
+                ..mot15
+            }]
+        );
     }
 }

@@ -6,6 +6,9 @@
 //! Clusters are found on horizontal runs of occupied pixels, so the cost is one pass over the
 //! map plus work proportional to the number of runs.
 
+// Index loops mirror the matrix and grid formulas they implement.
+#![allow(clippy::needless_range_loop)]
+
 /// Occupied pixels `x1..x2` of row `y`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Run {

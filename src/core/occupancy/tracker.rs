@@ -19,6 +19,9 @@
 //! likelihood ratio by almost nothing: an uncertain region neither confirms a new track nor kills
 //! an existing one quickly, which is the point of the method.
 
+// Index loops mirror the matrix and grid formulas they implement.
+#![allow(clippy::needless_range_loop)]
+
 use thiserror::Error;
 
 use super::cluster::{cluster_runs, find_runs, Cluster, Run};
@@ -69,6 +72,8 @@ pub struct OccupancyConfig {
     pub duplicate_iou: f64,
     /// Pixels around a predicted box scanned for evidence of absence.
     pub absence_margin_px: u32,
+    /// A track ends when less than this share of its box lies inside the image.
+    pub min_visible_fraction: f64,
 }
 
 impl Default for OccupancyConfig {
@@ -91,6 +96,7 @@ impl Default for OccupancyConfig {
             rate_floor_px_s: 3.0,
             duplicate_iou: 0.6,
             absence_margin_px: 3,
+            min_visible_fraction: 0.3,
         }
     }
 }
@@ -132,6 +138,7 @@ impl OccupancyConfig {
         probability("report_existence", self.report_existence, false)?;
         probability("association_min_iou", self.association_min_iou, false)?;
         probability("duplicate_iou", self.duplicate_iou, false)?;
+        probability("min_visible_fraction", self.min_visible_fraction, false)?;
         let positive = |name, value: f64| {
             if value > 0.0 && value.is_finite() {
                 Ok(())
@@ -360,6 +367,7 @@ impl OccupancyTracker {
                     &mut measurement,
                     &self.tables,
                     &self.config,
+                    track,
                     &clusters[c],
                     &scratch.codes,
                     width,
@@ -378,11 +386,23 @@ impl OccupancyTracker {
                     &mut scratch.local_codes,
                 ),
             }
+            // The cluster guides the proposal only when it looks like the predicted object (not
+            // two objects merged, not a sliver of one).
+            let predicted = [track.mean[0], track.mean[1], track.mean[2], track.mean[3]];
+            let guide = cluster_of[t]
+                .map(|c| cluster_box(&clusters[c]))
+                .filter(|g| {
+                    let ratio = |a: f64, b: f64| (a / b.max(1.0)).max(b / a.max(1.0));
+                    ratio(g[2], predicted[2]) < GUIDE_MAX_SIZE_RATIO
+                        && ratio(g[3], predicted[3]) < GUIDE_MAX_SIZE_RATIO
+                });
+            let matched = cluster_of[t].is_some();
             update(
                 &self.config,
                 track,
                 &measurement,
-                cluster_of[t].is_some(),
+                matched,
+                guide,
                 rng,
                 &mut scratch,
             );
@@ -397,10 +417,10 @@ impl OccupancyTracker {
             }
         }
 
-        self.prune();
+        self.prune(width, height);
         self.scratch = scratch;
         OccupancyOutput {
-            tracks: self.report(),
+            tracks: self.report(width, height),
             uncertainty,
         }
     }
@@ -430,10 +450,15 @@ impl OccupancyTracker {
         }
     }
 
-    fn prune(&mut self) {
+    fn prune(&mut self, width: usize, height: usize) {
         let kill = logit(self.config.kill_existence);
-        self.tracks
-            .retain(|t| t.log_odds >= kill && t.mean.iter().all(|v| v.is_finite()));
+        let min_visible = self.config.min_visible_fraction;
+        // A track whose box has (mostly) left the image can no longer be observed: it ends.
+        self.tracks.retain(|t| {
+            t.log_odds >= kill
+                && t.mean.iter().all(|v| v.is_finite())
+                && visible_fraction(&t.mean, width, height) >= min_visible
+        });
         // Duplicates: the more certain (then the older) track stays.
         let mut order: Vec<usize> = (0..self.tracks.len()).collect();
         order.sort_by(|&a, &b| {
@@ -461,7 +486,8 @@ impl OccupancyTracker {
         });
     }
 
-    fn report(&self) -> Vec<TrackReport> {
+    /// Confirmed tracks, boxes clipped to the image (what can be seen of the object).
+    fn report(&self, width: usize, height: usize) -> Vec<TrackReport> {
         self.tracks
             .iter()
             .filter(|t| sigmoid(t.log_odds) >= self.config.report_existence)
@@ -470,12 +496,15 @@ impl OccupancyTracker {
                 for (i, row) in box_covariance.iter_mut().enumerate() {
                     row.copy_from_slice(&t.cov[i][..4]);
                 }
+                let (x1, y1, x2, y2) = corners(&t.mean);
+                let (x1, x2) = (x1.clamp(0.0, width as f64), x2.clamp(0.0, width as f64));
+                let (y1, y2) = (y1.clamp(0.0, height as f64), y2.clamp(0.0, height as f64));
                 TrackReport {
                     id: t.id,
-                    cx: t.mean[0],
-                    cy: t.mean[1],
-                    w: t.mean[2],
-                    h: t.mean[3],
+                    cx: (x1 + x2) / 2.0,
+                    cy: (y1 + y2) / 2.0,
+                    w: x2 - x1,
+                    h: y2 - y1,
                     box_covariance,
                     vx: t.mean[4],
                     vy: t.mean[5],
@@ -492,6 +521,19 @@ impl OccupancyTracker {
             .iter()
             .map(|t| (t.id, sigmoid(t.log_odds)))
             .collect()
+    }
+}
+
+/// Share of a box's area inside the image.
+fn visible_fraction(mean: &Vector, width: usize, height: usize) -> f64 {
+    let (x1, y1, x2, y2) = corners(mean);
+    let area = (x2 - x1) * (y2 - y1);
+    let visible = (x2.min(width as f64) - x1.max(0.0)).max(0.0)
+        * (y2.min(height as f64) - y1.max(0.0)).max(0.0);
+    if area > 0.0 {
+        visible / area
+    } else {
+        0.0
     }
 }
 
@@ -530,12 +572,20 @@ fn predict(config: &OccupancyConfig, track: &mut Track, dt: f64) {
     track.log_odds = logit(p_exist.clamp(1e-300, 1.0 - 1e-16)).max(-config.max_log_odds);
 }
 
-/// The cluster's occupied pixels plus the unoccupied pixels within `margin_px` (L∞) of them.
+/// How far, in standard deviations, particle boxes are expected to reach from the prediction.
+const REACH_SIGMAS: f64 = 3.0;
+
+/// A matched track's measurement: the occupied pixels of its cluster, and every unoccupied
+/// pixel of the region the hypotheses can touch — the cluster's box and the predicted box
+/// (grown by three standard deviations), both grown by the margin and the likelihood's rings.
+/// Occupied pixels of other clusters are not part of it. Covering the whole reach matters: a
+/// box that spreads over empty pixels must pay for them wherever it spreads.
 #[allow(clippy::too_many_arguments)]
 fn cluster_measurement(
     out: &mut Measurement,
     tables: &LogTables,
     config: &OccupancyConfig,
+    track: &Track,
     cluster: &Cluster,
     codes: &[u16],
     width: usize,
@@ -543,50 +593,46 @@ fn cluster_measurement(
     membership: &mut Vec<u8>,
     local: &mut Vec<u16>,
 ) {
-    let m = i64::from(config.margin_px);
-    let x0 = (i64::from(cluster.x1) - m).max(0);
-    let y0 = (i64::from(cluster.y1) - m).max(0);
-    let x1 = (i64::from(cluster.x2) + m).min(width as i64);
-    let y1 = (i64::from(cluster.y2) + m).min(height as i64);
+    let grow = i64::from(config.margin_px) + tables.rings() as i64;
+    let sd = |i: usize| track.cov[i][i].sqrt();
+    let (px1, py1, px2, py2) = corners(&track.mean);
+    let reach_x = REACH_SIGMAS * (sd(0) + sd(2) / 2.0);
+    let reach_y = REACH_SIGMAS * (sd(1) + sd(3) / 2.0);
+    let x0 =
+        (i64::from(cluster.x1).min((px1 - reach_x).floor() as i64) - grow).clamp(0, width as i64);
+    let y0 =
+        (i64::from(cluster.y1).min((py1 - reach_y).floor() as i64) - grow).clamp(0, height as i64);
+    let x1 =
+        (i64::from(cluster.x2).max((px2 + reach_x).ceil() as i64) + grow).clamp(0, width as i64);
+    let y1 =
+        (i64::from(cluster.y2).max((py2 + reach_y).ceil() as i64) + grow).clamp(0, height as i64);
     let (rw, rh) = ((x1 - x0) as usize, (y1 - y0) as usize);
-    // 2 = a pixel of this cluster; 1 = within the margin of one.
     membership.clear();
     membership.resize(rw * rh, 0);
     for run in &cluster.runs {
-        let (rx1, rx2) = (
-            (i64::from(run.x1) - m - x0).max(0) as usize,
-            ((i64::from(run.x2) + m - x0) as usize).min(rw),
-        );
-        let ry = i64::from(run.y) - y0;
-        for dy in -m..=m {
-            let yy = ry + dy;
-            if yy < 0 || yy >= rh as i64 {
-                continue;
-            }
-            let row = &mut membership[yy as usize * rw..(yy as usize + 1) * rw];
-            for v in &mut row[rx1..rx2] {
-                *v = (*v).max(1);
-            }
-        }
-        let row = &mut membership[ry as usize * rw..(ry as usize + 1) * rw];
+        let ry = (i64::from(run.y) - y0) as usize;
+        let row = &mut membership[ry * rw..(ry + 1) * rw];
         for v in &mut row[(i64::from(run.x1) - x0) as usize..(i64::from(run.x2) - x0) as usize] {
-            *v = 2;
+            *v = 1;
         }
     }
     local.clear();
     for ry in 0..rh {
         let image_row = &codes[(y0 as usize + ry) * width + x0 as usize..][..rw];
         let member_row = &membership[ry * rw..(ry + 1) * rw];
-        local.extend(image_row.iter().zip(member_row).map(|(&c, &m)| match m {
-            2 => c,
-            1 if c < 256 => c,
-            _ => NOT_MEMBER,
+        local.extend(image_row.iter().zip(member_row).map(|(&c, &m)| {
+            if m == 1 || c < 256 {
+                c
+            } else {
+                NOT_MEMBER
+            }
         }));
     }
     out.build(tables, x0, y0, rw, rh, local);
 }
 
 /// The unoccupied pixels around a track's predicted box: evidence that it is not there.
+#[allow(clippy::too_many_arguments)]
 fn absence_measurement(
     out: &mut Measurement,
     tables: &LogTables,
@@ -625,11 +671,45 @@ fn absence_measurement(
 /// mean = x̂ + K (m − b̂), cov = P − K P_bx + K S Kᵀ. (Refitting all eight dimensions to the
 /// particles directly would read the rates off the one or two particles a sharp likelihood
 /// keeps, which is noise.)
+/// A cluster's bounding box as (cx, cy, w, h).
+fn cluster_box(c: &Cluster) -> [f64; 4] {
+    let (x1, y1, x2, y2) = (
+        f64::from(c.x1),
+        f64::from(c.y1),
+        f64::from(c.x2),
+        f64::from(c.y2),
+    );
+    [(x1 + x2) / 2.0, (y1 + y2) / 2.0, x2 - x1, y2 - y1]
+}
+
+/// A cluster whose box is wider or taller than the prediction by more than this factor (or
+/// narrower by its inverse) does not guide the proposal.
+const GUIDE_MAX_SIZE_RATIO: f64 = 1.5;
+
+/// Relative spread of the cluster-guided half of the proposal (per box dimension), plus 1 px.
+const GUIDE_SPREAD: f64 = 0.05;
+
+/// log N(x; mean, L Lᵀ) up to the constant shared by every particle of one update.
+fn log_gauss4(x: &[f64; 4], mean: &[f64], l: &[[f64; 4]; 4], log_det_l: f64) -> f64 {
+    let d = [
+        x[0] - mean[0],
+        x[1] - mean[1],
+        x[2] - mean[2],
+        x[3] - mean[3],
+    ];
+    let mut y = [0.0; 4];
+    for i in 0..4 {
+        y[i] = (d[i] - (0..i).map(|j| l[i][j] * y[j]).sum::<f64>()) / l[i][i];
+    }
+    -0.5 * y.iter().map(|v| v * v).sum::<f64>() - log_det_l
+}
+
 fn update(
     config: &OccupancyConfig,
     track: &mut Track,
     measurement: &Measurement,
     refit: bool,
+    guide: Option<[f64; 4]>,
     rng: &mut Rng,
     scratch: &mut Scratch,
 ) {
@@ -639,16 +719,49 @@ fn update(
         row.copy_from_slice(&track.cov[i][..4]);
     }
     let l = cholesky4(&p_bb);
+    let log_det_l: f64 = (0..4).map(|i| l[i][i].ln()).sum();
+    // The proposal: the prediction, and — when a cluster was associated — half the particles
+    // around the cluster's box too, so that an object that moved further than the prediction
+    // expects is still found. Importance weights (likelihood × prior / proposal) keep the
+    // estimate of the posterior and of the likelihood ratio unbiased.
+    let guide_sd = guide.map(|g| g.map(|v| GUIDE_SPREAD * v.abs() + 1.0));
+    let guide_l = guide_sd.map(|sd| {
+        let mut m = [[0.0; 4]; 4];
+        for i in 0..4 {
+            m[i][i] = sd[i];
+        }
+        m
+    });
     scratch.particles.clear();
     scratch.gains.clear();
-    for _ in 0..n {
+    for k in 0..n {
         let z = [rng.normal(), rng.normal(), rng.normal(), rng.normal()];
-        let mut x = [0.0; STATE];
-        for i in 0..4 {
-            x[i] = track.mean[i] + (0..=i).map(|j| l[i][j] * z[j]).sum::<f64>();
+        let mut b4 = [0.0; 4];
+        match (guide, guide_sd) {
+            (Some(g), Some(sd)) if k % 2 == 1 => {
+                for i in 0..4 {
+                    b4[i] = g[i] + sd[i] * z[i];
+                }
+            }
+            _ => {
+                for i in 0..4 {
+                    b4[i] = track.mean[i] + (0..=i).map(|j| l[i][j] * z[j]).sum::<f64>();
+                }
+            }
         }
-        let b = PixelBox::snap(x[0], x[1], x[2].max(1.0), x[3].max(1.0));
-        scratch.gains.push(measurement.gain(&b));
+        let b = PixelBox::snap(b4[0], b4[1], b4[2].max(1.0), b4[3].max(1.0));
+        let mut log_weight = measurement.gain(&b);
+        if let (Some(g), Some(gl)) = (guide, guide_l) {
+            let log_prior = log_gauss4(&b4, &track.mean[..4], &l, log_det_l);
+            let log_guide = log_gauss4(&b4, &g, &gl, (0..4).map(|i| gl[i][i].ln()).sum());
+            let hi = log_prior.max(log_guide);
+            let log_proposal =
+                hi + (0.5 * (log_prior - hi).exp() + 0.5 * (log_guide - hi).exp()).ln();
+            log_weight += log_prior - log_proposal;
+        }
+        let mut x = [0.0; STATE];
+        x[..4].copy_from_slice(&b4);
+        scratch.gains.push(log_weight);
         scratch.particles.push(x);
     }
     let max_gain = scratch

@@ -1,0 +1,294 @@
+//! `tracker replay`: run a tracker over recorded sequences and write its tracks as MOT text.
+//!
+//! Today: occupancy maps through the occupancy tracker. A sequence is a folder of maps named by
+//! frame index (`000000.png`, …); `--input` is such a folder or a folder of them. Frame 1 of the
+//! output is the sequence's first map; later frames keep their index offset, and the motion
+//! model's time step is the index difference times `frame_interval_s`.
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::Serialize;
+use thiserror::Error;
+
+use crate::core::geometry::BoxXywh;
+use crate::core::occupancy::tracker::{ConfigError, OccupancyTracker};
+use crate::core::rng::Rng;
+use crate::formats::config::{self, ConfigFileError, OccupancySettings};
+use crate::formats::mot::{self, MotTrackBox};
+use crate::formats::occupancy::{self, OccupancyFileError};
+
+/// A validated `tracker replay` invocation (occupancy mode).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ReplayConfig {
+    pub input: PathBuf,
+    pub output: PathBuf,
+    pub uncertainty: Option<PathBuf>,
+    pub config: Option<PathBuf>,
+    pub seed: u64,
+    pub progress: bool,
+}
+
+#[derive(Debug, Error)]
+pub enum ReplayError {
+    #[error(transparent)]
+    Config(#[from] ConfigFileError),
+    #[error(transparent)]
+    Tracker(#[from] ConfigError),
+    #[error(transparent)]
+    Map(#[from] OccupancyFileError),
+    #[error("{} holds no sequence: neither map frames (000000.png, …) nor folders of them", .0.display())]
+    NoSequences(PathBuf),
+    #[error("cannot list {}: {source}", path.display())]
+    List {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("sequence {sequence}: map {} is {width} × {height}, the sequence's first map is {first_width} × {first_height}", path.display())]
+    SizeChange {
+        sequence: String,
+        path: PathBuf,
+        width: usize,
+        height: usize,
+        first_width: usize,
+        first_height: usize,
+    },
+    #[error("cannot write {}: {source}", path.display())]
+    Write {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// Speed figures of one sequence or of all.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ReplayFigures {
+    pub name: String,
+    pub frames: usize,
+    /// Wall time for the whole sequence: decoding, tracking, writing.
+    pub seconds: f64,
+    pub frames_per_second: f64,
+    /// Wall time inside the tracker only.
+    pub tracker_seconds: f64,
+    pub tracker_frames_per_second: f64,
+    /// Track boxes written.
+    pub boxes: usize,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ReplayReport {
+    pub sequences: Vec<ReplayFigures>,
+    pub total: ReplayFigures,
+}
+
+fn figures(
+    name: String,
+    frames: usize,
+    total: Duration,
+    tracker: Duration,
+    boxes: usize,
+) -> ReplayFigures {
+    let rate = |d: Duration| {
+        if d.as_secs_f64() > 0.0 {
+            frames as f64 / d.as_secs_f64()
+        } else {
+            0.0
+        }
+    };
+    ReplayFigures {
+        name,
+        frames,
+        seconds: total.as_secs_f64(),
+        frames_per_second: rate(total),
+        tracker_seconds: tracker.as_secs_f64(),
+        tracker_frames_per_second: rate(tracker),
+        boxes,
+    }
+}
+
+/// Whether `dir` is a sequence folder: `Ok(false)` when it holds no frame maps, an error when
+/// it holds broken ones (two files for one frame, …).
+fn is_sequence(dir: &Path) -> Result<bool, ReplayError> {
+    match occupancy::list_sequence_frames(dir) {
+        Ok(_) => Ok(true),
+        Err(OccupancyFileError::NoFrames { .. }) => Ok(false),
+        Err(e) => Err(e.into()),
+    }
+}
+
+/// Sequence folders under `input`: itself if it holds frames, else its subfolders that do.
+fn sequences(input: &Path) -> Result<Vec<(String, PathBuf)>, ReplayError> {
+    let name_of = |p: &Path| {
+        p.file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_else(|| "sequence".into())
+    };
+    if is_sequence(input)? {
+        return Ok(vec![(name_of(input), input.to_path_buf())]);
+    }
+    let entries = std::fs::read_dir(input).map_err(|source| ReplayError::List {
+        path: input.to_path_buf(),
+        source,
+    })?;
+    let mut found = Vec::new();
+    for entry in entries {
+        let path = entry
+            .map_err(|source| ReplayError::List {
+                path: input.to_path_buf(),
+                source,
+            })?
+            .path();
+        if path.is_dir() && path.file_name().is_some_and(|n| n != "gt") && is_sequence(&path)? {
+            found.push((name_of(&path), path));
+        }
+    }
+    found.sort();
+    if found.is_empty() {
+        return Err(ReplayError::NoSequences(input.to_path_buf()));
+    }
+    Ok(found)
+}
+
+/// A per-sequence seed: the run's seed mixed with the sequence name (FNV-1a), so a sequence's
+/// tracks do not depend on which other sequences are replayed with it.
+fn sequence_seed(seed: u64, name: &str) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in name.bytes() {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    seed ^ h
+}
+
+pub fn run(config: &ReplayConfig) -> Result<ReplayReport, ReplayError> {
+    let settings = match &config.config {
+        Some(path) => config::read_occupancy(path)?,
+        None => OccupancySettings::default(),
+    };
+    let seqs = sequences(&config.input)?;
+    let write_error = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| ReplayError::Write { path, source }
+    };
+    std::fs::create_dir_all(&config.output).map_err(write_error(&config.output))?;
+    let mut report = Vec::new();
+    let (mut all_frames, mut all_total, mut all_tracker, mut all_boxes) =
+        (0, Duration::ZERO, Duration::ZERO, 0);
+    for (name, dir) in seqs {
+        let started = Instant::now();
+        let frames = occupancy::list_sequence_frames(&dir)?;
+        let progress = if config.progress {
+            ProgressBar::new(frames.len() as u64)
+        } else {
+            ProgressBar::hidden()
+        };
+        progress.set_style(
+            ProgressStyle::with_template(
+                "{prefix} [{bar:30}] {pos}/{len} maps {per_sec} eta {eta}",
+            )
+            .expect("static template")
+            .progress_chars("=> "),
+        );
+        progress.set_prefix(name.clone());
+        let uncertainty_dir = config.uncertainty.as_ref().map(|d| d.join(&name));
+        if let Some(d) = &uncertainty_dir {
+            std::fs::create_dir_all(d).map_err(write_error(d))?;
+        }
+        let mut tracker = OccupancyTracker::new(settings.tracker.clone())?;
+        let mut rng = Rng::seed_from_u64(sequence_seed(config.seed, &name));
+        let mut boxes = Vec::new();
+        let mut tracking = Duration::ZERO;
+        let first_index = frames.first().map_or(0, |f| f.0);
+        let mut previous_index = first_index;
+        let mut size = None;
+        for (index, path) in &frames {
+            let map = occupancy::read_png(path)?;
+            let (w, h) = (map.width(), map.height());
+            let (first_width, first_height) = *size.get_or_insert((w, h));
+            if (w, h) != (first_width, first_height) {
+                return Err(ReplayError::SizeChange {
+                    sequence: name,
+                    path: path.clone(),
+                    width: w,
+                    height: h,
+                    first_width,
+                    first_height,
+                });
+            }
+            let dt_s = f64::from(index - previous_index) * settings.frame_interval_s;
+            previous_index = *index;
+            let t = Instant::now();
+            let out = tracker.step(&map, dt_s, &mut rng);
+            tracking += t.elapsed();
+            let frame = index - first_index + 1;
+            for track in &out.tracks {
+                boxes.push(MotTrackBox {
+                    frame,
+                    id: track.id,
+                    bbox: BoxXywh {
+                        x: track.cx - track.w / 2.0,
+                        y: track.cy - track.h / 2.0,
+                        w: track.w,
+                        h: track.h,
+                    },
+                    score: track.existence,
+                });
+            }
+            if let Some(d) = &uncertainty_dir {
+                occupancy::write_uncertainty_png(
+                    &d.join(format!("{index:06}.png")),
+                    w,
+                    h,
+                    &out.uncertainty,
+                )?;
+            }
+            progress.inc(1);
+        }
+        progress.finish_and_clear();
+        let out_path = config.output.join(format!("{name}.txt"));
+        let mut text = Vec::new();
+        mot::write_results(&mut text, &boxes).map_err(write_error(&out_path))?;
+        std::fs::write(&out_path, text).map_err(write_error(&out_path))?;
+        let total = started.elapsed();
+        all_frames += frames.len();
+        all_total += total;
+        all_tracker += tracking;
+        all_boxes += boxes.len();
+        report.push(figures(name, frames.len(), total, tracking, boxes.len()));
+    }
+    Ok(ReplayReport {
+        sequences: report,
+        total: figures(
+            "TOTAL".into(),
+            all_frames,
+            all_total,
+            all_tracker,
+            all_boxes,
+        ),
+    })
+}
+
+impl ReplayReport {
+    pub fn table(&self) -> String {
+        let mut out = format!(
+            "{:<16} {:>7} {:>9} {:>10} {:>11} {:>12} {:>7}\n",
+            "sequence", "frames", "seconds", "frames/s", "tracker s", "tracker f/s", "boxes"
+        );
+        for f in self.sequences.iter().chain([&self.total]) {
+            out.push_str(&format!(
+                "{:<16} {:>7} {:>9.3} {:>10.1} {:>11.3} {:>12.1} {:>7}\n",
+                f.name,
+                f.frames,
+                f.seconds,
+                f.frames_per_second,
+                f.tracker_seconds,
+                f.tracker_frames_per_second,
+                f.boxes
+            ));
+        }
+        out
+    }
+}

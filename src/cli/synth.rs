@@ -1,0 +1,338 @@
+//! `tracker synth`: writes seeded synthetic scenes to disk; [`crate::synth`] generates them.
+//!
+//! `tracker synth occupancy --output DIR` writes, per sequence `i`:
+//!
+//! ```text
+//! DIR/occ-<iiii>/000000.png, 000001.png, …   8-bit grayscale PNG of round(255 · p), one per frame
+//! DIR/occ-<iiii>/gt/gt.txt                    MOT ground truth, frame = map index + 1
+//! DIR/occ-<iiii>/seqinfo.ini                  MOTChallenge sequence info (seqLength, size)
+//! ```
+//!
+//! which `tracker replay --format occupancy` reads and `tracker eval --format mot` scores.
+
+use std::fs;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Result};
+use clap::{Args, Subcommand};
+use thiserror::Error;
+
+use crate::formats::mot;
+use crate::formats::occupancy::{self, OccupancyFileError, MAX_PIXELS};
+use crate::synth::occupancy::{SequenceGenerator, SynthConfig};
+
+#[derive(Debug, Subcommand)]
+pub enum SynthCommand {
+    /// Occupancy-map sequences (8-bit PNG of P(occupied)) with MOT ground truth.
+    Occupancy(OccupancyArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct OccupancyArgs {
+    /// Where to write the `occ-<NNNN>/` sequence folders (created if missing).
+    #[arg(long)]
+    pub output: PathBuf,
+    /// Number of sequences.
+    #[arg(long, default_value_t = 3)]
+    pub sequences: usize,
+    /// Maps per sequence.
+    #[arg(long, default_value_t = 100)]
+    pub frames: usize,
+    /// Map width, pixels.
+    #[arg(long, default_value_t = 1242)]
+    pub width: usize,
+    /// Map height, pixels.
+    #[arg(long, default_value_t = 375)]
+    pub height: usize,
+    /// Seed: the same flags and seed write the same files, byte for byte.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Noise level in [0, 1]: 0 writes clean maps; false blobs, missed regions, uncertain
+    /// patches and pixel noise grow with it.
+    #[arg(long, default_value_t = 0.1)]
+    pub noise: f64,
+    /// Objects in view at a time, roughly.
+    #[arg(long, default_value_t = 4)]
+    pub objects: usize,
+}
+
+/// Smallest map side accepted: objects are 4–20 % of a side and at least 3 pixels.
+pub const MIN_SIDE: usize = 16;
+/// Sequence folders are numbered with 4 digits.
+pub const MAX_SEQUENCES: usize = 10_000;
+/// Frame files are numbered with 6 digits.
+pub const MAX_FRAMES: usize = 1_000_000;
+/// More objects than this would fill any map of a sensible size.
+pub const MAX_OBJECTS: usize = 1_000;
+
+/// A validated `tracker synth occupancy`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct OccupancySynthConfig {
+    pub output: PathBuf,
+    pub sequences: usize,
+    pub scene: SynthConfig,
+}
+
+impl OccupancyArgs {
+    pub fn validate(&self) -> Result<OccupancySynthConfig> {
+        for (flag, value) in [("--width", self.width), ("--height", self.height)] {
+            if value < MIN_SIDE {
+                bail!("{flag} {value} is below the minimum of {MIN_SIDE} pixels");
+            }
+        }
+        if (self.width as u64).saturating_mul(self.height as u64) > MAX_PIXELS {
+            bail!(
+                "--width {} × --height {} is over {} megapixels, the largest map `read_png` accepts",
+                self.width,
+                self.height,
+                MAX_PIXELS / 1_000_000
+            );
+        }
+        if !(1..=MAX_FRAMES).contains(&self.frames) {
+            bail!("--frames {} is outside 1..={MAX_FRAMES}", self.frames);
+        }
+        if !(1..=MAX_SEQUENCES).contains(&self.sequences) {
+            bail!(
+                "--sequences {} is outside 1..={MAX_SEQUENCES}",
+                self.sequences
+            );
+        }
+        if !(0.0..=1.0).contains(&self.noise) {
+            bail!("--noise {} is outside [0, 1]", self.noise);
+        }
+        if self.objects > MAX_OBJECTS {
+            bail!("--objects {} is over {MAX_OBJECTS}", self.objects);
+        }
+        Ok(OccupancySynthConfig {
+            output: self.output.clone(),
+            sequences: self.sequences,
+            scene: SynthConfig {
+                frames: self.frames,
+                width: self.width,
+                height: self.height,
+                noise: self.noise,
+                seed: self.seed,
+                objects: self.objects,
+            },
+        })
+    }
+}
+
+#[derive(Debug, Error)]
+pub enum SynthError {
+    #[error("{} already exists: remove it or choose another --output (stale frames would mix with new ones)", .0.display())]
+    Exists(PathBuf),
+    #[error("cannot write {}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error(transparent)]
+    File(#[from] OccupancyFileError),
+}
+
+fn io_error(path: &Path) -> impl FnOnce(std::io::Error) -> SynthError + '_ {
+    move |source| SynthError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// What was written for one sequence.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct SequenceSummary {
+    pub name: String,
+    pub dir: PathBuf,
+    pub frames: usize,
+    /// Ground-truth rows, `consider = 0` ones included.
+    pub boxes: usize,
+}
+
+/// The folder name of sequence `index`.
+pub fn sequence_name(index: usize) -> String {
+    format!("occ-{index:04}")
+}
+
+/// Generates and writes sequence `index`, frame by frame (a sequence never sits in memory).
+pub fn write_occupancy_sequence(
+    config: &OccupancySynthConfig,
+    index: usize,
+) -> Result<SequenceSummary, SynthError> {
+    let name = sequence_name(index);
+    let dir = config.output.join(&name);
+    if dir.exists() {
+        return Err(SynthError::Exists(dir));
+    }
+    let gt_dir = dir.join("gt");
+    fs::create_dir_all(&gt_dir).map_err(io_error(&gt_dir))?;
+    let mut ground_truth = Vec::new();
+    for (i, frame) in SequenceGenerator::new(&config.scene, index).enumerate() {
+        occupancy::write_probability_png(&dir.join(format!("{i:06}.png")), &frame.map)?;
+        ground_truth.extend(frame.ground_truth);
+    }
+    let gt_path = gt_dir.join("gt.txt");
+    let file = fs::File::create(&gt_path).map_err(io_error(&gt_path))?;
+    let mut out = BufWriter::new(file);
+    mot::write_ground_truth(&mut out, &ground_truth).map_err(io_error(&gt_path))?;
+    out.flush().map_err(io_error(&gt_path))?;
+    let scene = &config.scene;
+    let ini = format!(
+        "[Sequence]\nname={name}\nimDir=.\nframeRate=10\nseqLength={}\nimWidth={}\nimHeight={}\nimExt=.png\n",
+        scene.frames, scene.width, scene.height
+    );
+    let ini_path = dir.join("seqinfo.ini");
+    fs::write(&ini_path, ini).map_err(io_error(&ini_path))?;
+    Ok(SequenceSummary {
+        name,
+        dir,
+        frames: scene.frames,
+        boxes: ground_truth.len(),
+    })
+}
+
+/// Runs a `tracker synth` command, printing one line per sequence written.
+pub fn run(cmd: &SynthCommand, stdout: &mut impl Write) -> Result<()> {
+    match cmd {
+        SynthCommand::Occupancy(args) => {
+            let config = args.validate()?;
+            fs::create_dir_all(&config.output).map_err(io_error(&config.output))?;
+            // Refuse before writing anything, rather than after some sequences.
+            for index in 0..config.sequences {
+                let dir = config.output.join(sequence_name(index));
+                if dir.exists() {
+                    return Err(SynthError::Exists(dir).into());
+                }
+            }
+            for index in 0..config.sequences {
+                let s = write_occupancy_sequence(&config, index)?;
+                writeln!(
+                    stdout,
+                    "{}: {} frames, {} ground-truth boxes",
+                    s.dir.display(),
+                    s.frames,
+                    s.boxes
+                )?;
+            }
+            Ok(())
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn args(output: &Path) -> OccupancyArgs {
+        OccupancyArgs {
+            output: output.to_path_buf(),
+            sequences: 2,
+            frames: 3,
+            width: 40,
+            height: 24,
+            seed: 1,
+            noise: 0.2,
+            objects: 2,
+        }
+    }
+
+    #[test]
+    fn bad_flags_are_named() {
+        let base = || args(Path::new("out"));
+        let cases: Vec<(OccupancyArgs, &str)> = vec![
+            (
+                OccupancyArgs {
+                    width: 15,
+                    ..base()
+                },
+                "--width 15",
+            ),
+            (
+                OccupancyArgs {
+                    height: 2,
+                    ..base()
+                },
+                "--height 2",
+            ),
+            (
+                OccupancyArgs {
+                    frames: 0,
+                    ..base()
+                },
+                "--frames 0",
+            ),
+            (
+                OccupancyArgs {
+                    sequences: 0,
+                    ..base()
+                },
+                "--sequences 0",
+            ),
+            (
+                OccupancyArgs {
+                    noise: 1.5,
+                    ..base()
+                },
+                "--noise 1.5",
+            ),
+            (
+                OccupancyArgs {
+                    noise: -0.1,
+                    ..base()
+                },
+                "--noise -0.1",
+            ),
+            (
+                OccupancyArgs {
+                    noise: f64::NAN,
+                    ..base()
+                },
+                "--noise NaN",
+            ),
+            (
+                OccupancyArgs {
+                    width: 20_000,
+                    height: 20_000,
+                    ..base()
+                },
+                "megapixels",
+            ),
+            (
+                OccupancyArgs {
+                    objects: 5000,
+                    ..base()
+                },
+                "--objects 5000",
+            ),
+        ];
+        for (args, expected) in cases {
+            let e = args.validate().unwrap_err().to_string();
+            assert!(e.contains(expected), "{e}");
+        }
+        assert_eq!(base().validate().unwrap().scene.width, 40);
+    }
+
+    #[test]
+    fn writes_the_layout_and_refuses_to_overwrite() {
+        let dir = tempfile::tempdir().unwrap();
+        let cmd = SynthCommand::Occupancy(args(dir.path()));
+        let mut out = Vec::new();
+        run(&cmd, &mut out).unwrap();
+        let text = String::from_utf8(out).unwrap();
+        assert_eq!(text.lines().count(), 2, "{text}");
+        assert!(text.contains("occ-0001: 3 frames"), "{text}");
+        let seq = dir.path().join("occ-0000");
+        let frames = occupancy::list_sequence_frames(&seq).unwrap();
+        assert_eq!(frames.len(), 3);
+        let map = occupancy::read_png(&frames[2].1).unwrap();
+        assert_eq!((map.width(), map.height()), (40, 24));
+        let gt = mot::read_ground_truth(&seq.join("gt/gt.txt")).unwrap();
+        assert!(gt.iter().all(|g| (1..=3).contains(&g.frame)));
+        let ini = fs::read_to_string(seq.join("seqinfo.ini")).unwrap();
+        assert!(ini.contains("seqLength=3"), "{ini}");
+
+        let e = run(&cmd, &mut Vec::new()).unwrap_err().to_string();
+        assert!(e.contains("occ-0000 already exists"), "{e}");
+    }
+}
