@@ -65,7 +65,7 @@ fn writes_png_sequences_with_ground_truth() {
         assert!(!gt.is_empty());
         assert!(gt
             .iter()
-            .all(|g| (1..=15).contains(&g.frame) && g.class.is_none()));
+            .all(|g| (1..=15).contains(&g.frame) && matches!(g.class, Some(1 | 8))));
         let ini = fs::read_to_string(seq.join("seqinfo.ini")).unwrap();
         assert!(ini.contains("seqLength=15"), "{ini}");
     }

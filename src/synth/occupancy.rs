@@ -17,10 +17,13 @@
 //!
 //! At `noise = 0` the maps are clean: no artefacts and no pixel noise.
 //!
-//! Ground truth (MOTChallenge, MOT15 layout: no class): one box per object whose box meets the
-//! image, in frame `map index + 1`, clipped to the image (the map shows nothing beyond it).
-//! Occlusion does not shrink the box; `consider` is false when more than 70 % of the object's
-//! full box is hidden, by nearer objects or by lying outside the image.
+//! Ground truth (MOTChallenge, MOT16/17 layout `frame,id,x,y,w,h,consider,class,visibility`):
+//! one box per object whose box meets the image, in frame `map index + 1`, clipped to the image
+//! (the map shows nothing beyond it). Occlusion does not shrink the box; an object with more
+//! than 70 % of its full box hidden, by nearer objects or by lying outside the image, is written
+//! as class 8 ("distractor", `consider = 0`): scoring then neither requires it to be tracked nor
+//! counts a track on it as a false positive. Visible objects are class 1, `consider = 1`;
+//! visibility is the share not hidden.
 //!
 //! Randomness: one [`Rng`] seeded from `seed ^ mix(sequence_index)` drives the scene; a second
 //! stream, seeded from the first one's first draw, drives the artefacts and the pixel noise. So
@@ -28,6 +31,10 @@
 //! maps differ.
 
 use crate::core::geometry::BoxXywh;
+use crate::eval::rules::MOT_PEDESTRIAN;
+
+/// MOTChallenge class id 8, "distractor".
+const MOT_DISTRACTOR: u32 = 8;
 use crate::core::occupancy::map::OccupancyMap;
 use crate::core::rng::Rng;
 use crate::formats::mot::MotGroundTruth;
@@ -683,8 +690,14 @@ impl SequenceGenerator {
                     h: (shown.y1 - shown.y0) as f64,
                 },
                 consider: hidden <= MAX_HIDDEN,
-                class: None,
-                visibility: None,
+                // Mostly hidden objects are MOTChallenge "distractors": tracking them is neither
+                // required nor an error.
+                class: Some(if hidden <= MAX_HIDDEN {
+                    MOT_PEDESTRIAN
+                } else {
+                    MOT_DISTRACTOR
+                }),
+                visibility: Some(1.0 - hidden),
             };
             rows.push((row, covered as f64 / full.area() as f64));
         }
@@ -848,10 +861,12 @@ mod tests {
             .iter()
             .all(|g| g.frame >= 1 && g.frame as usize <= config.frames));
         assert!(s.ground_truth.iter().any(|g| g.frame == 1));
-        assert!(s
-            .ground_truth
-            .iter()
-            .all(|g| g.class.is_none() && g.visibility.is_none()));
+        // MOT17 layout: visible objects are class 1 and scored, mostly hidden ones class 8.
+        assert!(s.ground_truth.iter().all(|g| match g.class {
+            Some(MOT_PEDESTRIAN) => g.consider && g.visibility.is_some_and(|v| v >= 0.3 - 1e-9),
+            Some(MOT_DISTRACTOR) => !g.consider && g.visibility.is_some_and(|v| v < 0.3 + 1e-9),
+            _ => false,
+        }));
     }
 
     #[test]

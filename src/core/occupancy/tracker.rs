@@ -90,9 +90,9 @@ impl Default for OccupancyConfig {
             kill_existence: 0.005,
             report_existence: 0.5,
             max_log_odds: 20.0,
-            acceleration_std_fraction: 3.0,
+            acceleration_std_fraction: 0.25,
             birth_rate_std_px_s: 40.0,
-            position_floor_px: 0.5,
+            position_floor_px: 1.0,
             rate_floor_px_s: 3.0,
             duplicate_iou: 0.6,
             absence_margin_px: 3,
@@ -357,6 +357,17 @@ impl OccupancyTracker {
             if cluster_of[t].is_none() && !cluster_taken[c] {
                 cluster_of[t] = Some(c);
                 cluster_taken[c] = true;
+            }
+        }
+        // A track left without a cluster of its own whose prediction overlaps a taken one
+        // shares it: objects that touch or occlude each other form one cluster, and each of
+        // their tracks then explains its own part of it (the other part is far from its box and
+        // scores as "no object", at no cost). Shared clusters do not guide the proposal.
+        let mut shared = vec![false; self.tracks.len()];
+        for &(_, t, c) in &candidates {
+            if cluster_of[t].is_none() {
+                cluster_of[t] = Some(c);
+                shared[t] = true;
             }
         }
 
@@ -684,7 +695,7 @@ fn cluster_box(c: &Cluster) -> [f64; 4] {
 
 /// A cluster whose box is wider or taller than the prediction by more than this factor (or
 /// narrower by its inverse) does not guide the proposal.
-const GUIDE_MAX_SIZE_RATIO: f64 = 1.5;
+const GUIDE_MAX_SIZE_RATIO: f64 = 1.25;
 
 /// Relative spread of the cluster-guided half of the proposal (per box dimension), plus 1 px.
 const GUIDE_SPREAD: f64 = 0.05;
