@@ -196,6 +196,12 @@ mod tests {
     }
 
     #[test]
+    fn shipped_config_spells_out_the_defaults() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/occupancy.toml");
+        assert_eq!(read_occupancy(&path).unwrap(), OccupancySettings::default());
+    }
+
+    #[test]
     fn typos_and_bad_values_are_errors_naming_the_file() {
         let e = parse("[occupancy]\nparticle = 64\n")
             .unwrap_err()
