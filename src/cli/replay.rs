@@ -242,7 +242,7 @@ pub fn run(config: &ReplayConfig) -> Result<ReplayReport, ReplayError> {
                     &d.join(format!("{index:06}.png")),
                     w,
                     h,
-                    &out.uncertainty,
+                    &map.uncertainty_u8(),
                 )?;
             }
             progress.inc(1);

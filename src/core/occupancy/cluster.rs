@@ -28,20 +28,20 @@ pub struct Cluster {
     pub pixels: usize,
 }
 
-/// Appends the runs of occupied pixels (codes ≥ 256, see [`super::map::pixel_code`]) of a
-/// row-major code map to `out`. Skips unoccupied stretches eight pixels at a time.
-pub fn find_runs(codes: &[u16], width: usize, out: &mut Vec<Run>) {
+/// Appends the runs of occupied pixels (p ≥ 0.5) of a row-major probability map to `out`.
+/// Skips unoccupied stretches eight pixels at a time.
+pub fn find_runs(probability: &[f32], width: usize, out: &mut Vec<Run>) {
     out.clear();
-    for (y, row) in codes.chunks_exact(width).enumerate() {
+    for (y, row) in probability.chunks_exact(width).enumerate() {
         let mut x = 0;
         while x < width {
-            if x + 8 <= width && row[x..x + 8].iter().fold(0u16, |acc, &c| acc | c) < 256 {
+            if x + 8 <= width && row[x..x + 8].iter().fold(0.0f32, |acc, &p| acc.max(p)) < 0.5 {
                 x += 8;
                 continue;
             }
-            if row[x] >= 256 {
+            if row[x] >= 0.5 {
                 let start = x;
-                while x < width && row[x] >= 256 {
+                while x < width && row[x] >= 0.5 {
                     x += 1;
                 }
                 out.push(Run {
@@ -177,7 +177,10 @@ mod tests {
             for density in [0.02, 0.1, 0.3] {
                 let (w, h) = (40 + rng.below(30) as usize, 20 + rng.below(30) as usize);
                 let occupied: Vec<bool> = (0..w * h).map(|_| rng.chance(density)).collect();
-                let codes: Vec<u16> = occupied.iter().map(|&o| if o { 256 } else { 0 }).collect();
+                let codes: Vec<f32> = occupied
+                    .iter()
+                    .map(|&o| if o { 1.0 } else { 0.0 })
+                    .collect();
                 let mut runs = Vec::new();
                 find_runs(&codes, w, &mut runs);
                 let clusters = cluster_runs(&runs, gap);
@@ -218,7 +221,7 @@ mod tests {
     #[test]
     fn a_gap_of_two_joins_across_two_empty_pixels_only() {
         // Row: X . . X . . . X
-        let codes: Vec<u16> = [1, 0, 0, 1, 0, 0, 0, 1].iter().map(|&o| o * 256).collect();
+        let codes: Vec<f32> = [1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0].to_vec();
         let mut runs = Vec::new();
         find_runs(&codes, 8, &mut runs);
         let clusters = cluster_runs(&runs, 2);

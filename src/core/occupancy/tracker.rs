@@ -2,7 +2,8 @@
 //! scored by the pixel likelihood, and a likelihood-ratio existence test.
 //!
 //! Per frame (`step`):
-//! 1. every pixel's code (o, 8-bit u) — which is also the published uncertainty map;
+//! 1. runs of occupied pixels (p ≥ 0.5); the 8-bit uncertainty u of a pixel is computed where a
+//!    measurement needs it (the published uncertainty map is [`OccupancyMap::uncertainty_u8`]);
 //! 2. clusters of occupied pixels ([`super::cluster`]);
 //! 3. each track predicted with a constant-velocity model, its existence odds scaled by the
 //!    survival probability;
@@ -198,8 +199,6 @@ pub struct TrackReport {
 #[derive(Clone, Debug, PartialEq)]
 pub struct OccupancyOutput {
     pub tracks: Vec<TrackReport>,
-    /// The frame's uncertainty map, 8-bit, row-major (0 = certain, 255 = u of 1).
-    pub uncertainty: Vec<u8>,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -275,7 +274,6 @@ fn corners(mean: &Vector) -> (f64, f64, f64, f64) {
 /// Reused per-frame buffers.
 #[derive(Debug, Default)]
 struct Scratch {
-    codes: Vec<u16>,
     runs: Vec<Run>,
     particles: Vec<Vector>,
     gains: Vec<f64>,
@@ -321,12 +319,8 @@ impl OccupancyTracker {
             0.0
         };
         let mut scratch = std::mem::take(&mut self.scratch);
-        scratch.codes.clear();
-        scratch
-            .codes
-            .extend(map.probabilities().iter().map(|&p| pixel_code(p)));
-        let uncertainty: Vec<u8> = scratch.codes.iter().map(|&c| (c & 0xFF) as u8).collect();
-        find_runs(&scratch.codes, width, &mut scratch.runs);
+        let probability = map.probabilities();
+        find_runs(probability, width, &mut scratch.runs);
         let clusters = cluster_runs(&scratch.runs, self.config.gap_px);
 
         for track in &mut self.tracks {
@@ -380,7 +374,7 @@ impl OccupancyTracker {
                     &self.config,
                     track,
                     &clusters[c],
-                    &scratch.codes,
+                    probability,
                     width,
                     height,
                     &mut scratch.membership,
@@ -391,7 +385,7 @@ impl OccupancyTracker {
                     &self.tables,
                     &self.config,
                     track,
-                    &scratch.codes,
+                    probability,
                     width,
                     height,
                     &mut scratch.local_codes,
@@ -432,7 +426,6 @@ impl OccupancyTracker {
         self.scratch = scratch;
         OccupancyOutput {
             tracks: self.report(width, height),
-            uncertainty,
         }
     }
 
@@ -598,7 +591,7 @@ fn cluster_measurement(
     config: &OccupancyConfig,
     track: &Track,
     cluster: &Cluster,
-    codes: &[u16],
+    probability: &[f32],
     width: usize,
     height: usize,
     membership: &mut Vec<u8>,
@@ -629,9 +622,10 @@ fn cluster_measurement(
     }
     local.clear();
     for ry in 0..rh {
-        let image_row = &codes[(y0 as usize + ry) * width + x0 as usize..][..rw];
+        let image_row = &probability[(y0 as usize + ry) * width + x0 as usize..][..rw];
         let member_row = &membership[ry * rw..(ry + 1) * rw];
-        local.extend(image_row.iter().zip(member_row).map(|(&c, &m)| {
+        local.extend(image_row.iter().zip(member_row).map(|(&p, &m)| {
+            let c = pixel_code(p);
             if m == 1 || c < 256 {
                 c
             } else {
@@ -649,7 +643,7 @@ fn absence_measurement(
     tables: &LogTables,
     config: &OccupancyConfig,
     track: &Track,
-    codes: &[u16],
+    probability: &[f32],
     width: usize,
     height: usize,
     local: &mut Vec<u16>,
@@ -663,12 +657,15 @@ fn absence_measurement(
     let (rw, rh) = ((x1 - x0) as usize, (y1 - y0) as usize);
     local.clear();
     for ry in 0..rh {
-        let image_row = &codes[(y0 as usize + ry) * width + x0 as usize..][..rw];
-        local.extend(
-            image_row
-                .iter()
-                .map(|&c| if c < 256 { c } else { NOT_MEMBER }),
-        );
+        let image_row = &probability[(y0 as usize + ry) * width + x0 as usize..][..rw];
+        local.extend(image_row.iter().map(|&p| {
+            let c = pixel_code(p);
+            if c < 256 {
+                c
+            } else {
+                NOT_MEMBER
+            }
+        }));
     }
     out.build(tables, x0, y0, rw, rh, local);
 }
