@@ -75,6 +75,9 @@ pub struct OccupancyConfig {
     pub absence_margin_px: u32,
     /// A track ends when less than this share of its box lies inside the image.
     pub min_visible_fraction: f64,
+    /// A track ends when its box is narrower or lower than this (pixels): what is left is not an
+    /// object but a sliver the likelihood squeezed a box into.
+    pub min_size_px: f64,
 }
 
 impl Default for OccupancyConfig {
@@ -84,7 +87,7 @@ impl Default for OccupancyConfig {
             gap_px: 2,
             margin_px: 3,
             particles: 500,
-            min_birth_pixels: 25,
+            min_birth_pixels: 50,
             association_min_iou: 0.1,
             birth_existence: 0.1,
             survival: 0.98,
@@ -98,6 +101,7 @@ impl Default for OccupancyConfig {
             duplicate_iou: 0.6,
             absence_margin_px: 3,
             min_visible_fraction: 0.3,
+            min_size_px: 4.0,
         }
     }
 }
@@ -157,6 +161,7 @@ impl OccupancyConfig {
         positive("birth_rate_std_px_s", self.birth_rate_std_px_s)?;
         positive("position_floor_px", self.position_floor_px)?;
         positive("rate_floor_px_s", self.rate_floor_px_s)?;
+        positive("min_size_px", self.min_size_px)?;
         if self.particles > 100_000 {
             return Err(ConfigError::Range {
                 name: "particles",
@@ -457,11 +462,14 @@ impl OccupancyTracker {
     fn prune(&mut self, width: usize, height: usize) {
         let kill = logit(self.config.kill_existence);
         let min_visible = self.config.min_visible_fraction;
+        let min_size = self.config.min_size_px;
         // A track whose box has (mostly) left the image can no longer be observed: it ends.
         self.tracks.retain(|t| {
             t.log_odds >= kill
                 && t.mean.iter().all(|v| v.is_finite())
                 && visible_fraction(&t.mean, width, height) >= min_visible
+                && t.mean[2] >= min_size
+                && t.mean[3] >= min_size
         });
         // Duplicates: the more certain (then the older) track stays.
         let mut order: Vec<usize> = (0..self.tracks.len()).collect();
