@@ -35,7 +35,12 @@ pub fn find_runs(probability: &[f32], width: usize, out: &mut Vec<Run>) {
     for (y, row) in probability.chunks_exact(width).enumerate() {
         let mut x = 0;
         while x < width {
-            if x + 8 <= width && row[x..x + 8].iter().fold(0.0f32, |acc, &p| acc.max(p)) < 0.5 {
+            if x + 8 <= width
+                && row[x..x + 8]
+                    .iter()
+                    .fold(0u32, |acc, &p| acc | u32::from(p >= 0.5))
+                    == 0
+            {
                 x += 8;
                 continue;
             }

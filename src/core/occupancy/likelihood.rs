@@ -262,6 +262,66 @@ impl Measurement {
         self.sat.resize(stride * (height + 1), 0.0);
         self.running.clear();
         self.running.resize(layers, 0.0);
+        let (absent_total, pixels) = match layers {
+            // The default σ = 1 px needs 8 layers; fixed sizes let the compiler keep the
+            // running sums in registers and vectorise the per-pixel update.
+            6 => self.build_rows::<6>(tables, width, height, codes),
+            7 => self.build_rows::<7>(tables, width, height, codes),
+            8 => self.build_rows::<8>(tables, width, height, codes),
+            9 => self.build_rows::<9>(tables, width, height, codes),
+            10 => self.build_rows::<10>(tables, width, height, codes),
+            _ => self.build_rows_dynamic(tables, width, height, codes),
+        };
+        self.absent_total = absent_total;
+        self.pixels = pixels;
+    }
+
+    fn build_rows<const L: usize>(
+        &mut self,
+        tables: &LogTables,
+        width: usize,
+        height: usize,
+        codes: &[u16],
+    ) -> (f64, usize) {
+        let stride = (width + 1) * L;
+        let mut absent_total = 0.0;
+        let mut pixels = 0;
+        for (ry, row_codes) in codes.chunks_exact(width.max(1)).enumerate().take(height) {
+            let mut running = [0.0f64; L];
+            let (above, below) = self.sat.split_at_mut((ry + 1) * stride);
+            let above = &above[ry * stride + L..];
+            let row = &mut below[L..stride];
+            for ((&c, out), up) in row_codes
+                .iter()
+                .zip(row.chunks_exact_mut(L))
+                .zip(above.chunks_exact(L))
+            {
+                absent_total += tables.absent(c);
+                pixels += usize::from(c != NOT_MEMBER);
+                let t: &[f64; L] = tables
+                    .telescoped(c)
+                    .try_into()
+                    .expect("table rows have L entries");
+                let out: &mut [f64; L] = out.try_into().expect("chunks of L");
+                let up: &[f64; L] = up.try_into().expect("chunks of L");
+                for k in 0..L {
+                    running[k] += t[k];
+                    out[k] = up[k] + running[k];
+                }
+            }
+        }
+        (absent_total, pixels)
+    }
+
+    fn build_rows_dynamic(
+        &mut self,
+        tables: &LogTables,
+        width: usize,
+        height: usize,
+        codes: &[u16],
+    ) -> (f64, usize) {
+        let layers = self.layers;
+        let stride = (width + 1) * layers;
         let mut absent_total = 0.0;
         let mut pixels = 0;
         for (ry, row_codes) in codes.chunks_exact(width.max(1)).enumerate().take(height) {
@@ -288,8 +348,7 @@ impl Measurement {
                 }
             }
         }
-        self.absent_total = absent_total;
-        self.pixels = pixels;
+        (absent_total, pixels)
     }
 
     /// Σ over the measurement's pixels of log p(o,u | box) − log p(o,u | ∅).
