@@ -239,6 +239,22 @@ impl EvalArgs {
     }
 }
 
+/// Writes a command's report: one JSON object, or its table.
+fn emit(
+    stdout: &mut impl Write,
+    json: bool,
+    report: &impl serde::Serialize,
+    table: String,
+) -> Result<()> {
+    if json {
+        serde_json::to_writer(&mut *stdout, report)?;
+        writeln!(stdout)?;
+    } else {
+        write!(stdout, "{table}")?;
+    }
+    Ok(())
+}
+
 /// Runs a parsed command line, writing results to `stdout` and notes to `stderr`.
 pub fn run(cli: Cli, stdout: &mut impl Write, stderr: &mut impl Write) -> Result<()> {
     match cli.command {
@@ -260,13 +276,7 @@ pub fn run(cli: Cli, stdout: &mut impl Write, stderr: &mut impl Write) -> Result
                     pairing.results_without_gt.join(", ")
                 )?;
             }
-            if args.json {
-                serde_json::to_writer(&mut *stdout, &outcome.report)?;
-                writeln!(stdout)?;
-            } else {
-                write!(stdout, "{}", outcome.report.table())?;
-            }
-            Ok(())
+            emit(stdout, args.json, &outcome.report, outcome.report.table())
         }
         Command::Replay(args) => {
             use std::io::IsTerminal;
@@ -280,25 +290,13 @@ pub fn run(cli: Cli, stdout: &mut impl Write, stderr: &mut impl Write) -> Result
                 progress: std::io::stderr().is_terminal(),
             };
             let report = replay::run(&config)?;
-            if args.json {
-                serde_json::to_writer(&mut *stdout, &report)?;
-                writeln!(stdout)?;
-            } else {
-                write!(stdout, "{}", report.table())?;
-            }
-            Ok(())
+            emit(stdout, args.json, &report, report.table())
         }
         Command::Synth { command } => synth::run(&command, stdout),
         Command::Calibrate(args) => {
             let config = args.validate()?;
             let report = calibrate::run(&config)?;
-            if args.json {
-                serde_json::to_writer(&mut *stdout, &report)?;
-                writeln!(stdout)?;
-            } else {
-                write!(stdout, "{}", report.table())?;
-            }
-            Ok(())
+            emit(stdout, args.json, &report, report.table())
         }
     }
 }

@@ -25,6 +25,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
+use super::{read_toml, TomlFileError};
 use crate::core::calibration::Calibration;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -76,18 +77,8 @@ pub struct CalibrationFile {
 
 #[derive(Debug, Error)]
 pub enum CalibrationFileError {
-    #[error("cannot read {}: {source}", path.display())]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("{}: {source}", path.display())]
-    Toml {
-        path: PathBuf,
-        #[source]
-        source: toml::de::Error,
-    },
+    #[error(transparent)]
+    File(#[from] TomlFileError),
     #[error("{}: {reason}", path.display())]
     Invalid { path: PathBuf, reason: String },
 }
@@ -148,15 +139,7 @@ impl CalibrationFile {
 
 /// Reads and validates a calibration file.
 pub fn read(path: &Path) -> Result<(CalibrationFile, Calibration), CalibrationFileError> {
-    let text = std::fs::read_to_string(path).map_err(|source| CalibrationFileError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    let file: CalibrationFile =
-        toml::from_str(&text).map_err(|source| CalibrationFileError::Toml {
-            path: path.to_path_buf(),
-            source,
-        })?;
+    let file: CalibrationFile = read_toml(path)?;
     let calibration = file
         .calibration()
         .map_err(|reason| CalibrationFileError::Invalid {

@@ -18,23 +18,14 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 use thiserror::Error;
 
+use super::{parse_toml, TomlFileError};
 use crate::core::occupancy::likelihood::PixelModel;
 use crate::core::occupancy::tracker::{ConfigError, OccupancyConfig};
 
 #[derive(Debug, Error)]
 pub enum ConfigFileError {
-    #[error("cannot read {}: {source}", path.display())]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("{}: {source}", path.display())]
-    Toml {
-        path: PathBuf,
-        #[source]
-        source: toml::de::Error,
-    },
+    #[error(transparent)]
+    File(#[from] TomlFileError),
     #[error("{}: [occupancy]: {source}", path.display())]
     Occupancy {
         path: PathBuf,
@@ -142,10 +133,7 @@ fn apply(section: OccupancySection) -> (OccupancyConfig, Option<f64>) {
 
 /// Parses a config file's text; `path` is for messages.
 pub fn parse_occupancy(text: &str, path: &Path) -> Result<OccupancySettings, ConfigFileError> {
-    let file: File = toml::from_str(text).map_err(|source| ConfigFileError::Toml {
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let file: File = parse_toml(text, path)?;
     let (tracker, interval) = apply(file.occupancy.unwrap_or_default());
     tracker
         .validate()
@@ -167,7 +155,7 @@ pub fn parse_occupancy(text: &str, path: &Path) -> Result<OccupancySettings, Con
 }
 
 pub fn read_occupancy(path: &Path) -> Result<OccupancySettings, ConfigFileError> {
-    let text = std::fs::read_to_string(path).map_err(|source| ConfigFileError::Io {
+    let text = std::fs::read_to_string(path).map_err(|source| TomlFileError::Io {
         path: path.to_path_buf(),
         source,
     })?;

@@ -53,6 +53,42 @@ pub enum FormatError {
     Parse(#[from] ParseError),
 }
 
+/// Failure to read or parse a TOML file (configurations, calibrations).
+#[derive(Debug, Error)]
+pub enum TomlFileError {
+    #[error("cannot read {}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{}: {source}", path.display())]
+    Toml {
+        path: PathBuf,
+        #[source]
+        source: toml::de::Error,
+    },
+}
+
+/// Parses TOML text; `path` names it in errors.
+pub(crate) fn parse_toml<T: serde::de::DeserializeOwned>(
+    text: &str,
+    path: &Path,
+) -> Result<T, TomlFileError> {
+    toml::from_str(text).map_err(|source| TomlFileError::Toml {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+pub(crate) fn read_toml<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, TomlFileError> {
+    let text = std::fs::read_to_string(path).map_err(|source| TomlFileError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    parse_toml(&text, path)
+}
+
 pub(crate) fn read_text(path: &Path) -> Result<String, FormatError> {
     std::fs::read_to_string(path).map_err(|source| FormatError::Io {
         path: path.to_path_buf(),
