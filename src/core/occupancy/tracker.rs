@@ -370,8 +370,22 @@ impl OccupancyTracker {
             }
         }
 
+        let predicted: Vec<PixelBox> = self
+            .tracks
+            .iter()
+            .map(|t| PixelBox::snap(t.mean[0], t.mean[1], t.mean[2], t.mean[3]))
+            .collect();
+        let mut others: Vec<PixelBox> = Vec::new();
         let mut measurement = std::mem::take(&mut scratch.measurement);
         for (t, track) in self.tracks.iter_mut().enumerate() {
+            others.clear();
+            others.extend(
+                predicted
+                    .iter()
+                    .enumerate()
+                    .filter(|&(o, _)| o != t)
+                    .map(|(_, b)| *b),
+            );
             match cluster_of[t] {
                 Some(c) => cluster_measurement(
                     &mut measurement,
@@ -384,6 +398,7 @@ impl OccupancyTracker {
                     height,
                     &mut scratch.membership,
                     &mut scratch.local_codes,
+                    &others,
                 ),
                 None => absence_measurement(
                     &mut measurement,
@@ -604,6 +619,7 @@ fn cluster_measurement(
     height: usize,
     membership: &mut Vec<u8>,
     local: &mut Vec<u16>,
+    others: &[PixelBox],
 ) {
     let grow = i64::from(config.margin_px) + tables.rings() as i64;
     let sd = |i: usize| track.cov[i][i].sqrt();
@@ -628,13 +644,37 @@ fn cluster_measurement(
             *v = 1;
         }
     }
+    // Occupied pixels inside another track's predicted box (and not inside this one's) are
+    // that track's to explain: without this, a box grows over a touching neighbour, whose
+    // pixels read as evidence for any box that covers them.
+    let own = PixelBox::snap(track.mean[0], track.mean[1], track.mean[2], track.mean[3]);
+    for other in others {
+        let (ax, bx) = (
+            (other.x1 - x0).clamp(0, rw as i64) as usize,
+            (other.x2 - x0).clamp(0, rw as i64) as usize,
+        );
+        let (ay, by) = (
+            (other.y1 - y0).clamp(0, rh as i64) as usize,
+            (other.y2 - y0).clamp(0, rh as i64) as usize,
+        );
+        for ry in ay..by {
+            for rx in ax..bx {
+                let (x, y) = (x0 + rx as i64, y0 + ry as i64);
+                let inside_own = x >= own.x1 && x < own.x2 && y >= own.y1 && y < own.y2;
+                let v = &mut membership[ry * rw + rx];
+                if *v == 1 && !inside_own {
+                    *v = 2;
+                }
+            }
+        }
+    }
     local.clear();
     for ry in 0..rh {
         let image_row = &probability[(y0 as usize + ry) * width + x0 as usize..][..rw];
         let member_row = &membership[ry * rw..(ry + 1) * rw];
         local.extend(image_row.iter().zip(member_row).map(|(&p, &m)| {
             let c = pixel_code(p);
-            if m == 1 || c < 256 {
+            if m == 1 || (m == 0 && c < 256) {
                 c
             } else {
                 NOT_MEMBER
