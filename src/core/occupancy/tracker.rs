@@ -226,7 +226,9 @@ fn sigmoid(x: f64) -> f64 {
 /// Lower-triangular Cholesky factor, with diagonal jitter when rounding made `a` indefinite.
 fn cholesky(a: &Covariance) -> Covariance {
     let mut jitter = 0.0;
-    loop {
+    // Jitter up to 1e11 covers any finite covariance; a non-finite one gets a unit factor (the
+    // track is then ended by `prune`, which drops tracks with non-finite state).
+    for _ in 0..21 {
         let mut l = [[0.0; STATE]; STATE];
         let mut ok = true;
         'outer: for i in 0..STATE {
@@ -251,6 +253,11 @@ fn cholesky(a: &Covariance) -> Covariance {
         }
         jitter = if jitter == 0.0 { 1e-9 } else { jitter * 10.0 };
     }
+    let mut identity = [[0.0; STATE]; STATE];
+    for (i, row) in identity.iter_mut().enumerate() {
+        row[i] = 1.0;
+    }
+    identity
 }
 
 fn box_iou(a: (f64, f64, f64, f64), b: (f64, f64, f64, f64)) -> f64 {
@@ -482,6 +489,7 @@ impl OccupancyTracker {
         self.tracks.retain(|t| {
             t.log_odds >= kill
                 && t.mean.iter().all(|v| v.is_finite())
+                && t.cov.iter().flatten().all(|v| v.is_finite())
                 && visible_fraction(&t.mean, width, height) >= min_visible
                 && t.mean[2] >= min_size
                 && t.mean[3] >= min_size
@@ -1087,6 +1095,14 @@ mod tests {
         t.step(&scene(&[], &[]), 0.1, &mut rng);
         let missed = t.existence().first().map_or(0.0, |e| e.1);
         assert!(missed < seen);
+    }
+
+    #[test]
+    fn a_non_finite_covariance_cannot_hang_the_factorisation() {
+        let mut a = [[0.0; STATE]; STATE];
+        a[3][3] = f64::NAN;
+        let l = cholesky(&a);
+        assert!(l.iter().flatten().all(|v| v.is_finite()));
     }
 
     #[test]
