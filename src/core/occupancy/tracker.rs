@@ -1128,3 +1128,61 @@ mod tests {
         .is_err());
     }
 }
+
+#[cfg(test)]
+mod properties {
+    use super::*;
+    use crate::core::rng::Rng;
+    use proptest::prelude::{any, prop_assert, prop_oneof, proptest, Just, ProptestConfig};
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(24))]
+        /// Whatever the maps and time steps: finite outputs, existence in [0, 1], ids unique in a
+        /// frame and never handed out twice.
+        #[test]
+        fn outputs_stay_sane_on_arbitrary_maps(seed in any::<u64>(), frames in 1usize..8,
+                                               dts in proptest::collection::vec(prop_oneof![Just(0.0), 0.001f64..2.0, Just(1e6)], 8)) {
+            let mut scene = Rng::seed_from_u64(seed);
+            let (w, h) = (40 + scene.below(60) as usize, 30 + scene.below(40) as usize);
+            let config = OccupancyConfig { particles: 40, min_birth_pixels: 5, ..OccupancyConfig::default() };
+            let mut tracker = OccupancyTracker::new(config).unwrap();
+            let mut rng = Rng::seed_from_u64(seed ^ 1);
+            let mut seen_ids = std::collections::BTreeSet::new();
+            let mut last_max_id = 0;
+            for k in 0..frames {
+                // Random blobs of high, low and uncertain probability over a noisy background.
+                let mut p: Vec<f32> = (0..w * h).map(|_| scene.uniform() as f32 * 0.3).collect();
+                for _ in 0..scene.below(4) {
+                    let (x0, y0) = (scene.below(w as u64) as usize, scene.below(h as u64) as usize);
+                    let (bw, bh) = (1 + scene.below(20) as usize, 1 + scene.below(15) as usize);
+                    let value = [0.95f32, 0.5, 0.55, 1.0][scene.below(4) as usize];
+                    for y in y0..(y0 + bh).min(h) {
+                        for x in x0..(x0 + bw).min(w) {
+                            p[y * w + x] = value;
+                        }
+                    }
+                }
+                let map = OccupancyMap::new(w, h, p).unwrap();
+                let out = tracker.step(&map, dts[k], &mut rng);
+                let mut ids = std::collections::BTreeSet::new();
+                for t in &out.tracks {
+                    prop_assert!(ids.insert(t.id), "id {} twice in one frame", t.id);
+                    prop_assert!((0.0..=1.0).contains(&t.existence));
+                    for v in [t.cx, t.cy, t.w, t.h, t.vx, t.vy] {
+                        prop_assert!(v.is_finite());
+                    }
+                    prop_assert!(t.box_covariance.iter().flatten().all(|v| v.is_finite()));
+                    prop_assert!(t.w >= 0.0 && t.h >= 0.0);
+                }
+                for (id, existence) in tracker.existence() {
+                    prop_assert!((0.0..=1.0).contains(&existence));
+                    if !seen_ids.contains(&id) {
+                        prop_assert!(id > last_max_id, "id {id} reused");
+                        seen_ids.insert(id);
+                        last_max_id = last_max_id.max(id);
+                    }
+                }
+            }
+        }
+    }
+}
