@@ -6,6 +6,7 @@
 //! same inputs and seed give the same outputs bit for bit.
 
 pub mod assignment;
+pub mod association;
 pub mod calibration;
 pub mod geometry;
 pub mod matrix;
