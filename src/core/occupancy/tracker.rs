@@ -422,6 +422,7 @@ impl OccupancyTracker {
             // two objects merged, not a sliver of one).
             let predicted = [track.mean[0], track.mean[1], track.mean[2], track.mean[3]];
             let guide = cluster_of[t]
+                .filter(|_| !shared[t])
                 .map(|c| cluster_box(&clusters[c]))
                 .filter(|g| {
                     let ratio = |a: f64, b: f64| (a / b.max(1.0)).max(b / a.max(1.0));
