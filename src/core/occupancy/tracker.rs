@@ -834,7 +834,11 @@ fn update(
         .iter()
         .copied()
         .fold(f64::NEG_INFINITY, f64::max);
-    let weights: Vec<f64> = scratch.gains.iter().map(|g| (g - max_gain).exp()).collect();
+    // Turn the log-weights into weights in place (the gains are not needed after this).
+    for g in &mut scratch.gains {
+        *g = (*g - max_gain).exp();
+    }
+    let weights = &scratch.gains;
     let weight_sum: f64 = weights.iter().sum();
     // Log of the mean weight over the no-object likelihood: the likelihood-ratio factor.
     let log_factor = max_gain + (weight_sum / n as f64).ln();
@@ -846,7 +850,7 @@ fn update(
         return;
     }
     let mut m = [0.0; 4];
-    for (x, w) in scratch.particles.iter().zip(&weights) {
+    for (x, w) in scratch.particles.iter().zip(weights) {
         for i in 0..4 {
             m[i] += w * x[i];
         }
@@ -855,7 +859,7 @@ fn update(
         *v /= weight_sum;
     }
     let mut s = [[0.0; 4]; 4];
-    for (x, w) in scratch.particles.iter().zip(&weights) {
+    for (x, w) in scratch.particles.iter().zip(weights) {
         for i in 0..4 {
             for j in 0..=i {
                 s[i][j] += w * (x[i] - m[i]) * (x[j] - m[j]);
