@@ -13,4 +13,11 @@ cd "$(dirname "${BASH_SOURCE[0]}")/.."
 TRACKER_REF_PYTHON=$(tools/setup_reference.sh | tail -n 1)
 export TRACKER_REF_PYTHON
 
+# cargo test hides a passing test's output, so say here, once, what will be skipped.
+shared_data=${TRACKER_SHARED_DATA:-../shared/data}
+if [[ ! -d "$shared_data" ]]; then
+    echo "scripts/test.sh: shared data not found at $shared_data: the tests on the public KITTI and" \
+        "MOT15 data will pass without checking anything (see their SKIPPED lines with -- --nocapture)" >&2
+fi
+
 cargo test --locked "$@"
