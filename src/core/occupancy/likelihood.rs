@@ -235,7 +235,6 @@ pub struct Measurement {
     /// Summed-area tables of the telescoped gains, `(width + 1) × (height + 1)` cells of
     /// `layers` values each (interleaved, so building them is one contiguous update per pixel).
     sat: Vec<f64>,
-    running: Vec<f64>,
 }
 
 impl Measurement {
@@ -260,95 +259,19 @@ impl Measurement {
         self.layers = layers;
         self.sat.clear();
         self.sat.resize(stride * (height + 1), 0.0);
-        self.running.clear();
-        self.running.resize(layers, 0.0);
+        let sat = &mut self.sat;
         let (absent_total, pixels) = match layers {
-            // The default σ = 1 px needs 8 layers; fixed sizes let the compiler keep the
-            // running sums in registers and vectorise the per-pixel update.
-            6 => self.build_rows::<6>(tables, width, height, codes),
-            7 => self.build_rows::<7>(tables, width, height, codes),
-            8 => self.build_rows::<8>(tables, width, height, codes),
-            9 => self.build_rows::<9>(tables, width, height, codes),
-            10 => self.build_rows::<10>(tables, width, height, codes),
-            _ => self.build_rows_dynamic(tables, width, height, codes),
+            // The default σ = 1 px needs 8 layers; a fixed-size running row keeps its sums in
+            // registers and lets the per-pixel update vectorise.
+            6 => fill_tables(sat, tables, width, height, codes, [0.0; 6]),
+            7 => fill_tables(sat, tables, width, height, codes, [0.0; 7]),
+            8 => fill_tables(sat, tables, width, height, codes, [0.0; 8]),
+            9 => fill_tables(sat, tables, width, height, codes, [0.0; 9]),
+            10 => fill_tables(sat, tables, width, height, codes, [0.0; 10]),
+            _ => fill_tables(sat, tables, width, height, codes, vec![0.0; layers]),
         };
         self.absent_total = absent_total;
         self.pixels = pixels;
-    }
-
-    fn build_rows<const L: usize>(
-        &mut self,
-        tables: &LogTables,
-        width: usize,
-        height: usize,
-        codes: &[u16],
-    ) -> (f64, usize) {
-        let stride = (width + 1) * L;
-        let mut absent_total = 0.0;
-        let mut pixels = 0;
-        for (ry, row_codes) in codes.chunks_exact(width.max(1)).enumerate().take(height) {
-            let mut running = [0.0f64; L];
-            let (above, below) = self.sat.split_at_mut((ry + 1) * stride);
-            let above = &above[ry * stride + L..];
-            let row = &mut below[L..stride];
-            for ((&c, out), up) in row_codes
-                .iter()
-                .zip(row.chunks_exact_mut(L))
-                .zip(above.chunks_exact(L))
-            {
-                absent_total += tables.absent(c);
-                pixels += usize::from(c != NOT_MEMBER);
-                let t: &[f64; L] = tables
-                    .telescoped(c)
-                    .try_into()
-                    .expect("table rows have L entries");
-                let out: &mut [f64; L] = out.try_into().expect("chunks of L");
-                let up: &[f64; L] = up.try_into().expect("chunks of L");
-                for k in 0..L {
-                    running[k] += t[k];
-                    out[k] = up[k] + running[k];
-                }
-            }
-        }
-        (absent_total, pixels)
-    }
-
-    fn build_rows_dynamic(
-        &mut self,
-        tables: &LogTables,
-        width: usize,
-        height: usize,
-        codes: &[u16],
-    ) -> (f64, usize) {
-        let layers = self.layers;
-        let stride = (width + 1) * layers;
-        let mut absent_total = 0.0;
-        let mut pixels = 0;
-        for (ry, row_codes) in codes.chunks_exact(width.max(1)).enumerate().take(height) {
-            self.running.fill(0.0);
-            let (above, below) = self.sat.split_at_mut((ry + 1) * stride);
-            let above = &above[ry * stride + layers..];
-            let row = &mut below[layers..stride];
-            for ((&c, out), up) in row_codes
-                .iter()
-                .zip(row.chunks_exact_mut(layers))
-                .zip(above.chunks_exact(layers))
-            {
-                absent_total += tables.absent(c);
-                pixels += usize::from(c != NOT_MEMBER);
-                for (((r, t), o), u) in self
-                    .running
-                    .iter_mut()
-                    .zip(tables.telescoped(c))
-                    .zip(out.iter_mut())
-                    .zip(up)
-                {
-                    *r += t;
-                    *o = u + *r;
-                }
-            }
-        }
-        (absent_total, pixels)
     }
 
     /// Σ over the measurement's pixels of log p(o,u | box) − log p(o,u | ∅).
@@ -377,6 +300,51 @@ impl Measurement {
     pub fn log_likelihood(&self, b: &PixelBox) -> f64 {
         self.absent_total + self.gain(b)
     }
+}
+
+/// Fills `sat` (zeroed, `(width + 1) × (height + 1)` cells of `running.len()` layers) with the
+/// summed-area tables of the codes' telescoped gains; returns Σ log p(o,u|∅) and the number of
+/// member pixels. `running` is one row's prefix sums: an array when the layer count is known at
+/// compile time.
+fn fill_tables<R: AsMut<[f64]>>(
+    sat: &mut [f64],
+    tables: &LogTables,
+    width: usize,
+    height: usize,
+    codes: &[u16],
+    mut running: R,
+) -> (f64, usize) {
+    let running = running.as_mut();
+    let layers = running.len();
+    let stride = (width + 1) * layers;
+    let mut absent_total = 0.0;
+    let mut pixels = 0;
+    for (ry, row_codes) in codes.chunks_exact(width.max(1)).enumerate().take(height) {
+        running.fill(0.0);
+        let (above, below) = sat.split_at_mut((ry + 1) * stride);
+        let above = &above[ry * stride + layers..];
+        let row = &mut below[layers..stride];
+        for ((&c, out), up) in row_codes
+            .iter()
+            .zip(row.chunks_exact_mut(layers))
+            .zip(above.chunks_exact(layers))
+        {
+            absent_total += tables.absent(c);
+            pixels += usize::from(c != NOT_MEMBER);
+            // Re-slicing to `layers` (a constant once `R` is an array) lets the compiler drop
+            // the bounds checks and unroll.
+            let (t, out, up) = (
+                &tables.telescoped(c)[..layers],
+                &mut out[..layers],
+                &up[..layers],
+            );
+            for k in 0..layers {
+                running[k] += t[k];
+                out[k] = up[k] + running[k];
+            }
+        }
+    }
+    (absent_total, pixels)
 }
 
 #[cfg(test)]
