@@ -122,50 +122,39 @@ pub struct LogTables {
     rings: usize,
     /// log p(o,u|∅) per code.
     absent: Vec<f64>,
-    /// log p(o,u|d) − log p(o,u|∅), per code, d = 0 ..= rings (row-major by code).
-    gain: Vec<f64>,
-    /// Per code, ring k < rings: gain_k − gain_{k+1}; ring `rings`: gain_rings. Summing these
-    /// over "the box grown by k" for every k telescopes to each pixel's own ring gain.
+    /// Per code (row-major), with gain_d = log p(o,u|ring d) − log p(o,u|∅): for ring k < rings
+    /// gain_k − gain_{k+1}, for ring `rings` gain_rings. Summing these over "the box grown by
+    /// k" for every k telescopes to each pixel's own ring gain.
     telescoped: Vec<f64>,
 }
 
 impl LogTables {
     pub fn new(model: &PixelModel) -> Self {
         let rings = model.rings();
-        let mut absent = Vec::with_capacity(CODES);
-        let mut gain = Vec::with_capacity(CODES * (rings + 1));
-        for code in 0..CODES as u16 {
-            if code == NOT_MEMBER {
-                absent.push(0.0);
-                gain.extend(std::iter::repeat_n(0.0, rings + 1));
-                continue;
-            }
+        let layers = rings + 1;
+        let mut absent = vec![0.0; CODES];
+        // NOT_MEMBER keeps its zero row: it contributes nothing.
+        let mut telescoped = vec![0.0; CODES * layers];
+        let mut gain = vec![0.0; layers];
+        for code in (0..CODES as u16).filter(|&c| c != NOT_MEMBER) {
             let (o, u) = decode(code);
             let a = model.likelihood(o, u, None).ln();
-            absent.push(a);
-            for ring in 0..=rings {
-                gain.push(
-                    model
-                        .likelihood(o, u, Some(PixelModel::ring_distance(ring)))
-                        .ln()
-                        - a,
-                );
+            absent[code as usize] = a;
+            for (ring, g) in gain.iter_mut().enumerate() {
+                *g = model
+                    .likelihood(o, u, Some(PixelModel::ring_distance(ring)))
+                    .ln()
+                    - a;
             }
-        }
-        let layers = rings + 1;
-        let mut telescoped = vec![0.0; CODES * layers];
-        for code in 0..CODES {
-            let g = &gain[code * layers..(code + 1) * layers];
-            let t = &mut telescoped[code * layers..(code + 1) * layers];
+            let t = &mut telescoped[code as usize * layers..(code as usize + 1) * layers];
             for k in 0..rings {
-                t[k] = g[k] - g[k + 1];
+                t[k] = gain[k] - gain[k + 1];
             }
-            t[rings] = g[rings];
+            t[rings] = gain[rings];
         }
         LogTables {
             rings,
             absent,
-            gain,
             telescoped,
         }
     }
@@ -181,10 +170,6 @@ impl LogTables {
 
     pub fn absent(&self, code: u16) -> f64 {
         self.absent[code as usize]
-    }
-
-    pub fn gain(&self, code: u16, distance: usize) -> f64 {
-        self.gain[code as usize * (self.rings + 1) + distance]
     }
 }
 
