@@ -6,6 +6,7 @@
 pub mod calibrate;
 pub mod eval;
 pub mod replay;
+pub mod replay_boxes;
 pub mod synth;
 
 use std::io::Write;
@@ -16,7 +17,9 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 
 use crate::eval::rules::EvalClass;
 use crate::formats::calibration::Method;
+use crate::formats::kitti::KittiClass;
 use crate::formats::layout::DataFormat;
+use crate::formats::particle::Variant;
 
 #[derive(Debug, Parser)]
 #[command(
@@ -48,12 +51,20 @@ pub enum Command {
 pub enum ReplayFormatArg {
     /// Folders of occupancy maps (8/16-bit grayscale PNG named by frame index).
     Occupancy,
+    /// MOTChallenge detections (`det.txt`, or a folder of `<seq>/det/det.txt` or `<seq>.txt`).
+    Mot,
+    /// KITTI PointRCNN detection CSVs (a file or a folder of `<seq>.txt`).
+    Kitti,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum TrackerArg {
     /// The pixel-level occupancy tracker (the paper's Section V).
     Occupancy,
+    /// The uncertainty-aware particle tracker (the paper's Section III).
+    Particle,
+    /// The same particle tracker with fixed-threshold detection sets (the paper's baseline).
+    Baseline,
 }
 
 #[derive(Debug, Args)]
@@ -65,6 +76,9 @@ pub struct ReplayArgs {
     pub format: ReplayFormatArg,
     #[arg(long, value_enum)]
     pub tracker: TrackerArg,
+    /// KITTI class to track (default car).
+    #[arg(long, value_enum)]
+    pub class: Option<ClassArg>,
     /// Tracker configuration (TOML); defaults apply to every key it leaves out.
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -280,16 +294,55 @@ pub fn run(cli: Cli, stdout: &mut impl Write, stderr: &mut impl Write) -> Result
         }
         Command::Replay(args) => {
             use std::io::IsTerminal;
-            let (ReplayFormatArg::Occupancy, TrackerArg::Occupancy) = (args.format, args.tracker);
-            let config = replay::ReplayConfig {
-                input: args.input.clone(),
-                output: args.output.clone(),
-                uncertainty: args.uncertainty.clone(),
-                config: args.config.clone(),
-                seed: args.seed,
-                progress: std::io::stderr().is_terminal(),
+            let progress = std::io::stderr().is_terminal();
+            let report = match (args.format, args.tracker) {
+                (ReplayFormatArg::Occupancy, TrackerArg::Occupancy) => {
+                    if args.class.is_some() {
+                        bail!("--class applies to --format kitti");
+                    }
+                    replay::run(&replay::ReplayConfig {
+                        input: args.input.clone(),
+                        output: args.output.clone(),
+                        uncertainty: args.uncertainty.clone(),
+                        config: args.config.clone(),
+                        seed: args.seed,
+                        progress,
+                    })?
+                }
+                (ReplayFormatArg::Mot | ReplayFormatArg::Kitti, TrackerArg::Particle | TrackerArg::Baseline) => {
+                    if args.uncertainty.is_some() {
+                        bail!("--uncertainty applies to --tracker occupancy");
+                    }
+                    let format = match args.format {
+                        ReplayFormatArg::Kitti => DataFormat::Kitti,
+                        _ => DataFormat::Mot,
+                    };
+                    let class = match (format, args.class) {
+                        (DataFormat::Mot, None | Some(ClassArg::Pedestrian)) => KittiClass::Pedestrian,
+                        (DataFormat::Mot, Some(other)) => {
+                            bail!("--class {other:?} is not available for --format mot: MOTChallenge detections are pedestrians")
+                        }
+                        (DataFormat::Kitti, None | Some(ClassArg::Car)) => KittiClass::Car,
+                        (DataFormat::Kitti, Some(ClassArg::Pedestrian)) => KittiClass::Pedestrian,
+                        (DataFormat::Kitti, Some(ClassArg::Cyclist)) => KittiClass::Cyclist,
+                    };
+                    replay_boxes::run(&replay_boxes::BoxReplayConfig {
+                        input: args.input.clone(),
+                        format,
+                        class,
+                        variant: if args.tracker == TrackerArg::Particle { Variant::Particle } else { Variant::Baseline },
+                        config: args.config.clone(),
+                        seed: args.seed,
+                        output: args.output.clone(),
+                        progress,
+                    })?
+                }
+                (format, tracker) => bail!(
+                    "--tracker {} does not read --format {}: occupancy maps go to the occupancy tracker, detections to particle or baseline",
+                    tracker.to_possible_value().map(|v| v.get_name().to_owned()).unwrap_or_default(),
+                    format.to_possible_value().map(|v| v.get_name().to_owned()).unwrap_or_default()
+                ),
             };
-            let report = replay::run(&config)?;
             emit(stdout, args.json, &report, report.table())
         }
         Command::Synth { command } => synth::run(&command, stdout),

@@ -84,7 +84,7 @@ pub struct ReplayReport {
     pub total: ReplayFigures,
 }
 
-fn figures(
+pub(crate) fn figures(
     name: String,
     frames: usize,
     total: Duration,
@@ -154,7 +154,7 @@ fn sequences(input: &Path) -> Result<Vec<(String, PathBuf)>, ReplayError> {
 
 /// A per-sequence seed: the run's seed mixed with the sequence name (FNV-1a), so a sequence's
 /// tracks do not depend on which other sequences are replayed with it.
-fn sequence_seed(seed: u64, name: &str) -> u64 {
+pub(crate) fn sequence_seed(seed: u64, name: &str) -> u64 {
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
     for b in name.bytes() {
         h ^= u64::from(b);

@@ -11,4 +11,5 @@ pub mod calibration;
 pub mod geometry;
 pub mod matrix;
 pub mod occupancy;
+pub mod particle;
 pub mod rng;

@@ -40,6 +40,11 @@ pub enum ConfigFileError {
 #[serde(deny_unknown_fields)]
 struct File {
     occupancy: Option<OccupancySection>,
+    /// Particle-mode sections are checked by `formats::particle`.
+    #[allow(dead_code)]
+    particle: Option<toml::Value>,
+    #[allow(dead_code)]
+    baseline: Option<toml::Value>,
 }
 
 #[derive(Debug, Default, Deserialize)]

@@ -222,7 +222,7 @@ pub fn pair_sequences(
 }
 
 /// Files of the other side in a directory, by sequence name.
-fn side_sequences(
+pub fn side_sequences(
     dir: &Path,
     format: DataFormat,
     side: Side,

@@ -10,6 +10,7 @@ pub mod kitti;
 pub mod layout;
 pub mod mot;
 pub mod occupancy;
+pub mod particle;
 
 use std::fmt;
 use std::path::{Path, PathBuf};

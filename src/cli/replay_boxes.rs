@@ -1,0 +1,206 @@
+//! `tracker replay --format kitti|mot --tracker particle|baseline`: the particle tracker over
+//! recorded detector output.
+//!
+//! KITTI: `--input` is a PointRCNN CSV or a folder of them (`<seq>.txt`); the boxes of the chosen
+//! class are tracked; output frame = KITTI frame + 1. MOTChallenge: `--input` is a `det.txt`, a
+//! folder of `<seq>/det/det.txt` or of `<seq>.txt`; frames stay as they are. A sequence's
+//! `seqinfo.ini` (MOTChallenge), when present, gives its frame rate and image size; otherwise the
+//! config's `frame_interval_s` and `image_*_px` apply.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use indicatif::{ProgressBar, ProgressStyle};
+use thiserror::Error;
+
+use super::replay::{figures, sequence_seed, ReplayReport};
+use crate::core::particle::tracker::{Detection, Frame, IdSource, InputError, ParticleTracker};
+use crate::core::rng::Rng;
+use crate::formats::kitti::{self, KittiClass};
+use crate::formats::layout::{self, DataFormat, LayoutError, Side};
+use crate::formats::mot::{self, MotTrackBox};
+use crate::formats::particle::{self, ParticleFileError, ParticleSettings, Variant};
+use crate::formats::FormatError;
+
+/// A validated box replay.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BoxReplayConfig {
+    pub input: PathBuf,
+    pub format: DataFormat,
+    /// KITTI class to track (MOTChallenge: pedestrians, whatever is given).
+    pub class: KittiClass,
+    pub variant: Variant,
+    pub config: Option<PathBuf>,
+    pub seed: u64,
+    pub output: PathBuf,
+    pub progress: bool,
+}
+
+#[derive(Debug, Error)]
+pub enum BoxReplayError {
+    #[error(transparent)]
+    Config(#[from] ParticleFileError),
+    #[error(transparent)]
+    Tracker(#[from] crate::core::particle::tracker::ConfigError),
+    #[error(transparent)]
+    Layout(#[from] LayoutError),
+    #[error(transparent)]
+    Format(#[from] FormatError),
+    #[error("{} holds no detection files", .0.display())]
+    NoSequences(PathBuf),
+    #[error("{}, frame {frame}: {source}", path.display())]
+    Input {
+        path: PathBuf,
+        frame: u32,
+        #[source]
+        source: InputError,
+    },
+    #[error("cannot write {}: {source}", path.display())]
+    Write {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// Detection files under `input`, by sequence name.
+fn sequences(input: &Path, format: DataFormat) -> Result<BTreeMap<String, PathBuf>, BoxReplayError> {
+    if input.is_file() {
+        let stem = input.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        // `<seq>/det/det.txt` is named by its sequence folder.
+        let name = match (stem.as_str(), input.parent().and_then(Path::parent)) {
+            ("det", Some(seq)) if input.parent().and_then(Path::file_name).is_some_and(|d| d == "det") => seq
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or(stem),
+            _ => stem,
+        };
+        return Ok(BTreeMap::from([(name, input.to_path_buf())]));
+    }
+    let found = layout::side_sequences(input, format, Side::Detections)?;
+    if found.is_empty() {
+        return Err(BoxReplayError::NoSequences(input.to_path_buf()));
+    }
+    Ok(found)
+}
+
+/// `seqinfo.ini` next to a MOTChallenge `det/det.txt`: frame interval and image size.
+fn seqinfo(det: &Path) -> Option<(f64, f64, f64)> {
+    let ini = det.parent()?.parent()?.join("seqinfo.ini");
+    let text = std::fs::read_to_string(ini).ok()?;
+    let get = |key: &str| {
+        text.lines().find_map(|l| {
+            let (k, v) = l.split_once('=')?;
+            (k.trim().eq_ignore_ascii_case(key)).then(|| v.trim().parse::<f64>().ok()).flatten()
+        })
+    };
+    let rate = get("frameRate")?;
+    Some((1.0 / rate, get("imWidth")?, get("imHeight")?))
+}
+
+/// Frames of one sequence: (output frame number, detections), frame numbers ascending with no
+/// gaps from the first output frame (1) to the last detection.
+fn read_frames(path: &Path, format: DataFormat, class: KittiClass) -> Result<Vec<(u32, Vec<Detection>)>, BoxReplayError> {
+    let mut by_frame: BTreeMap<u32, Vec<Detection>> = BTreeMap::new();
+    match format {
+        DataFormat::Kitti => {
+            for d in kitti::read_detections(path)? {
+                if d.class == class {
+                    by_frame.entry(d.frame + 1).or_default().push(Detection {
+                        bbox: d.bbox.to_xywh(),
+                        score: d.score,
+                        variance_px2: None,
+                    });
+                }
+            }
+        }
+        DataFormat::Mot => {
+            for d in mot::read_detections(path)? {
+                by_frame.entry(d.frame).or_default().push(Detection {
+                    bbox: d.bbox,
+                    score: d.score,
+                    variance_px2: None,
+                });
+            }
+        }
+    }
+    let last = by_frame.keys().next_back().copied().unwrap_or(0);
+    Ok((1..=last).map(|f| (f, by_frame.remove(&f).unwrap_or_default())).collect())
+}
+
+pub fn run(config: &BoxReplayConfig) -> Result<ReplayReport, BoxReplayError> {
+    let base: ParticleSettings = match &config.config {
+        Some(path) => particle::read(path, config.variant)?,
+        None => particle::defaults(config.variant),
+    };
+    let seqs = sequences(&config.input, config.format)?;
+    let write_error = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| BoxReplayError::Write { path, source }
+    };
+    std::fs::create_dir_all(&config.output).map_err(write_error(&config.output))?;
+    let mut report = Vec::new();
+    let (mut all_frames, mut all_total, mut all_tracker, mut all_boxes) = (0, Duration::ZERO, Duration::ZERO, 0);
+    for (name, path) in seqs {
+        let started = Instant::now();
+        let frames = read_frames(&path, config.format, config.class)?;
+        let mut settings = base.clone();
+        if let (DataFormat::Mot, Some((interval, w, h))) = (config.format, seqinfo(&path)) {
+            settings.frame_interval_s = interval;
+            settings.image_width_px = w;
+            settings.image_height_px = h;
+        }
+        let progress = if config.progress {
+            ProgressBar::new(frames.len() as u64)
+        } else {
+            ProgressBar::hidden()
+        };
+        progress.set_style(
+            ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} frames {per_sec} eta {eta}")
+                .expect("static template")
+                .progress_chars("=> "),
+        );
+        progress.set_prefix(name.clone());
+        let mut tracker = ParticleTracker::new(settings.tracker.clone(), settings.image_width_px, settings.image_height_px)?;
+        let mut rng = Rng::seed_from_u64(sequence_seed(config.seed, &name));
+        let mut ids = IdSource::new();
+        let mut boxes = Vec::new();
+        let mut tracking = Duration::ZERO;
+        for (frame, detections) in &frames {
+            let t = Instant::now();
+            let out = tracker
+                .step(settings.frame_interval_s, Frame::Boxes(detections), &mut rng, &mut ids)
+                .map_err(|source| BoxReplayError::Input {
+                    path: path.clone(),
+                    frame: *frame,
+                    source,
+                })?;
+            tracking += t.elapsed();
+            for track in out {
+                boxes.push(MotTrackBox {
+                    frame: *frame,
+                    id: track.id,
+                    bbox: track.bbox,
+                    score: track.existence,
+                });
+            }
+            progress.inc(1);
+        }
+        progress.finish_and_clear();
+        let out_path = config.output.join(format!("{name}.txt"));
+        let mut text = Vec::new();
+        mot::write_results(&mut text, &boxes).map_err(write_error(&out_path))?;
+        std::fs::write(&out_path, text).map_err(write_error(&out_path))?;
+        let total = started.elapsed();
+        all_frames += frames.len();
+        all_total += total;
+        all_tracker += tracking;
+        all_boxes += boxes.len();
+        report.push(figures(name, frames.len(), total, tracking, boxes.len()));
+    }
+    Ok(ReplayReport {
+        sequences: report,
+        total: figures("TOTAL".into(), all_frames, all_total, all_tracker, all_boxes),
+    })
+}

@@ -1,0 +1,471 @@
+//! Gated object–detection pairs, their clusters, and per-particle association sums with a
+//! sample of the association.
+//!
+//! A [`PairTable`] is built once per frame for every prior bin and detection pass: the log
+//! single-object likelihood of every gated pair and the connected components of the pair graph.
+//! A particle holds a subset of the bin's objects (the survivors) and a subset of the pass's
+//! detections (its set Z_i); its association sum factorises over the table's clusters, because a
+//! particle's own clusters only split the table's. Each cluster's restricted sum is exact (a
+//! dynamic programme over the subsets of its smaller side) up to [`EXACT_LIMIT`] members on that
+//! side; beyond, the sum is the lower bound of [`crate::core::association`] and the sample is the
+//! best assignment (counted in [`ClusterSolver::approximate`]).
+//!
+//! Ratios are handled in linear space with `log r` clamped to [−700, [`MAX_LOG_RATIO`]] so that a
+//! product over at most [`EXACT_LIMIT`] pairs cannot overflow; a ratio of e^50 is decisive anyway.
+
+use crate::core::assignment::AssignmentSolver;
+use crate::core::association::AssociationSolver;
+
+pub use crate::core::association::EXACT_LIMIT;
+
+/// Largest `log r` used; larger values are clamped (see the module docs).
+pub const MAX_LOG_RATIO: f64 = 50.0;
+
+/// No detection: the object was missed (or, for a detection, it is clutter or a birth).
+pub const NONE: u32 = u32::MAX;
+
+/// Cost of a pair the best-assignment fallback must not use (finite, so the solver stays feasible).
+const FORBIDDEN: f64 = 1e18;
+
+/// Bit set over objects or detections of one frame (at most [`MAX_MEMBERS`]).
+pub type Mask = u128;
+
+/// Most objects of one bin, and most detections of one pass, a frame can hold.
+pub const MAX_MEMBERS: usize = 128;
+
+#[derive(Clone, Debug, Default)]
+struct Cluster {
+    objects: Vec<u32>,
+    detections: Vec<u32>,
+    object_mask: Mask,
+    detection_mask: Mask,
+}
+
+/// The gated pairs of one prior bin and one detection pass.
+#[derive(Clone, Debug, Default)]
+pub struct PairTable {
+    objects: usize,
+    detections: usize,
+    /// Row-major `objects × detections`: the pair's `log g` term, `-inf` outside the gate.
+    log_pair: Vec<f64>,
+    clusters: Vec<Cluster>,
+}
+
+impl PairTable {
+    /// Rebuilds the table from `log_pair` (row-major `objects × detections`, `-inf` = gated out).
+    pub fn rebuild(&mut self, objects: usize, detections: usize, fill: impl FnMut(usize, usize) -> f64) {
+        assert!(objects <= MAX_MEMBERS && detections <= MAX_MEMBERS);
+        self.objects = objects;
+        self.detections = detections;
+        self.log_pair.clear();
+        let mut fill = fill;
+        for i in 0..objects {
+            for j in 0..detections {
+                self.log_pair.push(fill(i, j));
+            }
+        }
+        // Union-find over objects then detections.
+        let mut parent: Vec<usize> = (0..objects + detections).collect();
+        fn find(parent: &mut [usize], mut i: usize) -> usize {
+            while parent[i] != i {
+                parent[i] = parent[parent[i]];
+                i = parent[i];
+            }
+            i
+        }
+        for i in 0..objects {
+            for j in 0..detections {
+                if self.log_pair[i * detections + j] > f64::NEG_INFINITY {
+                    let (a, b) = (find(&mut parent, i), find(&mut parent, objects + j));
+                    if a != b {
+                        parent[a.max(b)] = a.min(b);
+                    }
+                }
+            }
+        }
+        for c in &mut self.clusters {
+            c.objects.clear();
+            c.detections.clear();
+            c.object_mask = 0;
+            c.detection_mask = 0;
+        }
+        let mut used = 0;
+        let mut slot_of_root = vec![usize::MAX; objects + detections];
+        for node in 0..objects + detections {
+            let root = find(&mut parent, node);
+            let is_pair_member = if node < objects {
+                (0..detections).any(|j| self.log_pair[node * detections + j] > f64::NEG_INFINITY)
+            } else {
+                (0..objects).any(|i| self.log_pair[i * detections + node - objects] > f64::NEG_INFINITY)
+            };
+            if !is_pair_member {
+                continue; // a singleton contributes a factor of 1
+            }
+            if slot_of_root[root] == usize::MAX {
+                slot_of_root[root] = used;
+                if self.clusters.len() == used {
+                    self.clusters.push(Cluster::default());
+                }
+                used += 1;
+            }
+            let c = &mut self.clusters[slot_of_root[root]];
+            if node < objects {
+                c.objects.push(node as u32);
+                c.object_mask |= 1 << node;
+            } else {
+                c.detections.push((node - objects) as u32);
+                c.detection_mask |= 1 << (node - objects);
+            }
+        }
+        self.clusters.truncate(used);
+    }
+
+    pub fn log_pair(&self, object: usize, detection: usize) -> f64 {
+        self.log_pair[object * self.detections + detection]
+    }
+
+    pub fn clusters(&self) -> usize {
+        self.clusters.len()
+    }
+}
+
+/// One cluster's restricted problem, in the solver's scratch.
+#[derive(Debug, Default)]
+pub struct ClusterSolver {
+    rows: Vec<u32>,
+    cols: Vec<u32>,
+    ratio: Vec<f64>,
+    table: Vec<f64>,
+    assignment: AssignmentSolver,
+    association: AssociationSolver,
+    log_r: Vec<f64>,
+    pairs: Vec<(usize, usize)>,
+    /// Cluster problems too large to sum exactly, since creation.
+    pub approximate: u64,
+}
+
+fn bits(mask: Mask, members: &[u32]) -> impl Iterator<Item = u32> + '_ {
+    members.iter().copied().filter(move |&m| mask >> m & 1 == 1)
+}
+
+impl ClusterSolver {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// `log Σ_θ Π r_ij` over the objects in `alive` and the detections in `included`, with
+    /// `log r_ij = log_pair + offset`. With `sample`, also draws θ with probability ∝ Π r_ij
+    /// (using `uniform`, one draw in [0, 1) per decision) and writes, for every alive object,
+    /// its detection (or [`NONE`]) into `assigned[object]`.
+    pub fn log_sum(
+        &mut self,
+        table: &PairTable,
+        alive: Mask,
+        included: Mask,
+        offset: f64,
+        mut sample: Option<(&mut dyn FnMut() -> f64, &mut [u32])>,
+    ) -> f64 {
+        let mut total = 0.0;
+        for c in &table.clusters {
+            let (a, z) = (alive & c.object_mask, included & c.detection_mask);
+            if a == 0 || z == 0 {
+                continue;
+            }
+            self.rows.clear();
+            self.rows.extend(bits(a, &c.objects));
+            self.cols.clear();
+            self.cols.extend(bits(z, &c.detections));
+            // The smaller side is enumerated by subsets; the larger is walked in order.
+            let transposed = self.rows.len() < self.cols.len();
+            let (large, small) = if transposed {
+                (&self.cols, &self.rows)
+            } else {
+                (&self.rows, &self.cols)
+            };
+            let (l, s) = (large.len(), small.len());
+            self.ratio.clear();
+            for &x in large.iter() {
+                for &y in small.iter() {
+                    let (i, j) = if transposed { (y, x) } else { (x, y) };
+                    let v = table.log_pair(i as usize, j as usize) + offset;
+                    self.ratio.push(if v > f64::NEG_INFINITY {
+                        v.clamp(-700.0, MAX_LOG_RATIO).exp()
+                    } else {
+                        0.0
+                    });
+                }
+            }
+            if s == 1 {
+                let sum: f64 = 1.0 + self.ratio.iter().sum::<f64>();
+                total += sum.ln();
+                if let Some((uniform, assigned)) = sample.as_mut() {
+                    let mut u = uniform() * sum - 1.0;
+                    let mut chosen = None;
+                    if u >= 0.0 {
+                        for (k, &r) in self.ratio.iter().enumerate() {
+                            u -= r;
+                            if u < 0.0 {
+                                chosen = Some(k);
+                                break;
+                            }
+                        }
+                        chosen = chosen.or(Some(l - 1));
+                    }
+                    let (large, small) = if transposed {
+                        (&self.cols, &self.rows)
+                    } else {
+                        (&self.rows, &self.cols)
+                    };
+                    for (k, &x) in large.iter().enumerate() {
+                        if !transposed {
+                            assigned[x as usize] = if chosen == Some(k) { small[0] } else { NONE };
+                        } else if chosen == Some(k) {
+                            assigned[small[0] as usize] = x;
+                        }
+                    }
+                    if transposed && chosen.is_none() {
+                        assigned[small[0] as usize] = NONE;
+                    }
+                }
+                continue;
+            }
+            if s > EXACT_LIMIT {
+                total += self.approximate_part(table, offset, transposed, sample.as_mut().map(|(_, a)| &mut **a));
+                continue;
+            }
+            // f_k(U): sum over matchings of large members k.. using small members outside U.
+            let subsets = 1usize << s;
+            self.table.clear();
+            self.table.resize((l + 1) * subsets, 0.0);
+            for u in 0..subsets {
+                self.table[l * subsets + u] = 1.0;
+            }
+            for k in (0..l).rev() {
+                for u in 0..subsets {
+                    let mut v = self.table[(k + 1) * subsets + u];
+                    for t in 0..s {
+                        if u >> t & 1 == 0 {
+                            v += self.ratio[k * s + t] * self.table[(k + 1) * subsets + (u | 1 << t)];
+                        }
+                    }
+                    self.table[k * subsets + u] = v;
+                }
+            }
+            let sum = self.table[0];
+            total += sum.ln();
+            if let Some((uniform, assigned)) = sample.as_mut() {
+                let (large, small) = if transposed {
+                    (&self.cols, &self.rows)
+                } else {
+                    (&self.rows, &self.cols)
+                };
+                if transposed {
+                    for &y in small.iter() {
+                        assigned[y as usize] = NONE;
+                    }
+                }
+                let mut used = 0usize;
+                for (k, &x) in large.iter().enumerate() {
+                    let here = self.table[k * subsets + used];
+                    let mut u = uniform() * here - self.table[(k + 1) * subsets + used];
+                    let mut chosen = NONE;
+                    if u >= 0.0 {
+                        for t in 0..s {
+                            if used >> t & 1 == 0 {
+                                let mass = self.ratio[k * s + t] * self.table[(k + 1) * subsets + (used | 1 << t)];
+                                if mass > 0.0 {
+                                    chosen = t as u32;
+                                    u -= mass;
+                                    if u < 0.0 {
+                                        break;
+                                    }
+                                }
+                            }
+                        }
+                    }
+                    if chosen != NONE {
+                        used |= 1 << chosen;
+                        let y = small[chosen as usize];
+                        if transposed {
+                            assigned[y as usize] = x;
+                        } else {
+                            assigned[x as usize] = y;
+                        }
+                    } else if !transposed {
+                        assigned[x as usize] = NONE;
+                    }
+                }
+            }
+        }
+        total
+    }
+
+    /// A cluster beyond the exact limit: the association module's lower bound, and the best
+    /// assignment as the sample.
+    fn approximate_part(&mut self, table: &PairTable, offset: f64, _transposed: bool, assigned: Option<&mut [u32]>) -> f64 {
+        self.approximate += 1;
+        let (n, m) = (self.rows.len(), self.cols.len());
+        self.log_r.clear();
+        for &i in &self.rows {
+            for &j in &self.cols {
+                let v = table.log_pair(i as usize, j as usize) + offset;
+                self.log_r.push(if v > f64::NEG_INFINITY { v.min(MAX_LOG_RATIO) } else { v });
+            }
+        }
+        let sum = self.association.log_sum(n, m, &self.log_r).log_sum;
+        if let Some(assigned) = assigned {
+            // Best assignment: maximise Σ log r over pairs with log r > 0 (a pair below 0 is
+            // worse than leaving both unmatched). Columns n..n+m of the cost are "unmatched".
+            let width = m + n;
+            let mut cost = vec![0.0; n * width];
+            for r in 0..n {
+                for c in 0..width {
+                    cost[r * width + c] = if c < m {
+                        let v = self.log_r[r * m + c];
+                        if v > 0.0 {
+                            -v
+                        } else {
+                            FORBIDDEN
+                        }
+                    } else if c - m == r {
+                        0.0
+                    } else {
+                        FORBIDDEN
+                    };
+                }
+            }
+            for &i in &self.rows {
+                assigned[i as usize] = NONE;
+            }
+            // Every row can stay unmatched at cost 0, so a complete assignment always exists.
+            if self.assignment.solve(n, width, &cost, &mut self.pairs).is_ok() {
+                for &(r, c) in &self.pairs {
+                    if c < m && cost[r * width + c] < FORBIDDEN {
+                        assigned[self.rows[r] as usize] = self.cols[c];
+                    }
+                }
+            }
+        }
+        sum
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::rng::Rng;
+
+    /// Brute force: every one-to-one partial matching of the alive objects to the included
+    /// detections, with its product of ratios.
+    fn matchings(rows: &[usize], cols: &[usize], r: &dyn Fn(usize, usize) -> f64) -> Vec<(Vec<(usize, usize)>, f64)> {
+        fn go(k: usize, rows: &[usize], cols: &[usize], used: &mut Vec<bool>, pairs: &mut Vec<(usize, usize)>, weight: f64, r: &dyn Fn(usize, usize) -> f64, out: &mut Vec<(Vec<(usize, usize)>, f64)>) {
+            if k == rows.len() {
+                out.push((pairs.clone(), weight));
+                return;
+            }
+            go(k + 1, rows, cols, used, pairs, weight, r, out);
+            for (c, &j) in cols.iter().enumerate() {
+                if !used[c] {
+                    let v = r(rows[k], j);
+                    if v > 0.0 {
+                        used[c] = true;
+                        pairs.push((rows[k], j));
+                        go(k + 1, rows, cols, used, pairs, weight * v, r, out);
+                        pairs.pop();
+                        used[c] = false;
+                    }
+                }
+            }
+        }
+        let mut out = Vec::new();
+        go(0, rows, cols, &mut vec![false; cols.len()], &mut Vec::new(), 1.0, r, &mut out);
+        out
+    }
+
+    fn random_table(rng: &mut Rng, objects: usize, detections: usize, gate: f64) -> PairTable {
+        let mut values = vec![f64::NEG_INFINITY; objects * detections];
+        for v in &mut values {
+            if rng.chance(gate) {
+                *v = rng.uniform_in(-3.0, 3.0);
+            }
+        }
+        let mut table = PairTable::default();
+        table.rebuild(objects, detections, |i, j| values[i * detections + j]);
+        table
+    }
+
+    fn members(mask: Mask, n: usize) -> Vec<usize> {
+        (0..n).filter(|&k| mask >> k & 1 == 1).collect()
+    }
+
+    #[test]
+    fn restricted_sums_match_brute_force_enumeration() {
+        let mut rng = Rng::seed_from_u64(7);
+        let mut solver = ClusterSolver::new();
+        for case in 0..300 {
+            let objects = 1 + rng.below(6) as usize;
+            let detections = 1 + rng.below(6) as usize;
+            let table = random_table(&mut rng, objects, detections, 0.6);
+            let alive = (rng.next_u64() as Mask) & ((1 << objects) - 1);
+            let included = (rng.next_u64() as Mask) & ((1 << detections) - 1);
+            let offset = rng.uniform_in(-1.0, 1.0);
+            let got = solver.log_sum(&table, alive, included, offset, None);
+            let r = |i: usize, j: usize| {
+                let v = table.log_pair(i, j);
+                if v > f64::NEG_INFINITY { (v + offset).exp() } else { 0.0 }
+            };
+            let expected: f64 = matchings(&members(alive, objects), &members(included, detections), &r)
+                .iter()
+                .map(|(_, w)| w)
+                .sum();
+            assert!((got - expected.ln()).abs() < 1e-9 * (1.0 + expected.ln().abs()), "case {case}: {got} vs {}", expected.ln());
+        }
+    }
+
+    #[test]
+    fn sampled_associations_follow_their_probabilities() {
+        let mut rng = Rng::seed_from_u64(11);
+        let mut solver = ClusterSolver::new();
+        for case in 0..12 {
+            let objects = 1 + rng.below(4) as usize;
+            let detections = 1 + rng.below(4) as usize;
+            let table = random_table(&mut rng, objects, detections, 0.8);
+            let alive: Mask = (1 << objects) - 1;
+            let included: Mask = (1 << detections) - 1;
+            let r = |i: usize, j: usize| {
+                let v = table.log_pair(i, j);
+                if v > f64::NEG_INFINITY { v.exp() } else { 0.0 }
+            };
+            let all = matchings(&members(alive, objects), &members(included, detections), &r);
+            let total: f64 = all.iter().map(|(_, w)| w).sum();
+            let draws = 20_000;
+            let mut counts = vec![0usize; all.len()];
+            let mut assigned = vec![NONE; objects];
+            let mut draw_rng = Rng::seed_from_u64(case);
+            for _ in 0..draws {
+                let mut uniform = || draw_rng.uniform();
+                solver.log_sum(&table, alive, included, 0.0, Some((&mut uniform, &mut assigned)));
+                let mut pairs: Vec<(usize, usize)> = (0..objects)
+                    .filter(|&i| assigned[i] != NONE)
+                    .map(|i| (i, assigned[i] as usize))
+                    .collect();
+                pairs.sort();
+                let k = all
+                    .iter()
+                    .position(|(p, _)| {
+                        let mut p = p.clone();
+                        p.sort();
+                        p == pairs
+                    })
+                    .unwrap_or_else(|| panic!("case {case}: sampled {pairs:?} is not a gated matching"));
+                counts[k] += 1;
+            }
+            for (k, (_, w)) in all.iter().enumerate() {
+                let p = w / total;
+                let seen = counts[k] as f64 / draws as f64;
+                let sd = (p * (1.0 - p) / draws as f64).sqrt();
+                assert!((seen - p).abs() < 5.0 * sd + 1e-3, "case {case}: matching {k} p {p} seen {seen}");
+            }
+        }
+    }
+}

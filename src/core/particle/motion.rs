@@ -1,0 +1,284 @@
+//! The per-object model of particle mode: a box `[cx, cy, w, h]` and its rates, each coordinate
+//! an independent constant-velocity axis `[position, rate]` with a 2 × 2 covariance.
+//!
+//! Units: the measurement space is normalised so that every particle weight uses the same unit
+//! (`../shared/docs/ALGORITHMS.md`, step 4): x-like coordinates (`cx`, `w`) in image widths,
+//! y-like ones (`cy`, `h`) in image heights, rates per second. The space of boxes with centre in
+//! the image and size up to the image is then the unit 4-cube, so a uniform clutter density is 1
+//! and κ is the expected clutter count per frame.
+//!
+//! Axes are independent: the process noise of an axis scales with the box's extent along it
+//! (white-noise acceleration, spectral density `(σ_a · size)²`), and a detector's box covariance
+//! enters through its diagonal (the off-diagonal terms are dropped). Four scalar Kalman filters
+//! are exact for this model and four times cheaper than one 8-state filter.
+
+/// One `[position, rate]` axis: mean and covariance `[[pp, pv], [pv, vv]]`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Axis {
+    pub position: f64,
+    pub rate: f64,
+    pub pp: f64,
+    pub pv: f64,
+    pub vv: f64,
+}
+
+impl Axis {
+    /// Constant-velocity prediction over `dt_s` with acceleration spectral density `q`.
+    #[inline]
+    pub fn predict(&mut self, dt_s: f64, q: f64) {
+        let dt2 = dt_s * dt_s;
+        self.position += self.rate * dt_s;
+        self.pp += 2.0 * dt_s * self.pv + dt2 * self.vv + q * dt2 * dt_s / 3.0;
+        self.pv += dt_s * self.vv + q * dt2 / 2.0;
+        self.vv += q * dt_s;
+    }
+
+    /// Innovation `z − position` and its variance for a measurement of variance `r`.
+    #[inline]
+    pub fn innovation(&self, z: f64, r: f64) -> (f64, f64) {
+        (z - self.position, self.pp + r)
+    }
+
+    /// Kalman update with a position measurement `z` of variance `r`.
+    #[inline]
+    pub fn update(&mut self, z: f64, r: f64) {
+        let (y, s) = self.innovation(z, r);
+        let k_p = self.pp / s;
+        let k_v = self.pv / s;
+        self.position += k_p * y;
+        self.rate += k_v * y;
+        let (pp, pv, vv) = (self.pp, self.pv, self.vv);
+        self.pp = pp - k_p * pp;
+        self.pv = pv - k_p * pv;
+        self.vv = vv - k_v * pv;
+    }
+}
+
+/// Axis order of a [`BoxState`] and of [`Measurement::variance`].
+pub const CX: usize = 0;
+pub const CY: usize = 1;
+pub const W: usize = 2;
+pub const H: usize = 3;
+
+/// An object's Gaussian: four independent axes, normalised units (see the module docs).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BoxState {
+    pub axes: [Axis; 4],
+}
+
+/// A detection in normalised units: centre and size, and the variance of each coordinate.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Measurement {
+    pub z: [f64; 4],
+    pub variance: [f64; 4],
+}
+
+/// `ln(2π)`.
+const LN_2PI: f64 = 1.837_877_066_409_345_5;
+
+impl BoxState {
+    /// A new object at a measurement: position as measured (its variance the measurement's),
+    /// rates zero with standard deviation `rate_std_fraction` × size per second.
+    pub fn born(m: &Measurement, rate_std_fraction: f64) -> Self {
+        let size = [m.z[W], m.z[H], m.z[W], m.z[H]];
+        let mut axes = [Axis {
+            position: 0.0,
+            rate: 0.0,
+            pp: 0.0,
+            pv: 0.0,
+            vv: 0.0,
+        }; 4];
+        for (a, axis) in axes.iter_mut().enumerate() {
+            let rate_std = rate_std_fraction * size[a];
+            *axis = Axis {
+                position: m.z[a],
+                rate: 0.0,
+                pp: m.variance[a],
+                pv: 0.0,
+                vv: rate_std * rate_std,
+            };
+        }
+        BoxState { axes }
+    }
+
+    /// Constant-velocity prediction; the acceleration noise of an axis is
+    /// `(acceleration_fraction × extent)²` with the extent along it (width for `cx`, `w`).
+    pub fn predict(&mut self, dt_s: f64, acceleration_fraction: [f64; 2], min_size: [f64; 2]) {
+        let (w, h) = (self.axes[W].position, self.axes[H].position);
+        let extent = [w, h, w, h];
+        for (a, axis) in self.axes.iter_mut().enumerate() {
+            let sigma = acceleration_fraction[a / 2] * extent[a];
+            axis.predict(dt_s, sigma * sigma);
+        }
+        self.axes[W].position = self.axes[W].position.max(min_size[0]);
+        self.axes[H].position = self.axes[H].position.max(min_size[1]);
+    }
+
+    /// Squared Mahalanobis distance and `log N(z; Hx, S)` of a measurement.
+    #[inline]
+    pub fn log_likelihood(&self, m: &Measurement) -> (f64, f64) {
+        let mut d2 = 0.0;
+        let mut log_det = 0.0;
+        for a in 0..4 {
+            let (y, s) = self.axes[a].innovation(m.z[a], m.variance[a]);
+            d2 += y * y / s;
+            log_det += s.ln();
+        }
+        (d2, -0.5 * (d2 + log_det + 4.0 * LN_2PI))
+    }
+
+    pub fn update(&mut self, m: &Measurement) {
+        for a in 0..4 {
+            self.axes[a].update(m.z[a], m.variance[a]);
+        }
+    }
+}
+
+/// Weighted moments of Gaussians (a mixture's mean and covariance, per axis).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Moments {
+    pub weight: f64,
+    /// Σ w·mean, per axis `[position, rate]`.
+    sum: [[f64; 2]; 4],
+    /// Σ w·(cov + mean meanᵀ), per axis `[pp, pv, vv]`.
+    second: [[f64; 3]; 4],
+}
+
+impl Moments {
+    pub fn add(&mut self, weight: f64, state: &BoxState) {
+        self.weight += weight;
+        for (a, axis) in state.axes.iter().enumerate() {
+            let (p, v) = (axis.position, axis.rate);
+            self.sum[a][0] += weight * p;
+            self.sum[a][1] += weight * v;
+            self.second[a][0] += weight * (axis.pp + p * p);
+            self.second[a][1] += weight * (axis.pv + p * v);
+            self.second[a][2] += weight * (axis.vv + v * v);
+        }
+    }
+
+    /// The moment-matched Gaussian (`None` without weight).
+    pub fn gaussian(&self) -> Option<BoxState> {
+        if self.weight <= 0.0 || !self.weight.is_finite() {
+            return None;
+        }
+        let w = self.weight;
+        let mut axes = [Axis {
+            position: 0.0,
+            rate: 0.0,
+            pp: 0.0,
+            pv: 0.0,
+            vv: 0.0,
+        }; 4];
+        for (a, axis) in axes.iter_mut().enumerate() {
+            let p = self.sum[a][0] / w;
+            let v = self.sum[a][1] / w;
+            // Rounding can leave a tiny negative variance when every member is the same.
+            let pp = (self.second[a][0] / w - p * p).max(0.0);
+            let vv = (self.second[a][2] / w - v * v).max(0.0);
+            let limit = (pp * vv).sqrt();
+            let pv = (self.second[a][1] / w - p * v).clamp(-limit, limit);
+            *axis = Axis {
+                position: p,
+                rate: v,
+                pp,
+                pv,
+                vv,
+            };
+        }
+        Some(BoxState { axes })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn axis(position: f64, rate: f64) -> Axis {
+        Axis {
+            position,
+            rate,
+            pp: 0.01,
+            pv: 0.0,
+            vv: 0.04,
+        }
+    }
+
+    #[test]
+    fn prediction_moves_by_the_rate_and_grows_the_covariance() {
+        let mut a = axis(0.5, 0.2);
+        a.predict(0.1, 1.0);
+        assert!((a.position - 0.52).abs() < 1e-12);
+        // pp = 0.01 + 0.01·0.04 + 1·0.001/3
+        assert!((a.pp - (0.01 + 0.0004 + 0.001 / 3.0)).abs() < 1e-12);
+        assert!((a.pv - (0.004 + 0.005)).abs() < 1e-12);
+        assert!((a.vv - 0.14).abs() < 1e-12);
+    }
+
+    #[test]
+    fn update_agrees_with_the_matrix_kalman_filter() {
+        let mut a = Axis {
+            position: 1.0,
+            rate: -0.5,
+            pp: 0.3,
+            pv: 0.1,
+            vv: 0.2,
+        };
+        let (z, r) = (1.4, 0.1);
+        // Matrix form: K = P Hᵀ / S, x += K y, P = (I − K H) P.
+        let s = 0.3 + r;
+        let k = [0.3 / s, 0.1 / s];
+        let y = z - 1.0;
+        let expected = [1.0 + k[0] * y, -0.5 + k[1] * y];
+        let p = [
+            [(1.0 - k[0]) * 0.3, (1.0 - k[0]) * 0.1],
+            [-k[1] * 0.3 + 0.1, -k[1] * 0.1 + 0.2],
+        ];
+        a.update(z, r);
+        assert!((a.position - expected[0]).abs() < 1e-12);
+        assert!((a.rate - expected[1]).abs() < 1e-12);
+        assert!((a.pp - p[0][0]).abs() < 1e-12);
+        assert!((a.pv - p[0][1]).abs() < 1e-12);
+        assert!((a.pv - p[1][0]).abs() < 1e-12, "covariance stays symmetric");
+        assert!((a.vv - p[1][1]).abs() < 1e-12);
+    }
+
+    #[test]
+    fn likelihood_is_the_gaussian_density_of_the_innovation() {
+        let m = Measurement {
+            z: [0.5, 0.5, 0.1, 0.2],
+            variance: [1e-4; 4],
+        };
+        let state = BoxState::born(&m, 1.0);
+        let (d2, log_l) = state.log_likelihood(&m);
+        assert_eq!(d2, 0.0);
+        // S = 2e-4 on every axis.
+        let expected = -0.5 * (4.0 * (2e-4f64).ln() + 4.0 * (2.0 * std::f64::consts::PI).ln());
+        assert!((log_l - expected).abs() < 1e-9);
+    }
+
+    #[test]
+    fn moments_of_one_gaussian_give_it_back_and_of_two_add_the_spread() {
+        let m = Measurement {
+            z: [0.5, 0.4, 0.1, 0.2],
+            variance: [1e-4, 2e-4, 3e-4, 4e-4],
+        };
+        let a = BoxState::born(&m, 1.0);
+        let mut one = Moments::default();
+        one.add(2.0, &a);
+        let back = one.gaussian().unwrap();
+        for k in 0..4 {
+            assert!((back.axes[k].position - a.axes[k].position).abs() < 1e-12);
+            assert!((back.axes[k].pp - a.axes[k].pp).abs() < 1e-12);
+        }
+        let mut b = a;
+        b.axes[CX].position += 0.02;
+        let mut two = Moments::default();
+        two.add(1.0, &a);
+        two.add(1.0, &b);
+        let g = two.gaussian().unwrap();
+        assert!((g.axes[CX].position - 0.51).abs() < 1e-12);
+        assert!((g.axes[CX].pp - (1e-4 + 1e-4)).abs() < 1e-12, "variance + spread 0.01²");
+        assert!(Moments::default().gaussian().is_none());
+    }
+}

@@ -1,0 +1,991 @@
+//! The particle tracker: one class's random-finite-set particle filter (`ALGORITHMS.md`,
+//! Method A), pure and seeded.
+//!
+//! Per frame ([`ParticleTracker::step`]):
+//!
+//! 1. **P_k** is a few cardinality bins, each a weight and its components (one Gaussian per
+//!    object, keyed). Each bin's components are predicted over the frame's time step once; the N
+//!    particles are allotted to bins by systematic sampling of the bin weights.
+//! 2. **Detection sets**: every particle draws its own Z_i ([`SetMode`]).
+//! 3. **Death and birth** inside each particle: each of its bin's objects survives with p_S (an
+//!    object whose predicted box has left the image dies); every detection left unassociated is
+//!    clutter or a new object, drawn in proportion κ : β. The birth intensity β is a density over
+//!    the whole (unit) measurement space, so a birth earns the prior density of its box, never the
+//!    peak of its own Gaussian: no free evidence.
+//! 4. **Weight**: the multi-object likelihood φ(Z_i | X_i) with p_D, Poisson clutter κ (uniform,
+//!    density 1 in the normalised unit space of [`super::motion`]) and Gaussian boxes; the sum
+//!    over associations runs cluster by cluster ([`super::clusters`]), exact in small clusters;
+//!    the particle's association is then drawn from its exact posterior.
+//! 5. **Output frame**: particles are binned by cardinality; the heaviest bin of cardinality C
+//!    gives the output: each object key present in it gets the moment-matched Gaussian of the
+//!    particles that hold it, and the C components of largest weight are kept.
+//! 6. **P_{k+1}**: every bin of non-negligible weight keeps its weight and its C components.
+//!
+//! Choices where the paper is silent (each documented in `docs/PARTICLE.md`):
+//! - *Rao-Blackwellised objects.* In a particle an object is its Gaussian, not a point drawn
+//!   from it: the predicted Gaussian enters the likelihood through `S = P + R`, and an associated
+//!   object carries its Kalman-updated Gaussian. This is the exact marginal of "draw a state,
+//!   weight by g" and removes the variance of drawing 8-dimensional states with 50 particles. It
+//!   also makes the prediction and the pair likelihoods shared work across the particles of a bin.
+//! - *Labels by origin.* Every object carries a key from its birth (a detection box, or for
+//!   Monte-Carlo sets the group of boxes of the passes that match it). Objects of one origin are
+//!   identical Gaussians in every particle, so the weighted mixture the paper fits over unlabelled
+//!   objects has exactly one component per origin: the fit is closed-form. A component that is not
+//!   yet a reported track takes the key of a reported track it overlaps (IoU ≥ `label_iou`) — the
+//!   paper's "close to a labelled object takes its label". Public IDs are handed out when a key is
+//!   first reported and never reused.
+//! - *Weighting* ([`Weighting`]): `joint` compares the likelihoods of the particles' different
+//!   sets directly (the fixed-unit reading of `ALGORITHMS.md`); `per_set` divides each particle's
+//!   likelihood by the evidence of its own set under the predicted P_k, the `p(Z_{1:k})` of the
+//!   paper's equation (4), so that the sets are mixed by the detector's probabilities rather than
+//!   by how well they fit.
+
+use std::fmt;
+
+use thiserror::Error;
+
+use super::clusters::{ClusterSolver, Mask, PairTable, MAX_MEMBERS, NONE};
+use super::motion::{BoxState, Measurement, Moments, CX, CY, H, W};
+use crate::core::calibration::Calibration;
+use crate::core::geometry::{iou, BoxXywh};
+use crate::core::rng::Rng;
+
+/// How each particle's detection set is drawn.
+#[derive(Clone, Debug, PartialEq)]
+pub enum SetMode {
+    /// The paper's baseline: every particle gets the boxes whose calibrated probability is at
+    /// least `probability`.
+    Threshold { probability: f64 },
+    /// Each box enters independently with its calibrated probability.
+    Stochastic,
+    /// As `Stochastic`, over the boxes of Monte-Carlo pass `i mod K` for particle `i`.
+    MonteCarlo,
+}
+
+/// How particles with different detection sets are compared (see the module docs).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Weighting {
+    Joint,
+    PerSet,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct ParticleConfig {
+    /// N, particles per frame.
+    pub particles: usize,
+    pub detection_sets: SetMode,
+    pub weighting: Weighting,
+    /// Raw detector score → P(box is real).
+    pub calibration: Calibration,
+    /// p_S, per frame.
+    pub survival: f64,
+    /// p_D.
+    pub detection: f64,
+    /// κ, expected clutter boxes per frame.
+    pub clutter_per_frame: f64,
+    /// β, expected new objects per frame.
+    pub birth_per_frame: f64,
+    /// Squared Mahalanobis distance beyond which a box cannot be an object's detection.
+    pub gate_mahalanobis2: f64,
+    /// Box position noise when the detector gives no covariance, fraction of the box's extent.
+    pub measurement_std_position: f64,
+    /// Box size noise likewise.
+    pub measurement_std_size: f64,
+    /// Floor on the measurement noise, pixels.
+    pub measurement_std_floor_px: f64,
+    /// Acceleration noise of centre and size, fraction of the box extent per s².
+    pub acceleration_std_position: f64,
+    pub acceleration_std_size: f64,
+    /// Prior standard deviation of a new object's rates, fraction of its size per s.
+    pub birth_rate_std: f64,
+    /// Tracks are reported at or above this existence probability…
+    pub report_existence: f64,
+    /// …and when detected in one of the last `report_max_missed + 1` frames.
+    pub report_max_missed: u32,
+    /// An unreported component overlapping a reported track this much takes its label.
+    pub label_iou: f64,
+    /// Cardinality bins kept for the next frame, at most.
+    pub max_bins: usize,
+    /// Bins lighter than this share of the total weight are dropped.
+    pub min_bin_weight: f64,
+}
+
+impl Default for ParticleConfig {
+    fn default() -> Self {
+        ParticleConfig {
+            particles: 50,
+            detection_sets: SetMode::Stochastic,
+            weighting: Weighting::PerSet,
+            calibration: Calibration::Sigmoid,
+            survival: 0.99,
+            detection: 0.9,
+            clutter_per_frame: 1.0,
+            birth_per_frame: 0.2,
+            gate_mahalanobis2: 25.0,
+            measurement_std_position: 0.05,
+            measurement_std_size: 0.08,
+            measurement_std_floor_px: 1.0,
+            acceleration_std_position: 1.0,
+            acceleration_std_size: 1.0,
+            birth_rate_std: 1.0,
+            report_existence: 0.5,
+            report_max_missed: 0,
+            label_iou: 0.5,
+            max_bins: 8,
+            min_bin_weight: 1e-4,
+        }
+    }
+}
+
+#[derive(Debug, Error, PartialEq)]
+pub enum ConfigError {
+    #[error("{name} must be {expected}, got {value}")]
+    Range {
+        name: &'static str,
+        expected: &'static str,
+        value: f64,
+    },
+}
+
+impl ParticleConfig {
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let check = |name, value: f64, ok: bool, expected| {
+            if ok && !value.is_nan() {
+                Ok(())
+            } else {
+                Err(ConfigError::Range {
+                    name,
+                    expected,
+                    value,
+                })
+            }
+        };
+        let n = self.particles as f64;
+        check("particles", n, (1.0..=100_000.0).contains(&n), "in 1..=100000")?;
+        if let SetMode::Threshold { probability } = self.detection_sets {
+            check("threshold", probability, (0.0..=1.0).contains(&probability), "in [0, 1]")?;
+        }
+        let s = self.survival;
+        check("survival", s, s > 0.0 && s <= 1.0, "in (0, 1]")?;
+        let d = self.detection;
+        check("detection", d, d > 0.0 && d < 1.0, "in (0, 1)")?;
+        let positive = |name, v: f64| check(name, v, v > 0.0 && v.is_finite(), "positive and finite");
+        positive("clutter_per_frame", self.clutter_per_frame)?;
+        positive("birth_per_frame", self.birth_per_frame)?;
+        positive("gate_mahalanobis2", self.gate_mahalanobis2)?;
+        positive("measurement_std_position", self.measurement_std_position)?;
+        positive("measurement_std_size", self.measurement_std_size)?;
+        positive("measurement_std_floor_px", self.measurement_std_floor_px)?;
+        let non_negative = |name, v: f64| check(name, v, v >= 0.0 && v.is_finite(), "non-negative and finite");
+        non_negative("acceleration_std_position", self.acceleration_std_position)?;
+        non_negative("acceleration_std_size", self.acceleration_std_size)?;
+        positive("birth_rate_std", self.birth_rate_std)?;
+        let r = self.report_existence;
+        check("report_existence", r, (0.0..=1.0).contains(&r), "in [0, 1]")?;
+        let l = self.label_iou;
+        check("label_iou", l, l > 0.0 && l <= 1.0, "in (0, 1]")?;
+        let b = self.max_bins as f64;
+        check("max_bins", b, b >= 1.0, "at least 1")?;
+        let w = self.min_bin_weight;
+        check("min_bin_weight", w, (0.0..1.0).contains(&w), "in [0, 1)")?;
+        Ok(())
+    }
+}
+
+/// One detector box: pixels, the raw score, and optionally the detector's variance of
+/// `[cx, cy, w, h]` in pixels².
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Detection {
+    pub bbox: BoxXywh,
+    pub score: f64,
+    pub variance_px2: Option<[f64; 4]>,
+}
+
+/// A frame's detector output.
+#[derive(Clone, Copy, Debug)]
+pub enum Frame<'a> {
+    /// One pass of the detector.
+    Boxes(&'a [Detection]),
+    /// K Monte-Carlo passes (mode [`SetMode::MonteCarlo`]; other modes read the first pass).
+    Samples(&'a [Vec<Detection>]),
+}
+
+#[derive(Debug, Error, PartialEq)]
+pub enum InputError {
+    #[error("time step must be positive and finite, got {0}")]
+    TimeStep(f64),
+    #[error("pass {pass}, box {index}: {what}")]
+    Box {
+        pass: usize,
+        index: usize,
+        what: &'static str,
+    },
+    #[error("Monte-Carlo mode needs at least one pass")]
+    NoPasses,
+}
+
+/// A reported track, in pixels.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TrackReport {
+    /// Stable, never reused within the [`IdSource`] it came from.
+    pub id: u64,
+    pub bbox: BoxXywh,
+    /// Variance of `[cx, cy, w, h]`, pixels².
+    pub variance_px2: [f64; 4],
+    /// Rates of `[cx, cy, w, h]`, pixels per second.
+    pub velocity_px_s: [f64; 4],
+    /// Share of the total particle weight whose particles hold this track.
+    pub existence: f64,
+    /// Frames since the object was born.
+    pub age_frames: u32,
+    /// Frames in which it was detected.
+    pub hits: u32,
+    /// Whether it was detected in this frame (in most of the weight holding it).
+    pub detected: bool,
+}
+
+/// Public track IDs of a session: increasing, never reused; shared by the session's filters.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct IdSource {
+    next: u64,
+}
+
+impl IdSource {
+    pub fn new() -> Self {
+        IdSource { next: 1 }
+    }
+
+    fn take(&mut self) -> u64 {
+        let id = self.next.max(1);
+        self.next = id + 1;
+        id
+    }
+}
+
+/// Counters of one frame.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct StepStats {
+    /// Bins of P_k used this frame.
+    pub prior_bins: usize,
+    /// Cluster problems summed approximately.
+    pub approximate_clusters: u64,
+    /// Boxes beyond [`MAX_MEMBERS`] in a pass, dropped (least probable first).
+    pub dropped_boxes: usize,
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Component {
+    key: u64,
+    state: BoxState,
+}
+
+#[derive(Clone, Debug)]
+struct Bin {
+    weight: f64,
+    components: Vec<Component>,
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Meta {
+    key: u64,
+    id: Option<u64>,
+    born_step: u64,
+    hits: u32,
+    missed: u32,
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Box {
+    measurement: Measurement,
+    probability: f64,
+    /// Birth group (origin) within the frame.
+    group: u32,
+    pixels: BoxXywh,
+}
+
+/// Scratch that lives across frames so `step` does not allocate in steady state.
+#[derive(Debug, Default)]
+struct Scratch {
+    passes: Vec<Vec<Box>>,
+    pass_base: Vec<usize>,
+    predicted: Vec<Component>,
+    bin_base: Vec<usize>,
+    bin_alive: Vec<Mask>,
+    tables: Vec<PairTable>,
+    solver: ClusterSolver,
+    assigned: Vec<u32>,
+    // Per particle.
+    log_weight: Vec<f64>,
+    cardinality: Vec<u32>,
+    entry_start: Vec<usize>,
+    entries: Vec<u32>,
+    evidence_cache: Vec<(usize, Mask, f64)>,
+    // Posterior.
+    slot_of_cardinality: Vec<usize>,
+    slot_cardinality: Vec<u32>,
+    slot_weight: Vec<f64>,
+    source_weight: Vec<f64>,
+    source_state: Vec<Option<BoxState>>,
+    key_of_source: Vec<usize>,
+    keys: Vec<u64>,
+    key_moments: Vec<Moments>,
+    key_detected: Vec<f64>,
+    key_existence: Vec<f64>,
+    key_detected_total: Vec<f64>,
+    reports: Vec<TrackReport>,
+}
+
+/// One class's particle filter.
+#[derive(Debug)]
+pub struct ParticleTracker {
+    config: ParticleConfig,
+    /// Image size in pixels: the unit of the normalised space.
+    width_px: f64,
+    height_px: f64,
+    bins: Vec<Bin>,
+    meta: Vec<Meta>,
+    next_key: u64,
+    steps: u64,
+    last: StepStats,
+    scratch: Scratch,
+}
+
+impl fmt::Display for SetMode {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            SetMode::Threshold { probability } => write!(f, "threshold {probability}"),
+            SetMode::Stochastic => f.write_str("stochastic"),
+            SetMode::MonteCarlo => f.write_str("mc"),
+        }
+    }
+}
+
+/// `ln(e^a + e^b)` without overflow.
+fn log_add(a: f64, b: f64) -> f64 {
+    if a == f64::NEG_INFINITY {
+        return b;
+    }
+    if b == f64::NEG_INFINITY {
+        return a;
+    }
+    let hi = a.max(b);
+    hi + ((a - hi).exp() + (b - hi).exp()).ln()
+}
+
+impl ParticleTracker {
+    /// A filter for images of `width_px × height_px` (the normalised unit).
+    pub fn new(config: ParticleConfig, width_px: f64, height_px: f64) -> Result<Self, ConfigError> {
+        config.validate()?;
+        for (name, v) in [("image width", width_px), ("image height", height_px)] {
+            if !(v >= 1.0 && v.is_finite()) {
+                return Err(ConfigError::Range {
+                    name,
+                    expected: "at least 1 pixel",
+                    value: v,
+                });
+            }
+        }
+        Ok(ParticleTracker {
+            config,
+            width_px,
+            height_px,
+            bins: vec![Bin {
+                weight: 1.0,
+                components: Vec::new(),
+            }],
+            meta: Vec::new(),
+            next_key: 0,
+            steps: 0,
+            last: StepStats::default(),
+            scratch: Scratch::default(),
+        })
+    }
+
+    pub fn config(&self) -> &ParticleConfig {
+        &self.config
+    }
+
+    pub fn last_stats(&self) -> StepStats {
+        self.last
+    }
+
+    /// Cardinality bins of P_{k+1} and their weights (for tests and diagnostics).
+    pub fn bins(&self) -> Vec<(usize, f64)> {
+        self.bins.iter().map(|b| (b.components.len(), b.weight)).collect()
+    }
+
+    /// Normalised measurement of a pixel box.
+    fn measurement(&self, d: &Detection) -> Measurement {
+        let (sw, sh) = (self.width_px, self.height_px);
+        let b = d.bbox;
+        let z = [(b.x + b.w / 2.0) / sw, (b.y + b.h / 2.0) / sh, b.w / sw, b.h / sh];
+        let c = &self.config;
+        let floor = c.measurement_std_floor_px;
+        let variance = match d.variance_px2 {
+            Some(v) => [
+                v[CX].max(floor * floor) / (sw * sw),
+                v[CY].max(floor * floor) / (sh * sh),
+                v[W].max(floor * floor) / (sw * sw),
+                v[H].max(floor * floor) / (sh * sh),
+            ],
+            None => {
+                let std = |fraction: f64, extent_px: f64, scale: f64| {
+                    let s = (fraction * extent_px).max(floor) / scale;
+                    s * s
+                };
+                [
+                    std(c.measurement_std_position, b.w, sw),
+                    std(c.measurement_std_position, b.h, sh),
+                    std(c.measurement_std_size, b.w, sw),
+                    std(c.measurement_std_size, b.h, sh),
+                ]
+            }
+        };
+        Measurement { z, variance }
+    }
+
+    /// Checks and normalises the frame's boxes into `scratch.passes`; assigns birth groups.
+    fn prepare(&mut self, frame: Frame<'_>) -> Result<(), InputError> {
+        let available = match frame {
+            Frame::Boxes(_) => 1,
+            Frame::Samples(s) => s.len(),
+        };
+        let pass_count = match self.config.detection_sets {
+            SetMode::MonteCarlo => {
+                if available == 0 {
+                    return Err(InputError::NoPasses);
+                }
+                available
+            }
+            _ => available.min(1),
+        };
+        let pass = |p: usize| -> &[Detection] {
+            match frame {
+                Frame::Boxes(b) => b,
+                Frame::Samples(s) => &s[p],
+            }
+        };
+        for p in 0..pass_count {
+            for (index, d) in pass(p).iter().enumerate() {
+                let b = d.bbox;
+                let what = if ![b.x, b.y, b.w, b.h].iter().all(|v| v.is_finite()) {
+                    Some("box is not finite")
+                } else if b.w <= 0.0 || b.h <= 0.0 {
+                    Some("box width and height must be positive")
+                } else if d.score.is_nan() {
+                    Some("score is NaN")
+                } else if d
+                    .variance_px2
+                    .is_some_and(|v| !v.iter().all(|x| x.is_finite() && *x >= 0.0))
+                {
+                    Some("variance must be finite and non-negative")
+                } else {
+                    None
+                };
+                if let Some(what) = what {
+                    return Err(InputError::Box { pass: p, index, what });
+                }
+            }
+        }
+        let mut passes_out = std::mem::take(&mut self.scratch.passes);
+        passes_out.resize_with(pass_count, Vec::new);
+        passes_out.truncate(pass_count);
+        let mut dropped = 0;
+        for (p, out) in passes_out.iter_mut().enumerate() {
+            out.clear();
+            for d in pass(p) {
+                let probability = self.config.calibration.probability(d.score);
+                if let SetMode::Threshold { probability: tau } = self.config.detection_sets {
+                    if probability < tau {
+                        continue;
+                    }
+                }
+                out.push(Box {
+                    measurement: self.measurement(d),
+                    probability,
+                    group: 0,
+                    pixels: d.bbox,
+                });
+            }
+            if out.len() > MAX_MEMBERS {
+                // Keep the most probable boxes (stable order among equals).
+                out.sort_by(|a, b| b.probability.total_cmp(&a.probability));
+                dropped += out.len() - MAX_MEMBERS;
+                out.truncate(MAX_MEMBERS);
+            }
+        }
+        // Birth groups: pass 0's boxes are groups 0..m0; a later pass's box joins the group of
+        // the pass-0 box it overlaps most (IoU ≥ 0.5, one-to-one, greedy), else a new group.
+        let mut groups = 0u32;
+        if let Some(first) = passes_out.first_mut() {
+            for (k, b) in first.iter_mut().enumerate() {
+                b.group = k as u32;
+            }
+            groups = first.len() as u32;
+        }
+        for p in 1..passes_out.len() {
+            let (head, tail) = passes_out.split_at_mut(p);
+            let reference = &head[0];
+            let pass = &mut tail[0];
+            let mut candidates: Vec<(f64, usize, usize)> = Vec::new();
+            for (k, b) in pass.iter().enumerate() {
+                for (r, a) in reference.iter().enumerate() {
+                    let o = iou(&b.pixels.to_xyxy(), &a.pixels.to_xyxy());
+                    if o >= 0.5 {
+                        candidates.push((o, k, r));
+                    }
+                }
+            }
+            candidates.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
+            let mut taken_ref = vec![false; reference.len()];
+            let mut grouped = vec![false; pass.len()];
+            for (_, k, r) in candidates {
+                if !taken_ref[r] && !grouped[k] {
+                    taken_ref[r] = true;
+                    grouped[k] = true;
+                    pass[k].group = reference[r].group;
+                }
+            }
+            for (k, b) in pass.iter_mut().enumerate() {
+                if !grouped[k] {
+                    b.group = groups;
+                    groups += 1;
+                }
+            }
+        }
+        self.scratch.passes = passes_out;
+        self.last.dropped_boxes = dropped;
+        Ok(())
+    }
+
+    /// One frame: `dt_s` seconds after the previous one. Returns the reported tracks.
+    pub fn step(&mut self, dt_s: f64, frame: Frame<'_>, rng: &mut Rng, ids: &mut IdSource) -> Result<&[TrackReport], InputError> {
+        if !(dt_s > 0.0 && dt_s.is_finite()) {
+            return Err(InputError::TimeStep(dt_s));
+        }
+        self.prepare(frame)?;
+        self.last.prior_bins = self.bins.len();
+        let approximate_before = self.scratch.solver.approximate;
+        let c = self.config.clone();
+        let s = &mut self.scratch;
+        let passes = s.passes.len();
+        let k_passes = passes.max(1);
+
+        // Sources of the posterior: per bin and component, "missed" or one of the boxes of any
+        // pass; then births, one per box.
+        s.pass_base.clear();
+        let mut total_boxes = 0;
+        for pass in &s.passes {
+            s.pass_base.push(total_boxes);
+            total_boxes += pass.len();
+        }
+        let per_component = 1 + total_boxes;
+
+        // 1. Predict each bin's components; objects whose box left the image die.
+        s.predicted.clear();
+        s.bin_base.clear();
+        s.bin_alive.clear();
+        let accel = [c.acceleration_std_position, c.acceleration_std_size];
+        let min_size = [1.0 / self.width_px, 1.0 / self.height_px];
+        for bin in &self.bins {
+            s.bin_base.push(s.predicted.len());
+            let mut alive: Mask = 0;
+            for (k, comp) in bin.components.iter().take(MAX_MEMBERS).enumerate() {
+                let mut state = comp.state;
+                state.predict(dt_s, accel, min_size);
+                let (cx, cy) = (state.axes[CX].position, state.axes[CY].position);
+                let (w, h) = (state.axes[W].position, state.axes[H].position);
+                let inside = cx + w / 2.0 > 0.0 && cx - w / 2.0 < 1.0 && cy + h / 2.0 > 0.0 && cy - h / 2.0 < 1.0;
+                if inside {
+                    alive |= 1 << k;
+                }
+                s.predicted.push(Component { key: comp.key, state });
+            }
+            s.bin_alive.push(alive);
+        }
+        s.bin_base.push(s.predicted.len());
+        let bins = self.bins.len();
+
+        // 2. Pair tables per (bin, pass).
+        s.tables.resize_with(bins * k_passes, PairTable::default);
+        for b in 0..bins {
+            let comps = &s.predicted[s.bin_base[b]..s.bin_base[b + 1]];
+            for p in 0..k_passes {
+                let boxes: &[Box] = s.passes.get(p).map_or(&[], |v| v.as_slice());
+                s.tables[b * k_passes + p].rebuild(comps.len(), boxes.len(), |i, j| {
+                    let (d2, log_l) = comps[i].state.log_likelihood(&boxes[j].measurement);
+                    if d2 <= c.gate_mahalanobis2 {
+                        log_l
+                    } else {
+                        f64::NEG_INFINITY
+                    }
+                });
+            }
+        }
+
+        let ln_unassociated = (c.clutter_per_frame + c.birth_per_frame).ln();
+        let ln_miss = (1.0 - c.detection).ln();
+        let offset = c.detection.ln() - ln_miss - ln_unassociated;
+        let pd_eff = c.survival * c.detection;
+        let ln_miss_eff = (1.0 - pd_eff).ln();
+        let offset_eff = pd_eff.ln() - ln_miss_eff - ln_unassociated;
+        let birth_share = c.birth_per_frame / (c.clutter_per_frame + c.birth_per_frame);
+
+        // 3–4. Particles: bins by systematic sampling of their weights.
+        let n = c.particles;
+        s.log_weight.clear();
+        s.cardinality.clear();
+        s.entry_start.clear();
+        s.entries.clear();
+        s.evidence_cache.clear();
+        let total_bin_weight: f64 = self.bins.iter().map(|b| b.weight).sum();
+        let start = rng.uniform() / n as f64;
+        let mut bin = 0;
+        let mut cumulative = self.bins[0].weight / total_bin_weight;
+        let birth_base = s.predicted.len() * per_component;
+        for i in 0..n {
+            let target = start + i as f64 / n as f64;
+            while target >= cumulative && bin + 1 < bins {
+                bin += 1;
+                cumulative += self.bins[bin].weight / total_bin_weight;
+            }
+            let b = bin;
+            let p = if matches!(c.detection_sets, SetMode::MonteCarlo) { i % k_passes } else { 0 };
+            let boxes: &[Box] = s.passes.get(p).map_or(&[], |v| v.as_slice());
+            let base = s.bin_base[b];
+            let count = s.bin_base[b + 1] - base;
+            // Survival.
+            let mut alive: Mask = 0;
+            for k in 0..count {
+                if s.bin_alive[b] >> k & 1 == 1 && (c.survival >= 1.0 || rng.chance(c.survival)) {
+                    alive |= 1 << k;
+                }
+            }
+            // Detection set.
+            let mut included: Mask = 0;
+            for (j, bx) in boxes.iter().enumerate() {
+                let keep = match c.detection_sets {
+                    SetMode::Threshold { .. } => true,
+                    SetMode::Stochastic | SetMode::MonteCarlo => rng.chance(bx.probability),
+                };
+                if keep {
+                    included |= 1 << j;
+                }
+            }
+            let alive_count = alive.count_ones() as f64;
+            let included_count = included.count_ones() as f64;
+            s.assigned.clear();
+            s.assigned.resize(count, NONE);
+            let table = &s.tables[b * k_passes + p];
+            let mut uniform = || rng.uniform();
+            let log_sum = s.solver.log_sum(table, alive, included, offset, Some((&mut uniform, &mut s.assigned)));
+            let mut log_w = alive_count * ln_miss + included_count * ln_unassociated + log_sum;
+            if c.weighting == Weighting::PerSet {
+                let cached = s.evidence_cache.iter().find(|e| e.0 == p && e.1 == included).map(|e| e.2);
+                let evidence = match cached {
+                    Some(v) => v,
+                    None => {
+                        let mut total = f64::NEG_INFINITY;
+                        for (bb, prior) in self.bins.iter().enumerate() {
+                            let table = &s.tables[bb * k_passes + p];
+                            let all = s.bin_alive[bb];
+                            let log_l = all.count_ones() as f64 * ln_miss_eff
+                                + included_count * ln_unassociated
+                                + s.solver.log_sum(table, all, included, offset_eff, None);
+                            total = log_add(total, (prior.weight / total_bin_weight).ln() + log_l);
+                        }
+                        s.evidence_cache.push((p, included, total));
+                        total
+                    }
+                };
+                log_w -= evidence;
+            }
+            // Record the particle's objects as sources.
+            s.entry_start.push(s.entries.len());
+            let mut used: Mask = 0;
+            for k in 0..count {
+                if alive >> k & 1 == 1 {
+                    let j = s.assigned[k];
+                    let source = (base + k) * per_component
+                        + if j == NONE {
+                            0
+                        } else {
+                            used |= 1 << j;
+                            1 + s.pass_base[p] + j as usize
+                        };
+                    s.entries.push(source as u32);
+                }
+            }
+            let unassociated = included & !used;
+            for j in 0..boxes.len() {
+                if unassociated >> j & 1 == 1 && rng.chance(birth_share) {
+                    s.entries.push((birth_base + s.pass_base[p] + j) as u32);
+                }
+            }
+            s.cardinality.push((s.entries.len() - s.entry_start[i]) as u32);
+            s.log_weight.push(log_w);
+        }
+        s.entry_start.push(s.entries.len());
+        self.last.approximate_clusters = s.solver.approximate - approximate_before;
+
+        // Normalise.
+        let max = s.log_weight.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        let mut sum = 0.0;
+        for w in &mut s.log_weight {
+            *w = if max.is_finite() { (*w - max).exp() } else { 1.0 };
+            sum += *w;
+        }
+        for w in &mut s.log_weight {
+            *w /= sum;
+        }
+        let weights = &s.log_weight;
+
+        // 5. Posterior bins by cardinality.
+        let max_card = s.cardinality.iter().copied().max().unwrap_or(0) as usize;
+        s.slot_of_cardinality.clear();
+        s.slot_of_cardinality.resize(max_card + 1, usize::MAX);
+        s.slot_cardinality.clear();
+        s.slot_weight.clear();
+        for (i, &card) in s.cardinality.iter().enumerate() {
+            let slot = &mut s.slot_of_cardinality[card as usize];
+            if *slot == usize::MAX {
+                *slot = s.slot_cardinality.len();
+                s.slot_cardinality.push(card);
+                s.slot_weight.push(0.0);
+            }
+            s.slot_weight[*slot] += weights[i];
+        }
+        let slots = s.slot_cardinality.len();
+        let sources = birth_base + total_boxes;
+        s.source_weight.clear();
+        s.source_weight.resize(slots * sources, 0.0);
+        for i in 0..n {
+            let slot = s.slot_of_cardinality[s.cardinality[i] as usize];
+            for &src in &s.entries[s.entry_start[i]..s.entry_start[i + 1]] {
+                s.source_weight[slot * sources + src as usize] += weights[i];
+            }
+        }
+
+        // Keys: the prior components' keys, then one per birth group.
+        let group_count = s
+            .passes
+            .iter()
+            .flat_map(|p| p.iter().map(|b| b.group + 1))
+            .max()
+            .unwrap_or(0) as u64;
+        s.keys.clear();
+        s.key_of_source.clear();
+        s.key_of_source.resize(sources, usize::MAX);
+        let key_index = |keys: &mut Vec<u64>, key: u64| match keys.iter().position(|&k| k == key) {
+            Some(i) => i,
+            None => {
+                keys.push(key);
+                keys.len() - 1
+            }
+        };
+        for (ci, comp) in s.predicted.iter().enumerate() {
+            let k = key_index(&mut s.keys, comp.key);
+            for src in ci * per_component..(ci + 1) * per_component {
+                s.key_of_source[src] = k;
+            }
+        }
+        for (p, pass) in s.passes.iter().enumerate() {
+            for (j, b) in pass.iter().enumerate() {
+                let k = key_index(&mut s.keys, self.next_key + b.group as u64);
+                s.key_of_source[birth_base + s.pass_base[p] + j] = k;
+            }
+        }
+        let key_count = s.keys.len();
+        s.source_state.clear();
+        s.source_state.resize(sources, None);
+        s.key_existence.clear();
+        s.key_existence.resize(key_count, 0.0);
+        s.key_detected_total.clear();
+        s.key_detected_total.resize(key_count, 0.0);
+
+        // Which slots survive: heaviest first, at most max_bins, above the floor.
+        let mut order: Vec<usize> = (0..slots).collect();
+        order.sort_by(|&a, &b| s.slot_weight[b].total_cmp(&s.slot_weight[a]).then(s.slot_cardinality[a].cmp(&s.slot_cardinality[b])));
+        let winner = order[0];
+        let kept: Vec<usize> = order
+            .iter()
+            .copied()
+            .take(c.max_bins)
+            .filter(|&slot| slot == winner || s.slot_weight[slot] >= c.min_bin_weight)
+            .collect();
+
+        let mut new_bins: Vec<Bin> = Vec::with_capacity(kept.len());
+        let mut winner_detected: Vec<(u64, f64)> = Vec::new();
+        for &slot in &kept {
+            s.key_moments.clear();
+            s.key_moments.resize(key_count, Moments::default());
+            s.key_detected.clear();
+            s.key_detected.resize(key_count, 0.0);
+            for src in 0..sources {
+                let w = s.source_weight[slot * sources + src];
+                if w <= 0.0 {
+                    continue;
+                }
+                if s.source_state[src].is_none() {
+                    s.source_state[src] = Some(if src < birth_base {
+                        let (ci, rest) = (src / per_component, src % per_component);
+                        let mut state = s.predicted[ci].state;
+                        if rest > 0 {
+                            let (p, j) = locate(&s.pass_base, rest - 1);
+                            state.update(&s.passes[p][j].measurement);
+                        }
+                        state
+                    } else {
+                        let (p, j) = locate(&s.pass_base, src - birth_base);
+                        BoxState::born(&s.passes[p][j].measurement, c.birth_rate_std)
+                    });
+                }
+                let k = s.key_of_source[src];
+                s.key_moments[k].add(w, s.source_state[src].as_ref().expect("filled above"));
+                let detected = src >= birth_base || src % per_component != 0;
+                if detected {
+                    s.key_detected[k] += w;
+                }
+            }
+            let card = s.slot_cardinality[slot] as usize;
+            let mut members: Vec<usize> = (0..key_count).filter(|&k| s.key_moments[k].weight > 0.0).collect();
+            members.sort_by(|&a, &b| s.key_moments[b].weight.total_cmp(&s.key_moments[a].weight).then(s.keys[a].cmp(&s.keys[b])));
+            members.truncate(card);
+            let mut components = Vec::with_capacity(members.len());
+            for &k in &members {
+                if let Some(state) = s.key_moments[k].gaussian() {
+                    components.push(Component { key: s.keys[k], state });
+                }
+                if slot == winner {
+                    winner_detected.push((s.keys[k], s.key_detected[k] / s.key_moments[k].weight));
+                }
+            }
+            new_bins.push(Bin {
+                weight: s.slot_weight[slot],
+                components,
+            });
+        }
+        // Existence over all particles.
+        for slot in 0..slots {
+            for src in 0..sources {
+                let w = s.source_weight[slot * sources + src];
+                if w > 0.0 {
+                    s.key_existence[s.key_of_source[src]] += w;
+                }
+            }
+        }
+        let existence_of = |key: u64| s.keys.iter().position(|&k| k == key).map_or(0.0, |k| s.key_existence[k].min(1.0));
+
+        // 6. Output frame: metadata, labels, reports.
+        let steps = self.steps;
+        let mut reports = std::mem::take(&mut s.reports);
+        reports.clear();
+        let winner_bin = &new_bins[0];
+        for comp in &winner_bin.components {
+            let detected_share = winner_detected.iter().find(|d| d.0 == comp.key).map_or(0.0, |d| d.1);
+            let detected = detected_share >= 0.5;
+            let meta = match self.meta.iter_mut().position(|m| m.key == comp.key) {
+                Some(i) => &mut self.meta[i],
+                None => {
+                    self.meta.push(Meta {
+                        key: comp.key,
+                        id: None,
+                        born_step: steps,
+                        hits: 0,
+                        missed: 0,
+                    });
+                    self.meta.last_mut().expect("just pushed")
+                }
+            };
+            if detected {
+                meta.hits += 1;
+                meta.missed = 0;
+            } else {
+                meta.missed += 1;
+            }
+            let existence = existence_of(comp.key);
+            if existence >= c.report_existence && meta.missed <= c.report_max_missed {
+                let id = *meta.id.get_or_insert_with(|| ids.take());
+                reports.push(report(id, &comp.state, existence, meta, steps, detected, self.width_px, self.height_px));
+            }
+        }
+        // Labels for the other bins: an unreported component overlapping a reported track.
+        let labelled: Vec<(u64, BoxXywh)> = winner_bin
+            .components
+            .iter()
+            .filter(|comp| self.meta.iter().any(|m| m.key == comp.key && m.id.is_some()))
+            .map(|comp| (comp.key, pixels(&comp.state, self.width_px, self.height_px)))
+            .collect();
+        for bin in new_bins.iter_mut().skip(1) {
+            for k in 0..bin.components.len() {
+                let key = bin.components[k].key;
+                if self.meta.iter().any(|m| m.key == key && m.id.is_some()) {
+                    continue;
+                }
+                let own = pixels(&bin.components[k].state, self.width_px, self.height_px).to_xyxy();
+                let best = labelled
+                    .iter()
+                    .filter(|(lk, _)| !bin.components.iter().any(|o| o.key == *lk))
+                    .map(|(lk, b)| (iou(&own, &b.to_xyxy()), *lk))
+                    .filter(|(o, _)| *o >= c.label_iou)
+                    .max_by(|a, b| a.0.total_cmp(&b.0).then(b.1.cmp(&a.1)));
+                if let Some((_, lk)) = best {
+                    bin.components[k].key = lk;
+                }
+            }
+        }
+        // Forget keys held by no bin.
+        self.meta.retain(|m| new_bins.iter().any(|b| b.components.iter().any(|c| c.key == m.key)));
+        let total: f64 = new_bins.iter().map(|b| b.weight).sum();
+        for b in &mut new_bins {
+            b.weight /= total;
+        }
+        self.bins = new_bins;
+        self.next_key += group_count;
+        self.steps += 1;
+        s.reports = reports;
+        Ok(&self.scratch.reports)
+    }
+}
+
+/// A state's box in pixels, for an image of `sw × sh` pixels.
+fn pixels(state: &BoxState, sw: f64, sh: f64) -> BoxXywh {
+    {
+        let (w, h) = (state.axes[W].position * sw, state.axes[H].position * sh);
+        BoxXywh {
+            x: state.axes[CX].position * sw - w / 2.0,
+            y: state.axes[CY].position * sh - h / 2.0,
+            w,
+            h,
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn report(id: u64, state: &BoxState, existence: f64, meta: &Meta, steps: u64, detected: bool, sw: f64, sh: f64) -> TrackReport {
+    {
+        let scale = [sw, sh, sw, sh];
+        let mut variance_px2 = [0.0; 4];
+        let mut velocity_px_s = [0.0; 4];
+        for a in 0..4 {
+            variance_px2[a] = state.axes[a].pp * scale[a] * scale[a];
+            velocity_px_s[a] = state.axes[a].rate * scale[a];
+        }
+        TrackReport {
+            id,
+            bbox: pixels(state, sw, sh),
+            variance_px2,
+            velocity_px_s,
+            existence,
+            age_frames: (steps - meta.born_step.min(steps)) as u32 + 1,
+            hits: meta.hits,
+            detected,
+        }
+    }
+}
+
+/// (pass, box) of a flat box index.
+fn locate(pass_base: &[usize], flat: usize) -> (usize, usize) {
+    let p = pass_base.partition_point(|&b| b <= flat) - 1;
+    (p, flat - pass_base[p])
+}

@@ -1,0 +1,303 @@
+//! Particle-mode configuration files (TOML): `[particle]` for the uncertainty-aware tracker and
+//! `[baseline]` for the paper's fixed-threshold baseline, every key optional.
+//!
+//! ```toml
+//! [particle]
+//! particles = 50
+//! detection_sets = "stochastic"   # or "mc"; "threshold" with `threshold = 0.7`
+//! weighting = "per_set"           # or "joint"
+//! calibration = "kitti_car_calibration.toml"   # a `tracker calibrate` file, or "sigmoid" / "identity"
+//! frame_interval_s = 0.1
+//! image_width_px = 1242
+//! image_height_px = 375
+//!
+//! [baseline]
+//! threshold = 0.7                 # the baseline always uses threshold sets
+//! ```
+//!
+//! A calibration path is relative to the config file. Unknown keys are errors; values are checked
+//! by [`ParticleConfig::validate`]; every error names the file and the section.
+
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+use thiserror::Error;
+
+use super::calibration::{self as calibration_file, CalibrationFileError};
+use super::{parse_toml, TomlFileError};
+use crate::core::calibration::Calibration;
+use crate::core::particle::tracker::{ConfigError, ParticleConfig, SetMode, Weighting};
+
+/// Which section a tracker reads.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Variant {
+    Particle,
+    Baseline,
+}
+
+impl Variant {
+    pub fn section(self) -> &'static str {
+        match self {
+            Variant::Particle => "particle",
+            Variant::Baseline => "baseline",
+        }
+    }
+}
+
+#[derive(Debug, Error)]
+pub enum ParticleFileError {
+    #[error(transparent)]
+    File(#[from] TomlFileError),
+    #[error("{}: [{section}]: {source}", path.display())]
+    Invalid {
+        path: PathBuf,
+        section: &'static str,
+        #[source]
+        source: ConfigError,
+    },
+    #[error("{}: [{section}] {message}", path.display())]
+    Value {
+        path: PathBuf,
+        section: &'static str,
+        message: String,
+    },
+    #[error("{}: [{section}] calibration: {source}", path.display())]
+    Calibration {
+        path: PathBuf,
+        section: &'static str,
+        #[source]
+        source: CalibrationFileError,
+    },
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct File {
+    particle: Option<Section>,
+    baseline: Option<Section>,
+    /// Other trackers' sections are theirs to check.
+    #[allow(dead_code)]
+    occupancy: Option<toml::Value>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Section {
+    particles: Option<usize>,
+    detection_sets: Option<String>,
+    threshold: Option<f64>,
+    weighting: Option<String>,
+    calibration: Option<String>,
+    survival: Option<f64>,
+    detection: Option<f64>,
+    clutter_per_frame: Option<f64>,
+    birth_per_frame: Option<f64>,
+    gate_mahalanobis2: Option<f64>,
+    measurement_std_position: Option<f64>,
+    measurement_std_size: Option<f64>,
+    measurement_std_floor_px: Option<f64>,
+    acceleration_std_position: Option<f64>,
+    acceleration_std_size: Option<f64>,
+    birth_rate_std: Option<f64>,
+    report_existence: Option<f64>,
+    report_max_missed: Option<u32>,
+    label_iou: Option<f64>,
+    max_bins: Option<usize>,
+    min_bin_weight: Option<f64>,
+    frame_interval_s: Option<f64>,
+    image_width_px: Option<f64>,
+    image_height_px: Option<f64>,
+}
+
+/// A tracker's parameters plus what the replay needs to feed it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ParticleSettings {
+    pub tracker: ParticleConfig,
+    /// Seconds between consecutive frames.
+    pub frame_interval_s: f64,
+    /// Image size, the unit of the normalised measurement space.
+    pub image_width_px: f64,
+    pub image_height_px: f64,
+}
+
+/// KITTI's camera: 10 Hz, 1242 × 375.
+pub const DEFAULT_FRAME_INTERVAL_S: f64 = 0.1;
+pub const DEFAULT_IMAGE_WIDTH_PX: f64 = 1242.0;
+pub const DEFAULT_IMAGE_HEIGHT_PX: f64 = 375.0;
+/// The paper's best static threshold for its baseline.
+pub const BASELINE_THRESHOLD: f64 = 0.7;
+
+/// Built-in settings of a variant (what an empty file gives).
+pub fn defaults(variant: Variant) -> ParticleSettings {
+    let mut tracker = ParticleConfig::default();
+    if variant == Variant::Baseline {
+        tracker.detection_sets = SetMode::Threshold {
+            probability: BASELINE_THRESHOLD,
+        };
+    }
+    ParticleSettings {
+        tracker,
+        frame_interval_s: DEFAULT_FRAME_INTERVAL_S,
+        image_width_px: DEFAULT_IMAGE_WIDTH_PX,
+        image_height_px: DEFAULT_IMAGE_HEIGHT_PX,
+    }
+}
+
+fn apply(variant: Variant, s: Section, path: &Path) -> Result<ParticleSettings, ParticleFileError> {
+    let section = variant.section();
+    let value_error = |message: String| ParticleFileError::Value {
+        path: path.to_path_buf(),
+        section,
+        message,
+    };
+    let mut out = defaults(variant);
+    let t = &mut out.tracker;
+    t.particles = s.particles.unwrap_or(t.particles);
+    let threshold = s.threshold.unwrap_or(BASELINE_THRESHOLD);
+    t.detection_sets = match (variant, s.detection_sets.as_deref()) {
+        (Variant::Baseline, None | Some("threshold")) | (Variant::Particle, Some("threshold")) => SetMode::Threshold {
+            probability: threshold,
+        },
+        (Variant::Baseline, Some(other)) => {
+            return Err(value_error(format!(
+                "detection_sets: the baseline uses \"threshold\" sets, got \"{other}\""
+            )))
+        }
+        (Variant::Particle, None) => t.detection_sets.clone(),
+        (Variant::Particle, Some("stochastic")) => SetMode::Stochastic,
+        (Variant::Particle, Some("mc")) => SetMode::MonteCarlo,
+        (Variant::Particle, Some(other)) => {
+            return Err(value_error(format!(
+                "detection_sets must be \"threshold\", \"stochastic\" or \"mc\", got \"{other}\""
+            )))
+        }
+    };
+    if s.threshold.is_some() && !matches!(t.detection_sets, SetMode::Threshold { .. }) {
+        return Err(value_error("threshold applies only to detection_sets = \"threshold\"".into()));
+    }
+    t.weighting = match s.weighting.as_deref() {
+        None => t.weighting,
+        Some("joint") => Weighting::Joint,
+        Some("per_set") => Weighting::PerSet,
+        Some(other) => return Err(value_error(format!("weighting must be \"joint\" or \"per_set\", got \"{other}\""))),
+    };
+    if let Some(c) = s.calibration.as_deref() {
+        t.calibration = match c {
+            "sigmoid" => Calibration::Sigmoid,
+            "identity" => Calibration::Identity,
+            file => {
+                let full = path.parent().unwrap_or(Path::new(".")).join(file);
+                calibration_file::read(&full)
+                    .map_err(|source| ParticleFileError::Calibration {
+                        path: path.to_path_buf(),
+                        section,
+                        source,
+                    })?
+                    .1
+            }
+        };
+    }
+    macro_rules! set {
+        ($($field:ident),*) => { $( if let Some(v) = s.$field { t.$field = v; } )* };
+    }
+    set!(
+        survival,
+        detection,
+        clutter_per_frame,
+        birth_per_frame,
+        gate_mahalanobis2,
+        measurement_std_position,
+        measurement_std_size,
+        measurement_std_floor_px,
+        acceleration_std_position,
+        acceleration_std_size,
+        birth_rate_std,
+        report_existence,
+        report_max_missed,
+        label_iou,
+        max_bins,
+        min_bin_weight
+    );
+    t.validate().map_err(|source| ParticleFileError::Invalid {
+        path: path.to_path_buf(),
+        section,
+        source,
+    })?;
+    for (name, value, slot) in [
+        ("frame_interval_s", s.frame_interval_s, &mut out.frame_interval_s),
+        ("image_width_px", s.image_width_px, &mut out.image_width_px),
+        ("image_height_px", s.image_height_px, &mut out.image_height_px),
+    ] {
+        if let Some(v) = value {
+            if !(v > 0.0 && v.is_finite()) {
+                return Err(value_error(format!("{name} must be positive and finite, got {v}")));
+            }
+            *slot = v;
+        }
+    }
+    Ok(out)
+}
+
+/// Parses a config file's text for one variant; `path` names it in errors and anchors relative
+/// calibration paths.
+pub fn parse(text: &str, path: &Path, variant: Variant) -> Result<ParticleSettings, ParticleFileError> {
+    let file: File = parse_toml(text, path)?;
+    let section = match variant {
+        Variant::Particle => file.particle,
+        Variant::Baseline => file.baseline,
+    };
+    apply(variant, section.unwrap_or_default(), path)
+}
+
+pub fn read(path: &Path, variant: Variant) -> Result<ParticleSettings, ParticleFileError> {
+    let text = std::fs::read_to_string(path).map_err(|source| TomlFileError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    parse(&text, path, variant)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn empty_file_gives_each_variants_defaults() {
+        let p = parse("", Path::new("c.toml"), Variant::Particle).unwrap();
+        assert_eq!(p, defaults(Variant::Particle));
+        let b = parse("", Path::new("c.toml"), Variant::Baseline).unwrap();
+        assert_eq!(b.tracker.detection_sets, SetMode::Threshold { probability: 0.7 });
+    }
+
+    #[test]
+    fn keys_override_and_sections_are_separate() {
+        let text = "[particle]\nparticles = 20\nweighting = \"joint\"\n[baseline]\nthreshold = 0.5\nsurvival = 0.9\n";
+        let p = parse(text, Path::new("c.toml"), Variant::Particle).unwrap();
+        assert_eq!(p.tracker.particles, 20);
+        assert_eq!(p.tracker.weighting, Weighting::Joint);
+        assert_eq!(p.tracker.survival, ParticleConfig::default().survival);
+        let b = parse(text, Path::new("c.toml"), Variant::Baseline).unwrap();
+        assert_eq!(b.tracker.detection_sets, SetMode::Threshold { probability: 0.5 });
+        assert_eq!(b.tracker.survival, 0.9);
+    }
+
+    #[test]
+    fn bad_values_and_typos_are_errors_naming_file_and_section() {
+        let cases = [
+            ("[particle]\nparticle = 5\n", "c.toml"),
+            ("[particle]\ndetection = 1.5\n", "[particle]: detection must be in (0, 1)"),
+            ("[baseline]\ndetection_sets = \"stochastic\"\n", "[baseline] detection_sets"),
+            ("[particle]\nthreshold = 0.5\n", "threshold applies only"),
+            ("[particle]\nweighting = \"best\"\n", "weighting must be"),
+            ("[particle]\nimage_width_px = 0\n", "image_width_px must be positive"),
+            ("[particle]\ncalibration = \"missing.toml\"\n", "[particle] calibration"),
+        ];
+        for (text, needle) in cases {
+            let err = parse(text, Path::new("c.toml"), Variant::Particle)
+                .and_then(|_| parse(text, Path::new("c.toml"), Variant::Baseline))
+                .expect_err(text)
+                .to_string();
+            assert!(err.contains(needle) && err.contains("c.toml"), "{text:?} gave {err}");
+        }
+    }
+}
