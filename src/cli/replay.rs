@@ -76,6 +76,8 @@ pub struct ReplayFigures {
     pub tracker_frames_per_second: f64,
     /// Track boxes written.
     pub boxes: usize,
+    /// Input boxes skipped as unusable (zero width or height), with `--format kitti|mot`.
+    pub skipped_boxes: usize,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -106,6 +108,7 @@ pub(crate) fn figures(
         tracker_seconds: tracker.as_secs_f64(),
         tracker_frames_per_second: rate(tracker),
         boxes,
+        skipped_boxes: 0,
     }
 }
 
@@ -274,19 +277,20 @@ pub fn run(config: &ReplayConfig) -> Result<ReplayReport, ReplayError> {
 impl ReplayReport {
     pub fn table(&self) -> String {
         let mut out = format!(
-            "{:<16} {:>7} {:>9} {:>10} {:>11} {:>12} {:>7}\n",
-            "sequence", "frames", "seconds", "frames/s", "tracker s", "tracker f/s", "boxes"
+            "{:<16} {:>7} {:>9} {:>10} {:>11} {:>12} {:>7} {:>8}\n",
+            "sequence", "frames", "seconds", "frames/s", "tracker s", "tracker f/s", "boxes", "skipped"
         );
         for f in self.sequences.iter().chain([&self.total]) {
             out.push_str(&format!(
-                "{:<16} {:>7} {:>9.3} {:>10.1} {:>11.3} {:>12.1} {:>7}\n",
+                "{:<16} {:>7} {:>9.3} {:>10.1} {:>11.3} {:>12.1} {:>7} {:>8}\n",
                 f.name,
                 f.frames,
                 f.seconds,
                 f.frames_per_second,
                 f.tracker_seconds,
                 f.tracker_frames_per_second,
-                f.boxes
+                f.boxes,
+                f.skipped_boxes
             ));
         }
         out

@@ -49,7 +49,7 @@ pub enum BoxReplayError {
     Format(#[from] FormatError),
     #[error("{} holds no detection files", .0.display())]
     NoSequences(PathBuf),
-    #[error("{}, frame {frame}: {source}", path.display())]
+    #[error("{}, frame {frame}", path.display())]
     Input {
         path: PathBuf,
         frame: u32,
@@ -100,8 +100,10 @@ fn seqinfo(det: &Path) -> Option<(f64, f64, f64)> {
 }
 
 /// Frames of one sequence: (output frame number, detections), frame numbers ascending with no
-/// gaps from the first output frame (1) to the last detection.
-fn read_frames(path: &Path, format: DataFormat, class: KittiClass) -> Result<Vec<(u32, Vec<Detection>)>, BoxReplayError> {
+/// gaps from the first output frame (1) to the last detection; and the number of boxes skipped
+/// for having no area (the KITTI detections hold a few zero-width projections, which no tracker
+/// can use as a measurement).
+fn read_frames(path: &Path, format: DataFormat, class: KittiClass) -> Result<(Vec<(u32, Vec<Detection>)>, usize), BoxReplayError> {
     let mut by_frame: BTreeMap<u32, Vec<Detection>> = BTreeMap::new();
     match format {
         DataFormat::Kitti => {
@@ -126,7 +128,13 @@ fn read_frames(path: &Path, format: DataFormat, class: KittiClass) -> Result<Vec
         }
     }
     let last = by_frame.keys().next_back().copied().unwrap_or(0);
-    Ok((1..=last).map(|f| (f, by_frame.remove(&f).unwrap_or_default())).collect())
+    let mut skipped = 0;
+    for boxes in by_frame.values_mut() {
+        let before = boxes.len();
+        boxes.retain(|d| d.bbox.w > 0.0 && d.bbox.h > 0.0);
+        skipped += before - boxes.len();
+    }
+    Ok(((1..=last).map(|f| (f, by_frame.remove(&f).unwrap_or_default())).collect(), skipped))
 }
 
 pub fn run(config: &BoxReplayConfig) -> Result<ReplayReport, BoxReplayError> {
@@ -141,10 +149,10 @@ pub fn run(config: &BoxReplayConfig) -> Result<ReplayReport, BoxReplayError> {
     };
     std::fs::create_dir_all(&config.output).map_err(write_error(&config.output))?;
     let mut report = Vec::new();
-    let (mut all_frames, mut all_total, mut all_tracker, mut all_boxes) = (0, Duration::ZERO, Duration::ZERO, 0);
+    let (mut all_frames, mut all_total, mut all_tracker, mut all_boxes, mut all_skipped) = (0, Duration::ZERO, Duration::ZERO, 0, 0);
     for (name, path) in seqs {
         let started = Instant::now();
-        let frames = read_frames(&path, config.format, config.class)?;
+        let (frames, skipped) = read_frames(&path, config.format, config.class)?;
         let mut settings = base.clone();
         if let (DataFormat::Mot, Some((interval, w, h))) = (config.format, seqinfo(&path)) {
             settings.frame_interval_s = interval;
@@ -197,10 +205,15 @@ pub fn run(config: &BoxReplayConfig) -> Result<ReplayReport, BoxReplayError> {
         all_total += total;
         all_tracker += tracking;
         all_boxes += boxes.len();
-        report.push(figures(name, frames.len(), total, tracking, boxes.len()));
+        let mut f = figures(name, frames.len(), total, tracking, boxes.len());
+        f.skipped_boxes = skipped;
+        all_skipped += skipped;
+        report.push(f);
     }
+    let mut total = figures("TOTAL".into(), all_frames, all_total, all_tracker, all_boxes);
+    total.skipped_boxes = all_skipped;
     Ok(ReplayReport {
         sequences: report,
-        total: figures("TOTAL".into(), all_frames, all_total, all_tracker, all_boxes),
+        total,
     })
 }

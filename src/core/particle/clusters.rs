@@ -140,8 +140,42 @@ pub struct ClusterSolver {
     association: AssociationSolver,
     log_r: Vec<f64>,
     pairs: Vec<(usize, usize)>,
+    neighbours: Vec<Mask>,
+    order: Vec<usize>,
+    domain: Vec<Mask>,
+    offsets: Vec<usize>,
     /// Cluster problems too large to sum exactly, since creation.
     pub approximate: u64,
+}
+
+/// Index of `mask`'s bits within `domain`'s set bits (a software `pext`).
+#[inline]
+fn compress(mask: Mask, domain: Mask) -> usize {
+    let (mut d, mut out, mut bit) = (domain, 0usize, 0);
+    while d != 0 {
+        let low = d & d.wrapping_neg();
+        if mask & low != 0 {
+            out |= 1 << bit;
+        }
+        bit += 1;
+        d &= d - 1;
+    }
+    out
+}
+
+/// The inverse of [`compress`]: the subset of `domain` whose index is `index`.
+#[inline]
+fn expand(index: usize, domain: Mask) -> Mask {
+    let (mut d, mut out, mut bit) = (domain, 0 as Mask, 0);
+    while d != 0 {
+        let low = d & d.wrapping_neg();
+        if index >> bit & 1 == 1 {
+            out |= low;
+        }
+        bit += 1;
+        d &= d - 1;
+    }
+    out
 }
 
 fn bits(mask: Mask, members: &[u32]) -> impl Iterator<Item = u32> + '_ {
@@ -229,29 +263,11 @@ impl ClusterSolver {
                 }
                 continue;
             }
-            if s > EXACT_LIMIT {
+            if !self.frontier_tables(l, s) {
                 total += self.approximate_part(table, offset, transposed, sample.as_mut().map(|(_, a)| &mut **a));
                 continue;
             }
-            // f_k(U): sum over matchings of large members k.. using small members outside U.
-            let subsets = 1usize << s;
-            self.table.clear();
-            self.table.resize((l + 1) * subsets, 0.0);
-            for u in 0..subsets {
-                self.table[l * subsets + u] = 1.0;
-            }
-            for k in (0..l).rev() {
-                for u in 0..subsets {
-                    let mut v = self.table[(k + 1) * subsets + u];
-                    for t in 0..s {
-                        if u >> t & 1 == 0 {
-                            v += self.ratio[k * s + t] * self.table[(k + 1) * subsets + (u | 1 << t)];
-                        }
-                    }
-                    self.table[k * subsets + u] = v;
-                }
-            }
-            let sum = self.table[0];
+            let sum = self.table[self.offsets[0]];
             total += sum.ln();
             if let Some((uniform, assigned)) = sample.as_mut() {
                 let (large, small) = if transposed {
@@ -264,21 +280,27 @@ impl ClusterSolver {
                         assigned[y as usize] = NONE;
                     }
                 }
-                let mut used = 0usize;
-                for (k, &x) in large.iter().enumerate() {
-                    let here = self.table[k * subsets + used];
-                    let mut u = uniform() * here - self.table[(k + 1) * subsets + used];
+                let mut used: Mask = 0;
+                for k in 0..l {
+                    let member = self.order[k];
+                    let x = large[member];
+                    let value = |step: usize, u: Mask| {
+                        self.table[self.offsets[step] + compress(u & self.domain[step], self.domain[step])]
+                    };
+                    let here = value(k, used);
+                    let mut u = uniform() * here - value(k + 1, used);
                     let mut chosen = NONE;
                     if u >= 0.0 {
-                        for t in 0..s {
-                            if used >> t & 1 == 0 {
-                                let mass = self.ratio[k * s + t] * self.table[(k + 1) * subsets + (used | 1 << t)];
-                                if mass > 0.0 {
-                                    chosen = t as u32;
-                                    u -= mass;
-                                    if u < 0.0 {
-                                        break;
-                                    }
+                        let mut free = self.neighbours[member] & !used;
+                        while free != 0 {
+                            let t = free.trailing_zeros() as usize;
+                            free &= free - 1;
+                            let mass = self.ratio[member * s + t] * value(k + 1, used | 1 << t);
+                            if mass > 0.0 {
+                                chosen = t as u32;
+                                u -= mass;
+                                if u < 0.0 {
+                                    break;
                                 }
                             }
                         }
@@ -298,6 +320,88 @@ impl ClusterSolver {
             }
         }
         total
+    }
+
+    /// Exact sums of the current cluster (`l` walked members × `s` subset members, ratios in
+    /// `self.ratio`) by a frontier dynamic programme: the walked members are taken in an order
+    /// that keeps few subset members "open" (met before and needed after), and `f_k` is a
+    /// function of the used open members only. For the chain-like clusters of boxes in a row this
+    /// is a handful of states per step instead of 2^s. Returns false when some step would have
+    /// more than [`EXACT_LIMIT`] open members (the caller approximates).
+    fn frontier_tables(&mut self, l: usize, s: usize) -> bool {
+        self.neighbours.clear();
+        for k in 0..l {
+            let mut n: Mask = 0;
+            for t in 0..s {
+                if self.ratio[k * s + t] > 0.0 {
+                    n |= 1 << t;
+                }
+            }
+            self.neighbours.push(n);
+        }
+        // Greedy order: next is the member that opens the fewest new subset members.
+        self.order.clear();
+        let mut taken: Mask = 0; // walked members (l ≤ 128)
+        let mut reached: Mask = 0;
+        for _ in 0..l {
+            let mut best = usize::MAX;
+            let mut best_new = u32::MAX;
+            for k in 0..l {
+                if taken >> k & 1 == 0 {
+                    let new = (self.neighbours[k] & !reached).count_ones();
+                    if new < best_new {
+                        best_new = new;
+                        best = k;
+                    }
+                }
+            }
+            taken |= 1 << best;
+            reached |= self.neighbours[best];
+            self.order.push(best);
+        }
+        // Open members at each step: reached before step k and needed at or after it.
+        self.domain.clear();
+        self.domain.resize(l + 1, 0);
+        let mut after: Mask = 0;
+        for k in (0..l).rev() {
+            after |= self.neighbours[self.order[k]];
+            self.domain[k] = after;
+        }
+        let mut before: Mask = 0;
+        for k in 0..l {
+            self.domain[k] &= before;
+            before |= self.neighbours[self.order[k]];
+        }
+        self.domain[l] = 0;
+        if self.domain.iter().any(|d| d.count_ones() as usize > EXACT_LIMIT) {
+            return false;
+        }
+        self.offsets.clear();
+        let mut size = 0;
+        for d in &self.domain {
+            self.offsets.push(size);
+            size += 1usize << d.count_ones();
+        }
+        self.table.clear();
+        self.table.resize(size, 0.0);
+        self.table[self.offsets[l]] = 1.0;
+        for k in (0..l).rev() {
+            let member = self.order[k];
+            let (d, next) = (self.domain[k], self.domain[k + 1]);
+            let (here, there) = (self.offsets[k], self.offsets[k + 1]);
+            for ci in 0..1usize << d.count_ones() {
+                let used = expand(ci, d);
+                let mut v = self.table[there + compress(used & next, next)];
+                let mut free = self.neighbours[member] & !used;
+                while free != 0 {
+                    let t = free.trailing_zeros() as usize;
+                    free &= free - 1;
+                    v += self.ratio[member * s + t] * self.table[there + compress((used | 1 << t) & next, next)];
+                }
+                self.table[here + ci] = v;
+            }
+        }
+        true
     }
 
     /// A cluster beyond the exact limit: the association module's lower bound, and the best

@@ -1,0 +1,208 @@
+#!/usr/bin/env python3
+"""Hyperparameter search for the particle tracker and its baseline (standard library only).
+
+The paper tuned both trackers by hyperparameter search; this is that search for this project.
+Each trial writes a config, runs `tracker replay` over the tuning sequences and scores them with
+`tracker eval --json`; the objective is HOTA + MOTA + IDF1 of the combined row. The search is
+random sampling from the ranges below, then rounds of perturbing the best configs found so far
+(seeded, so a rerun with the same seed proposes the same trials).
+
+Tune only on sequences you do not report: for the shared KITTI data that is the ten sequences
+other than 0006 0008 0010 0012 0013 (the default of --seqs).
+
+    python3 tools/tune_particle.py --tracker particle --trials 200 \
+        --calibration configs/calibration/kitti_pointrcnn_car.toml --output /tmp/best.toml
+
+Prints one line per trial and writes the best section (TOML) to --output.
+"""
+
+import argparse
+import json
+import math
+import os
+import random
+import shutil
+import subprocess
+import sys
+import tempfile
+from concurrent.futures import ThreadPoolExecutor
+
+TUNING_SEQS = "0000,0002,0003,0004,0005,0007,0009,0011,0017,0020"
+
+# name: (low, high, scale) — scale "log" samples log-uniformly, "lin" uniformly, "int" integers.
+SPACE = {
+    "survival": (0.9, 0.999, "surv"),
+    "detection": (0.5, 0.98, "lin"),
+    "clutter_per_frame": (0.05, 10.0, "log"),
+    "birth_per_frame": (0.01, 5.0, "log"),
+    "gate_mahalanobis2": (9.0, 60.0, "log"),
+    "measurement_std_position": (0.01, 0.2, "log"),
+    "measurement_std_size": (0.01, 0.3, "log"),
+    "acceleration_std_position": (0.05, 10.0, "log"),
+    "acceleration_std_size": (0.05, 10.0, "log"),
+    "birth_rate_std": (0.1, 5.0, "log"),
+    "report_existence": (0.1, 0.95, "lin"),
+    "report_max_missed": (0, 3, "int"),
+}
+CHOICES = {"weighting": ["joint", "per_set"]}
+BASELINE_SPACE = {"threshold": (0.3, 0.95, "lin")}
+
+
+def sample(rng, name, spec):
+    lo, hi, scale = spec
+    if scale == "log":
+        return math.exp(rng.uniform(math.log(lo), math.log(hi)))
+    if scale == "surv":  # log-uniform in 1 - p
+        return 1.0 - math.exp(rng.uniform(math.log(1.0 - hi), math.log(1.0 - lo)))
+    if scale == "int":
+        return rng.randint(lo, hi)
+    return rng.uniform(lo, hi)
+
+
+def perturb(rng, name, spec, value):
+    lo, hi, scale = spec
+    if scale == "int":
+        return min(hi, max(lo, value + rng.choice([-1, 0, 1])))
+    if scale == "log":
+        v = value * math.exp(rng.gauss(0.0, 0.25))
+    elif scale == "surv":
+        v = 1.0 - (1.0 - value) * math.exp(rng.gauss(0.0, 0.25))
+    else:
+        v = value + rng.gauss(0.0, 0.05 * (hi - lo))
+    return min(hi, max(lo, v))
+
+
+def toml_section(section, params, calibration):
+    lines = [f"[{section}]"]
+    if calibration:
+        lines.append(f'calibration = "{calibration}"')
+    for k, v in params.items():
+        if isinstance(v, str):
+            lines.append(f'{k} = "{v}"')
+        elif isinstance(v, int):
+            lines.append(f"{k} = {v}")
+        else:
+            lines.append(f"{k} = {v:.6g}")
+    return "\n".join(lines) + "\n"
+
+
+def run_trial(args, params, workdir, index):
+    d = os.path.join(workdir, f"t{index}")
+    os.makedirs(d, exist_ok=True)
+    cfg = os.path.join(d, "config.toml")
+    with open(cfg, "w") as f:
+        f.write(toml_section(args.tracker, params, os.path.abspath(args.calibration) if args.calibration else None))
+    out = os.path.join(d, "out")
+    cmd = [args.tracker_bin, "replay", "--input", args.input, "--format", args.format, "--tracker", args.tracker,
+           "--config", cfg, "--seed", str(args.seed), "--output", out, "--json"]
+    if args.format == "kitti":
+        cmd += ["--class", args.cls]
+    subprocess.run(cmd, check=True, capture_output=True)
+    ev = [args.tracker_bin, "eval", "--gt", args.gt, "--results", out, "--format", args.format, "--json"]
+    if args.format == "kitti":
+        ev += ["--class", args.cls]
+    if args.seqs:
+        ev += ["--seqs", args.seqs]
+    res = subprocess.run(ev, check=True, capture_output=True, text=True)
+    m = json.loads(res.stdout)["combined"]
+    shutil.rmtree(d, ignore_errors=True)
+    return m["hota"] + m["mota"] + m["idf1"], m
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--tracker", choices=["particle", "baseline"], required=True)
+    ap.add_argument("--tracker-bin", default="target/release/tracker")
+    ap.add_argument("--input", default="../shared/data/kitti/detections/pointrcnn_Car")
+    ap.add_argument("--gt", default="../shared/data/kitti/label_02")
+    ap.add_argument("--format", default="kitti", choices=["kitti", "mot"])
+    ap.add_argument("--class", dest="cls", default="car")
+    ap.add_argument("--seqs", default=TUNING_SEQS, help="sequences scored (comma-separated); '' for all")
+    ap.add_argument("--calibration", help="calibration file the configs refer to")
+    ap.add_argument("--trials", type=int, default=200)
+    ap.add_argument("--random", type=int, default=None, help="initial random trials (default: trials / 3)")
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--search-seed", type=int, default=1)
+    ap.add_argument("--seed", type=int, default=0, help="tracker seed")
+    ap.add_argument("--start", help="a config section (TOML) to start from; its keys are the first trial")
+    ap.add_argument("--output", required=True)
+    args = ap.parse_args()
+
+    space = dict(SPACE)
+    if args.tracker == "baseline":
+        space.update(BASELINE_SPACE)
+    rng = random.Random(args.search_seed)
+    n_random = args.random if args.random is not None else max(1, args.trials // 3)
+    # Only the sequences being tuned on are replayed.
+    workdir = tempfile.mkdtemp(prefix="tune-")
+    inputs = os.path.join(workdir, "inputs")
+    os.makedirs(inputs)
+    wanted = set(args.seqs.split(",")) if args.seqs else None
+    src = args.input
+    for name in sorted(os.listdir(src)):
+        stem = name[:-4] if name.endswith(".txt") else name
+        if wanted is None or stem in wanted:
+            os.symlink(os.path.abspath(os.path.join(src, name)), os.path.join(inputs, name))
+    args.input = inputs
+
+    start = {}
+    if args.start:
+        import tomllib
+        with open(args.start, "rb") as f:
+            data = tomllib.load(f)
+        start = {k: v for k, v in data.get(args.tracker, data).items() if k in space or k in CHOICES}
+
+    def random_params():
+        p = {k: sample(rng, k, s) for k, s in space.items()}
+        if args.tracker == "particle":
+            p.update({k: rng.choice(v) for k, v in CHOICES.items()})
+        return p
+
+    results = []  # (score, params, metrics)
+    proposals = []
+    if start:
+        first = random_params()
+        first.update(start)
+        proposals.append(first)
+    index = 0
+    with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+        while index < args.trials:
+            batch = []
+            while len(batch) < args.jobs and index + len(batch) < args.trials:
+                if proposals:
+                    batch.append(proposals.pop(0))
+                elif index + len(batch) < n_random or not results:
+                    batch.append(random_params())
+                else:
+                    top = sorted(results, key=lambda r: -r[0])[:5]
+                    parent = dict(rng.choice(top)[1])
+                    keys = rng.sample(sorted(space), k=rng.randint(1, 3))
+                    for k in keys:
+                        parent[k] = perturb(rng, k, space[k], parent[k])
+                    if args.tracker == "particle" and rng.random() < 0.1:
+                        parent["weighting"] = rng.choice(CHOICES["weighting"])
+                    batch.append(parent)
+            futures = [pool.submit(run_trial, args, p, workdir, index + k) for k, p in enumerate(batch)]
+            for p, fut in zip(batch, futures):
+                try:
+                    score, m = fut.result()
+                except subprocess.CalledProcessError as e:
+                    print(f"trial {index}: failed: {e.stderr.decode(errors='replace')[:200]}", file=sys.stderr)
+                    index += 1
+                    continue
+                results.append((score, p, m))
+                best = max(r[0] for r in results)
+                print(f"trial {index:4d} score {score:.4f} HOTA {m['hota']:.4f} MOTA {m['mota']:.4f} IDF1 {m['idf1']:.4f}"
+                      f" IDSW {m['idsw']} FP {m['fp']} FN {m['fn']} best {best:.4f}", flush=True)
+                index += 1
+    shutil.rmtree(workdir, ignore_errors=True)
+    score, params, m = max(results, key=lambda r: r[0])
+    with open(args.output, "w") as f:
+        f.write(f"# tuned by tools/tune_particle.py on {args.seqs or 'all sequences'}: score {score:.4f} "
+                f"(HOTA {m['hota']:.4f} MOTA {m['mota']:.4f} IDF1 {m['idf1']:.4f})\n")
+        f.write(toml_section(args.tracker, params, None))
+    print(f"best: score {score:.4f} HOTA {m['hota']:.4f} MOTA {m['mota']:.4f} IDF1 {m['idf1']:.4f} -> {args.output}")
+
+
+if __name__ == "__main__":
+    main()
