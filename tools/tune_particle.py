@@ -43,8 +43,16 @@ SPACE = {
     "birth_rate_std": (0.1, 5.0, "log"),
     "report_existence": (0.1, 0.95, "lin"),
     "report_max_missed": (0, 3, "int"),
+    "report_min_hits": (1, 4, "int"),
 }
 CHOICES = {"weighting": ["joint", "per_set"]}
+# The tracker's built-in defaults (src/core/particle/tracker.rs), where the search starts.
+DEFAULTS = {
+    "survival": 0.99, "detection": 0.9, "clutter_per_frame": 1.0, "birth_per_frame": 0.2,
+    "gate_mahalanobis2": 25.0, "measurement_std_position": 0.05, "measurement_std_size": 0.08,
+    "acceleration_std_position": 1.0, "acceleration_std_size": 1.0, "birth_rate_std": 1.0,
+    "report_existence": 0.5, "report_max_missed": 0, "report_min_hits": 1,
+}
 BASELINE_SPACE = {"threshold": (0.3, 0.95, "lin")}
 
 
@@ -97,7 +105,7 @@ def run_trial(args, params, workdir, index):
            "--config", cfg, "--seed", str(args.seed), "--output", out, "--json"]
     if args.format == "kitti":
         cmd += ["--class", args.cls]
-    subprocess.run(cmd, check=True, capture_output=True)
+    subprocess.run(cmd, check=True, capture_output=True, timeout=args.trial_timeout)
     ev = [args.tracker_bin, "eval", "--gt", args.gt, "--results", out, "--format", args.format, "--json"]
     if args.format == "kitti":
         ev += ["--class", args.cls]
@@ -122,6 +130,7 @@ def main():
     ap.add_argument("--trials", type=int, default=200)
     ap.add_argument("--random", type=int, default=None, help="initial random trials (default: trials / 3)")
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--trial-timeout", type=float, default=30.0, help="seconds; slower configs are discarded")
     ap.add_argument("--search-seed", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0, help="tracker seed")
     ap.add_argument("--start", help="a config section (TOML) to start from; its keys are the first trial")
@@ -158,12 +167,11 @@ def main():
             p.update({k: rng.choice(v) for k, v in CHOICES.items()})
         return p
 
+
+
     results = []  # (score, params, metrics)
-    proposals = []
-    if start:
-        first = random_params()
-        first.update(start)
-        proposals.append(first)
+    # The first trial is the starting point: the built-in defaults, overridden by --start.
+    proposals = [dict(DEFAULTS, **({"threshold": 0.7} if args.tracker == "baseline" else {"weighting": "per_set"}), **start)]
     index = 0
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
         while index < args.trials:
@@ -188,6 +196,10 @@ def main():
                     score, m = fut.result()
                 except subprocess.CalledProcessError as e:
                     print(f"trial {index}: failed: {e.stderr.decode(errors='replace')[:200]}", file=sys.stderr)
+                    index += 1
+                    continue
+                except subprocess.TimeoutExpired:
+                    print(f"trial {index}: slower than --trial-timeout, discarded", file=sys.stderr)
                     index += 1
                     continue
                 results.append((score, p, m))

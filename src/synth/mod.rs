@@ -4,4 +4,5 @@
 //! Pure like the core: no I/O, no clock; a configuration and a seed give the same scene, bit for
 //! bit, on every run.
 
+pub mod boxes;
 pub mod occupancy;

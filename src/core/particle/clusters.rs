@@ -13,6 +13,9 @@
 //! Ratios are handled in linear space with `log r` clamped to [−700, [`MAX_LOG_RATIO`]] so that a
 //! product over at most [`EXACT_LIMIT`] pairs cannot overflow; a ratio of e^50 is decisive anyway.
 
+use std::cell::RefCell;
+use std::collections::HashMap;
+
 use crate::core::assignment::AssignmentSolver;
 use crate::core::association::AssociationSolver;
 
@@ -48,21 +51,44 @@ pub struct PairTable {
     detections: usize,
     /// Row-major `objects × detections`: the pair's `log g` term, `-inf` outside the gate.
     log_pair: Vec<f64>,
+    /// Per offset given to [`PairTable::rebuild`]: `r = exp(log_pair + offset)` (clamped, 0
+    /// outside the gate), row-major.
+    ratios: Vec<Vec<f64>>,
     clusters: Vec<Cluster>,
+    /// Sums already computed: (cluster, offset index, alive, included).
+    memo: RefCell<HashMap<(u32, u32, Mask, Mask), f64>>,
+    /// Per cluster and offset, the last problem solved.
+    solved: RefCell<Vec<Solved>>,
 }
 
 impl PairTable {
-    /// Rebuilds the table from `log_pair` (row-major `objects × detections`, `-inf` = gated out).
-    pub fn rebuild(&mut self, objects: usize, detections: usize, fill: impl FnMut(usize, usize) -> f64) {
+    /// Rebuilds the table from `fill(i, j)`, the pair's `log g` (`-inf` = gated out), and
+    /// precomputes the ratios for each of `offsets` (`log r = log g + offset`).
+    pub fn rebuild(&mut self, objects: usize, detections: usize, offsets: &[f64], fill: impl FnMut(usize, usize) -> f64) {
         assert!(objects <= MAX_MEMBERS && detections <= MAX_MEMBERS);
         self.objects = objects;
         self.detections = detections;
         self.log_pair.clear();
+        self.memo.get_mut().clear();
+        for st in self.solved.get_mut() {
+            st.key = None;
+        }
         let mut fill = fill;
         for i in 0..objects {
             for j in 0..detections {
                 self.log_pair.push(fill(i, j));
             }
+        }
+        self.ratios.resize_with(offsets.len(), Vec::new);
+        for (ratios, &offset) in self.ratios.iter_mut().zip(offsets) {
+            ratios.clear();
+            ratios.extend(self.log_pair.iter().map(|&v| {
+                if v > f64::NEG_INFINITY {
+                    (v + offset).clamp(-700.0, MAX_LOG_RATIO).exp()
+                } else {
+                    0.0
+                }
+            }));
         }
         // Union-find over objects then detections.
         let mut parent: Vec<usize> = (0..objects + detections).collect();
@@ -129,23 +155,27 @@ impl PairTable {
     }
 }
 
-/// One cluster's restricted problem, in the solver's scratch.
-#[derive(Debug, Default)]
-pub struct ClusterSolver {
-    rows: Vec<u32>,
-    cols: Vec<u32>,
+/// One cluster's restricted problem, solved: its members, ratios and dynamic-programme tables.
+/// A table keeps the last solved problem of each cluster, so particles that share survivors and
+/// detections (all of them, with threshold sets) reuse it and only draw their sample.
+#[derive(Clone, Debug, Default)]
+struct Solved {
+    key: Option<(Mask, Mask)>,
+    /// The walked ("large") side is the detections, not the objects.
+    transposed: bool,
+    /// Walked members, then subset members (object or detection indices).
+    large: Vec<u32>,
+    small: Vec<u32>,
+    /// `large × small` ratios.
     ratio: Vec<f64>,
-    table: Vec<f64>,
-    assignment: AssignmentSolver,
-    association: AssociationSolver,
-    log_r: Vec<f64>,
-    pairs: Vec<(usize, usize)>,
     neighbours: Vec<Mask>,
     order: Vec<usize>,
     domain: Vec<Mask>,
     offsets: Vec<usize>,
-    /// Cluster problems too large to sum exactly, since creation.
-    pub approximate: u64,
+    table: Vec<f64>,
+    log_sum: f64,
+    /// Beyond the exact limit: the best assignment, (large index, small index), is the sample.
+    approximate: Option<Vec<(usize, usize)>>,
 }
 
 /// Index of `mask`'s bits within `domain`'s set bits (a software `pext`).
@@ -182,153 +212,18 @@ fn bits(mask: Mask, members: &[u32]) -> impl Iterator<Item = u32> + '_ {
     members.iter().copied().filter(move |&m| mask >> m & 1 == 1)
 }
 
-impl ClusterSolver {
-    pub fn new() -> Self {
-        Self::default()
+impl Solved {
+    fn value(&self, step: usize, used: Mask) -> f64 {
+        self.table[self.offsets[step] + compress(used & self.domain[step], self.domain[step])]
     }
 
-    /// `log Σ_θ Π r_ij` over the objects in `alive` and the detections in `included`, with
-    /// `log r_ij = log_pair + offset`. With `sample`, also draws θ with probability ∝ Π r_ij
-    /// (using `uniform`, one draw in [0, 1) per decision) and writes, for every alive object,
-    /// its detection (or [`NONE`]) into `assigned[object]`.
-    pub fn log_sum(
-        &mut self,
-        table: &PairTable,
-        alive: Mask,
-        included: Mask,
-        offset: f64,
-        mut sample: Option<(&mut dyn FnMut() -> f64, &mut [u32])>,
-    ) -> f64 {
-        let mut total = 0.0;
-        for c in &table.clusters {
-            let (a, z) = (alive & c.object_mask, included & c.detection_mask);
-            if a == 0 || z == 0 {
-                continue;
-            }
-            self.rows.clear();
-            self.rows.extend(bits(a, &c.objects));
-            self.cols.clear();
-            self.cols.extend(bits(z, &c.detections));
-            // The smaller side is enumerated by subsets; the larger is walked in order.
-            let transposed = self.rows.len() < self.cols.len();
-            let (large, small) = if transposed {
-                (&self.cols, &self.rows)
-            } else {
-                (&self.rows, &self.cols)
-            };
-            let (l, s) = (large.len(), small.len());
-            self.ratio.clear();
-            for &x in large.iter() {
-                for &y in small.iter() {
-                    let (i, j) = if transposed { (y, x) } else { (x, y) };
-                    let v = table.log_pair(i as usize, j as usize) + offset;
-                    self.ratio.push(if v > f64::NEG_INFINITY {
-                        v.clamp(-700.0, MAX_LOG_RATIO).exp()
-                    } else {
-                        0.0
-                    });
-                }
-            }
-            if s == 1 {
-                let sum: f64 = 1.0 + self.ratio.iter().sum::<f64>();
-                total += sum.ln();
-                if let Some((uniform, assigned)) = sample.as_mut() {
-                    let mut u = uniform() * sum - 1.0;
-                    let mut chosen = None;
-                    if u >= 0.0 {
-                        for (k, &r) in self.ratio.iter().enumerate() {
-                            u -= r;
-                            if u < 0.0 {
-                                chosen = Some(k);
-                                break;
-                            }
-                        }
-                        chosen = chosen.or(Some(l - 1));
-                    }
-                    let (large, small) = if transposed {
-                        (&self.cols, &self.rows)
-                    } else {
-                        (&self.rows, &self.cols)
-                    };
-                    for (k, &x) in large.iter().enumerate() {
-                        if !transposed {
-                            assigned[x as usize] = if chosen == Some(k) { small[0] } else { NONE };
-                        } else if chosen == Some(k) {
-                            assigned[small[0] as usize] = x;
-                        }
-                    }
-                    if transposed && chosen.is_none() {
-                        assigned[small[0] as usize] = NONE;
-                    }
-                }
-                continue;
-            }
-            if !self.frontier_tables(l, s) {
-                total += self.approximate_part(table, offset, transposed, sample.as_mut().map(|(_, a)| &mut **a));
-                continue;
-            }
-            let sum = self.table[self.offsets[0]];
-            total += sum.ln();
-            if let Some((uniform, assigned)) = sample.as_mut() {
-                let (large, small) = if transposed {
-                    (&self.cols, &self.rows)
-                } else {
-                    (&self.rows, &self.cols)
-                };
-                if transposed {
-                    for &y in small.iter() {
-                        assigned[y as usize] = NONE;
-                    }
-                }
-                let mut used: Mask = 0;
-                for k in 0..l {
-                    let member = self.order[k];
-                    let x = large[member];
-                    let value = |step: usize, u: Mask| {
-                        self.table[self.offsets[step] + compress(u & self.domain[step], self.domain[step])]
-                    };
-                    let here = value(k, used);
-                    let mut u = uniform() * here - value(k + 1, used);
-                    let mut chosen = NONE;
-                    if u >= 0.0 {
-                        let mut free = self.neighbours[member] & !used;
-                        while free != 0 {
-                            let t = free.trailing_zeros() as usize;
-                            free &= free - 1;
-                            let mass = self.ratio[member * s + t] * value(k + 1, used | 1 << t);
-                            if mass > 0.0 {
-                                chosen = t as u32;
-                                u -= mass;
-                                if u < 0.0 {
-                                    break;
-                                }
-                            }
-                        }
-                    }
-                    if chosen != NONE {
-                        used |= 1 << chosen;
-                        let y = small[chosen as usize];
-                        if transposed {
-                            assigned[y as usize] = x;
-                        } else {
-                            assigned[x as usize] = y;
-                        }
-                    } else if !transposed {
-                        assigned[x as usize] = NONE;
-                    }
-                }
-            }
-        }
-        total
-    }
-
-    /// Exact sums of the current cluster (`l` walked members × `s` subset members, ratios in
-    /// `self.ratio`) by a frontier dynamic programme: the walked members are taken in an order
-    /// that keeps few subset members "open" (met before and needed after), and `f_k` is a
-    /// function of the used open members only. For the chain-like clusters of boxes in a row this
-    /// is a handful of states per step instead of 2^s. Returns false when some step would have
-    /// more than [`EXACT_LIMIT`] open members (the caller approximates).
-    fn frontier_tables(&mut self, l: usize, s: usize) -> bool {
+    /// Exact sum by a frontier dynamic programme: the walked members are taken in an order that
+    /// keeps few subset members "open" (met before and needed after), and `f_k` depends on the
+    /// used open members only. For the chain-like clusters of boxes in a row this is a handful of
+    /// states per step instead of 2^s. False when a step would have more than [`EXACT_LIMIT`]
+    /// open members.
+    fn frontier(&mut self) -> bool {
+        let (l, s) = (self.large.len(), self.small.len());
         self.neighbours.clear();
         for k in 0..l {
             let mut n: Mask = 0;
@@ -341,10 +236,10 @@ impl ClusterSolver {
         }
         // Greedy order: next is the member that opens the fewest new subset members.
         self.order.clear();
-        let mut taken: Mask = 0; // walked members (l ≤ 128)
+        let mut taken: Mask = 0;
         let mut reached: Mask = 0;
         for _ in 0..l {
-            let mut best = usize::MAX;
+            let mut best = 0;
             let mut best_new = u32::MAX;
             for k in 0..l {
                 if taken >> k & 1 == 0 {
@@ -359,7 +254,7 @@ impl ClusterSolver {
             reached |= self.neighbours[best];
             self.order.push(best);
         }
-        // Open members at each step: reached before step k and needed at or after it.
+        // Open members at step k: reached before it and needed at or after it.
         self.domain.clear();
         self.domain.resize(l + 1, 0);
         let mut after: Mask = 0;
@@ -372,7 +267,6 @@ impl ClusterSolver {
             self.domain[k] &= before;
             before |= self.neighbours[self.order[k]];
         }
-        self.domain[l] = 0;
         if self.domain.iter().any(|d| d.count_ones() as usize > EXACT_LIMIT) {
             return false;
         }
@@ -404,53 +298,209 @@ impl ClusterSolver {
         true
     }
 
-    /// A cluster beyond the exact limit: the association module's lower bound, and the best
-    /// assignment as the sample.
-    fn approximate_part(&mut self, table: &PairTable, offset: f64, _transposed: bool, assigned: Option<&mut [u32]>) -> f64 {
-        self.approximate += 1;
-        let (n, m) = (self.rows.len(), self.cols.len());
-        self.log_r.clear();
-        for &i in &self.rows {
-            for &j in &self.cols {
-                let v = table.log_pair(i as usize, j as usize) + offset;
-                self.log_r.push(if v > f64::NEG_INFINITY { v.min(MAX_LOG_RATIO) } else { v });
+    /// Draws a matching with probability ∝ Π r and writes it into `assigned` (per object).
+    fn sample(&self, uniform: &mut dyn FnMut() -> f64, assigned: &mut [u32]) {
+        let s = self.small.len();
+        if self.transposed {
+            for &y in &self.small {
+                assigned[y as usize] = NONE;
+            }
+        } else {
+            for &x in &self.large {
+                assigned[x as usize] = NONE;
             }
         }
-        let sum = self.association.log_sum(n, m, &self.log_r).log_sum;
-        if let Some(assigned) = assigned {
-            // Best assignment: maximise Σ log r over pairs with log r > 0 (a pair below 0 is
-            // worse than leaving both unmatched). Columns n..n+m of the cost are "unmatched".
-            let width = m + n;
-            let mut cost = vec![0.0; n * width];
-            for r in 0..n {
-                for c in 0..width {
-                    cost[r * width + c] = if c < m {
-                        let v = self.log_r[r * m + c];
-                        if v > 0.0 {
-                            -v
-                        } else {
-                            FORBIDDEN
-                        }
-                    } else if c - m == r {
-                        0.0
-                    } else {
-                        FORBIDDEN
-                    };
+        let mut pair = |k: usize, t: usize| {
+            let (x, y) = (self.large[k], self.small[t]);
+            if self.transposed {
+                assigned[y as usize] = x;
+            } else {
+                assigned[x as usize] = y;
+            }
+        };
+        if let Some(best) = &self.approximate {
+            for &(k, t) in best {
+                pair(k, t);
+            }
+            return;
+        }
+        if s == 1 {
+            // Σ = 1 + Σ_k r_k: at most one walked member takes the single subset member.
+            let sum = self.log_sum.exp();
+            let mut u = uniform() * sum - 1.0;
+            if u >= 0.0 {
+                let mut chosen = self.large.len() - 1;
+                for (k, &r) in self.ratio.iter().enumerate() {
+                    u -= r;
+                    if u < 0.0 {
+                        chosen = k;
+                        break;
+                    }
                 }
+                pair(chosen, 0);
             }
-            for &i in &self.rows {
-                assigned[i as usize] = NONE;
+            return;
+        }
+        let mut used: Mask = 0;
+        for k in 0..self.large.len() {
+            let member = self.order[k];
+            let here = self.value(k, used);
+            let mut u = uniform() * here - self.value(k + 1, used);
+            if u < 0.0 {
+                continue;
             }
-            // Every row can stay unmatched at cost 0, so a complete assignment always exists.
-            if self.assignment.solve(n, width, &cost, &mut self.pairs).is_ok() {
-                for &(r, c) in &self.pairs {
-                    if c < m && cost[r * width + c] < FORBIDDEN {
-                        assigned[self.rows[r] as usize] = self.cols[c];
+            let mut chosen = None;
+            let mut free = self.neighbours[member] & !used;
+            while free != 0 {
+                let t = free.trailing_zeros() as usize;
+                free &= free - 1;
+                let mass = self.ratio[member * s + t] * self.value(k + 1, used | 1 << t);
+                if mass > 0.0 {
+                    chosen = Some(t);
+                    u -= mass;
+                    if u < 0.0 {
+                        break;
                     }
                 }
             }
+            if let Some(t) = chosen {
+                used |= 1 << t;
+                pair(member, t);
+            }
         }
-        sum
+    }
+}
+
+/// Buffers of the approximate path; tables hold everything else.
+#[derive(Debug, Default)]
+pub struct ClusterSolver {
+    assignment: AssignmentSolver,
+    association: AssociationSolver,
+    log_r: Vec<f64>,
+    cost: Vec<f64>,
+    pairs: Vec<(usize, usize)>,
+    /// Cluster problems too large to sum exactly, since creation.
+    pub approximate: u64,
+}
+
+impl ClusterSolver {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// `log Σ_θ Π r_ij` over the objects in `alive` and the detections in `included`, with the
+    /// ratios of the table's offset number `offset`. With `sample`, also draws θ with
+    /// probability ∝ Π r_ij (using `uniform`, one draw in [0, 1) per decision) and writes, for
+    /// every alive object of a cluster, its detection (or [`NONE`]) into `assigned[object]`.
+    pub fn log_sum(
+        &mut self,
+        table: &PairTable,
+        alive: Mask,
+        included: Mask,
+        offset: usize,
+        mut sample: Option<(&mut dyn FnMut() -> f64, &mut [u32])>,
+    ) -> f64 {
+        let mut total = 0.0;
+        let offsets = table.ratios.len();
+        let mut solved = table.solved.borrow_mut();
+        solved.resize_with(table.clusters.len() * offsets, Solved::default);
+        for (ci, c) in table.clusters.iter().enumerate() {
+            let (a, z) = (alive & c.object_mask, included & c.detection_mask);
+            if a == 0 || z == 0 {
+                if let Some((_, assigned)) = sample.as_mut() {
+                    for i in bits(a, &c.objects) {
+                        assigned[i as usize] = NONE;
+                    }
+                }
+                continue;
+            }
+            let st = &mut solved[ci * offsets + offset];
+            if st.key != Some((a, z)) {
+                if sample.is_none() && (a.count_ones() > 1 || z.count_ones() > 1) {
+                    if let Some(v) = table.memo.borrow().get(&(ci as u32, offset as u32, a, z)) {
+                        total += v;
+                        continue;
+                    }
+                }
+                self.solve(st, table, offset, a, z, c);
+                if a.count_ones() > 1 || z.count_ones() > 1 {
+                    table.memo.borrow_mut().insert((ci as u32, offset as u32, a, z), st.log_sum);
+                }
+            }
+            total += st.log_sum;
+            if let Some((uniform, assigned)) = sample.as_mut() {
+                st.sample(*uniform, assigned);
+            }
+        }
+        total
+    }
+
+    fn solve(&mut self, st: &mut Solved, table: &PairTable, offset: usize, a: Mask, z: Mask, c: &Cluster) {
+        st.key = Some((a, z));
+        st.approximate = None;
+        let (na, nz) = (a.count_ones(), z.count_ones());
+        // The smaller side is enumerated by subsets; the larger is walked.
+        st.transposed = na < nz;
+        st.large.clear();
+        st.small.clear();
+        if st.transposed {
+            st.large.extend(bits(z, &c.detections));
+            st.small.extend(bits(a, &c.objects));
+        } else {
+            st.large.extend(bits(a, &c.objects));
+            st.small.extend(bits(z, &c.detections));
+        }
+        let ratios = &table.ratios[offset];
+        st.ratio.clear();
+        for &x in &st.large {
+            for &y in &st.small {
+                let (i, j) = if st.transposed { (y, x) } else { (x, y) };
+                st.ratio.push(ratios[i as usize * table.detections + j as usize]);
+            }
+        }
+        if st.small.len() == 1 {
+            st.log_sum = (1.0 + st.ratio.iter().sum::<f64>()).ln();
+            return;
+        }
+        if st.frontier() {
+            st.log_sum = st.table[st.offsets[0]].ln();
+            return;
+        }
+        // Beyond the exact limit: the association module's lower bound, and the best
+        // assignment (pairs worth more than leaving both unmatched) as the sample.
+        self.approximate += 1;
+        let (l, s) = (st.large.len(), st.small.len());
+        self.log_r.clear();
+        self.log_r.extend(st.ratio.iter().map(|r| r.ln()));
+        st.log_sum = self.association.log_sum(l, s, &self.log_r).log_sum;
+        let width = s + l;
+        self.cost.clear();
+        for k in 0..l {
+            for col in 0..width {
+                self.cost.push(if col < s {
+                    let v = self.log_r[k * s + col];
+                    if v > 0.0 {
+                        -v
+                    } else {
+                        FORBIDDEN
+                    }
+                } else if col - s == k {
+                    0.0
+                } else {
+                    FORBIDDEN
+                });
+            }
+        }
+        let mut best = Vec::new();
+        // Every walked member can stay unmatched at cost 0: a complete assignment exists.
+        if self.assignment.solve(l, width, &self.cost, &mut self.pairs).is_ok() {
+            for &(k, col) in &self.pairs {
+                if col < s && self.cost[k * width + col] < FORBIDDEN {
+                    best.push((k, col));
+                }
+            }
+        }
+        st.approximate = Some(best);
     }
 }
 
@@ -486,7 +536,7 @@ mod tests {
         out
     }
 
-    fn random_table(rng: &mut Rng, objects: usize, detections: usize, gate: f64) -> PairTable {
+    fn random_table(rng: &mut Rng, objects: usize, detections: usize, gate: f64, offset: f64) -> PairTable {
         let mut values = vec![f64::NEG_INFINITY; objects * detections];
         for v in &mut values {
             if rng.chance(gate) {
@@ -494,7 +544,7 @@ mod tests {
             }
         }
         let mut table = PairTable::default();
-        table.rebuild(objects, detections, |i, j| values[i * detections + j]);
+        table.rebuild(objects, detections, &[offset], |i, j| values[i * detections + j]);
         table
     }
 
@@ -509,11 +559,13 @@ mod tests {
         for case in 0..300 {
             let objects = 1 + rng.below(6) as usize;
             let detections = 1 + rng.below(6) as usize;
-            let table = random_table(&mut rng, objects, detections, 0.6);
+            let offset = rng.uniform_in(-1.0, 1.0);
+            let table = random_table(&mut rng, objects, detections, 0.6, offset);
             let alive = (rng.next_u64() as Mask) & ((1 << objects) - 1);
             let included = (rng.next_u64() as Mask) & ((1 << detections) - 1);
-            let offset = rng.uniform_in(-1.0, 1.0);
-            let got = solver.log_sum(&table, alive, included, offset, None);
+            let got = solver.log_sum(&table, alive, included, 0, None);
+            let again = solver.log_sum(&table, alive, included, 0, None);
+            assert_eq!(got, again, "memoised value");
             let r = |i: usize, j: usize| {
                 let v = table.log_pair(i, j);
                 if v > f64::NEG_INFINITY { (v + offset).exp() } else { 0.0 }
@@ -533,7 +585,7 @@ mod tests {
         for case in 0..12 {
             let objects = 1 + rng.below(4) as usize;
             let detections = 1 + rng.below(4) as usize;
-            let table = random_table(&mut rng, objects, detections, 0.8);
+            let table = random_table(&mut rng, objects, detections, 0.8, 0.0);
             let alive: Mask = (1 << objects) - 1;
             let included: Mask = (1 << detections) - 1;
             let r = |i: usize, j: usize| {
@@ -548,7 +600,7 @@ mod tests {
             let mut draw_rng = Rng::seed_from_u64(case);
             for _ in 0..draws {
                 let mut uniform = || draw_rng.uniform();
-                solver.log_sum(&table, alive, included, 0.0, Some((&mut uniform, &mut assigned)));
+                solver.log_sum(&table, alive, included, 0, Some((&mut uniform, &mut assigned)));
                 let mut pairs: Vec<(usize, usize)> = (0..objects)
                     .filter(|&i| assigned[i] != NONE)
                     .map(|i| (i, assigned[i] as usize))

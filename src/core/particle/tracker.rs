@@ -100,8 +100,11 @@ pub struct ParticleConfig {
     pub birth_rate_std: f64,
     /// Tracks are reported at or above this existence probability…
     pub report_existence: f64,
-    /// …and when detected in one of the last `report_max_missed + 1` frames.
+    /// …when detected in one of the last `report_max_missed + 1` frames…
     pub report_max_missed: u32,
+    /// …and once detected in at least this many frames (the confirmation of SORT-like
+    /// trackers; 1 reports a track as soon as it wins the output frame).
+    pub report_min_hits: u32,
     /// An unreported component overlapping a reported track this much takes its label.
     pub label_iou: f64,
     /// Cardinality bins kept for the next frame, at most.
@@ -130,6 +133,7 @@ impl Default for ParticleConfig {
             birth_rate_std: 1.0,
             report_existence: 0.5,
             report_max_missed: 0,
+            report_min_hits: 1,
             label_iou: 0.5,
             max_bins: 8,
             min_bin_weight: 1e-4,
@@ -606,13 +610,20 @@ impl ParticleTracker {
         s.bin_base.push(s.predicted.len());
         let bins = self.bins.len();
 
-        // 2. Pair tables per (bin, pass).
+        let ln_unassociated = (c.clutter_per_frame + c.birth_per_frame).ln();
+        let ln_miss = (1.0 - c.detection).ln();
+        let offset = c.detection.ln() - ln_miss - ln_unassociated;
+        let pd_eff = c.survival * c.detection;
+        let ln_miss_eff = (1.0 - pd_eff).ln();
+        let offset_eff = pd_eff.ln() - ln_miss_eff - ln_unassociated;
+        // 2. Pair tables per (bin, pass), with the ratios of the particles' own likelihood
+        // (offset 0) and of the evidence with survival marginalised (offset 1).
         s.tables.resize_with(bins * k_passes, PairTable::default);
         for b in 0..bins {
             let comps = &s.predicted[s.bin_base[b]..s.bin_base[b + 1]];
             for p in 0..k_passes {
                 let boxes: &[Box] = s.passes.get(p).map_or(&[], |v| v.as_slice());
-                s.tables[b * k_passes + p].rebuild(comps.len(), boxes.len(), |i, j| {
+                s.tables[b * k_passes + p].rebuild(comps.len(), boxes.len(), &[offset, offset_eff], |i, j| {
                     let (d2, log_l) = comps[i].state.log_likelihood(&boxes[j].measurement);
                     if d2 <= c.gate_mahalanobis2 {
                         log_l
@@ -623,12 +634,6 @@ impl ParticleTracker {
             }
         }
 
-        let ln_unassociated = (c.clutter_per_frame + c.birth_per_frame).ln();
-        let ln_miss = (1.0 - c.detection).ln();
-        let offset = c.detection.ln() - ln_miss - ln_unassociated;
-        let pd_eff = c.survival * c.detection;
-        let ln_miss_eff = (1.0 - pd_eff).ln();
-        let offset_eff = pd_eff.ln() - ln_miss_eff - ln_unassociated;
         let birth_share = c.birth_per_frame / (c.clutter_per_frame + c.birth_per_frame);
 
         // 3–4. Particles: bins by systematic sampling of their weights.
@@ -678,7 +683,7 @@ impl ParticleTracker {
             s.assigned.resize(count, NONE);
             let table = &s.tables[b * k_passes + p];
             let mut uniform = || rng.uniform();
-            let log_sum = s.solver.log_sum(table, alive, included, offset, Some((&mut uniform, &mut s.assigned)));
+            let log_sum = s.solver.log_sum(table, alive, included, 0, Some((&mut uniform, &mut s.assigned)));
             let mut log_w = alive_count * ln_miss + included_count * ln_unassociated + log_sum;
             if c.weighting == Weighting::PerSet {
                 let cached = s.evidence_cache.iter().find(|e| e.0 == p && e.1 == included).map(|e| e.2);
@@ -691,7 +696,7 @@ impl ParticleTracker {
                             let all = s.bin_alive[bb];
                             let log_l = all.count_ones() as f64 * ln_miss_eff
                                 + included_count * ln_unassociated
-                                + s.solver.log_sum(table, all, included, offset_eff, None);
+                                + s.solver.log_sum(table, all, included, 1, None);
                             total = log_add(total, (prior.weight / total_bin_weight).ln() + log_l);
                         }
                         s.evidence_cache.push((p, included, total));
@@ -904,7 +909,9 @@ impl ParticleTracker {
                 meta.missed += 1;
             }
             let existence = existence_of(comp.key);
-            if existence >= c.report_existence && meta.missed <= c.report_max_missed {
+            // Once reported, a track stays confirmed: min_hits gates only its start.
+            let confirmed = meta.id.is_some() || meta.hits >= c.report_min_hits;
+            if existence >= c.report_existence && meta.missed <= c.report_max_missed && confirmed {
                 let id = *meta.id.get_or_insert_with(|| ids.take());
                 reports.push(report(id, &comp.state, existence, meta, steps, detected, self.width_px, self.height_px));
             }
@@ -988,4 +995,229 @@ fn report(id: u64, state: &BoxState, existence: f64, meta: &Meta, steps: u64, de
 fn locate(pass_base: &[usize], flat: usize) -> (usize, usize) {
     let p = pass_base.partition_point(|&b| b <= flat) - 1;
     (p, flat - pass_base[p])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::synth::boxes::{generate, BoxSceneConfig};
+
+    fn detection(x: f64, y: f64, w: f64, h: f64, score: f64) -> Detection {
+        Detection {
+            bbox: BoxXywh { x, y, w, h },
+            score,
+            variance_px2: None,
+        }
+    }
+
+    fn run(config: &ParticleConfig, frames: &[Vec<Detection>], seed: u64) -> Vec<Vec<TrackReport>> {
+        let mut t = ParticleTracker::new(config.clone(), 1242.0, 375.0).unwrap();
+        let mut rng = Rng::seed_from_u64(seed);
+        let mut ids = IdSource::new();
+        frames
+            .iter()
+            .map(|f| t.step(0.1, Frame::Boxes(f), &mut rng, &mut ids).unwrap().to_vec())
+            .collect()
+    }
+
+    fn modes() -> Vec<ParticleConfig> {
+        let base = ParticleConfig::default();
+        vec![
+            ParticleConfig {
+                detection_sets: SetMode::Threshold { probability: 0.7 },
+                ..base.clone()
+            },
+            ParticleConfig {
+                weighting: Weighting::Joint,
+                ..base.clone()
+            },
+            base,
+        ]
+    }
+
+    #[test]
+    fn same_inputs_and_seed_give_identical_tracks() {
+        let scene = generate(&BoxSceneConfig { frames: 60, ..BoxSceneConfig::default() }, 5);
+        for config in modes() {
+            let a = run(&config, &scene.frames, 9);
+            assert_eq!(a, run(&config, &scene.frames, 9), "{:?}", config.detection_sets);
+            assert!(a.iter().map(Vec::len).sum::<usize>() > 100, "the scene is tracked");
+        }
+    }
+
+    #[test]
+    fn weights_ids_and_existence_stay_sane_on_dense_noisy_scenes() {
+        for seed in 0..4 {
+            let scene = generate(
+                &BoxSceneConfig {
+                    frames: 40,
+                    objects: 30,
+                    clutter_per_frame: 4.0,
+                    miss: 0.2,
+                    ..BoxSceneConfig::default()
+                },
+                seed,
+            );
+            for config in modes() {
+                let mut t = ParticleTracker::new(config.clone(), 1242.0, 375.0).unwrap();
+                let mut rng = Rng::seed_from_u64(seed);
+                let mut ids = IdSource::new();
+                let mut first_seen: Vec<u64> = Vec::new();
+                for f in &scene.frames {
+                    let out = t.step(0.1, Frame::Boxes(f), &mut rng, &mut ids).unwrap().to_vec();
+                    let mut frame_ids: Vec<u64> = out.iter().map(|r| r.id).collect();
+                    frame_ids.sort();
+                    frame_ids.dedup();
+                    assert_eq!(frame_ids.len(), out.len(), "IDs are unique within a frame");
+                    for r in &out {
+                        assert!((0.0..=1.0).contains(&r.existence), "{r:?}");
+                        assert!(r.existence >= config.report_existence);
+                        let b = r.bbox;
+                        let all = [b.x, b.y, b.w, b.h].into_iter().chain(r.variance_px2).chain(r.velocity_px_s);
+                        assert!(all.into_iter().all(f64::is_finite), "{r:?}");
+                        assert!(r.variance_px2.iter().all(|&v| v >= 0.0));
+                        if !first_seen.contains(&r.id) {
+                            // A new ID is larger than every ID handed out before it.
+                            assert!(first_seen.iter().all(|&old| old < r.id), "ID {} reused or out of order", r.id);
+                            first_seen.push(r.id);
+                        }
+                    }
+                    let bins = t.bins();
+                    assert!(bins.len() <= config.max_bins);
+                    let total: f64 = bins.iter().map(|b| b.1).sum();
+                    assert!((total - 1.0).abs() < 1e-9, "bin weights are normalised: {total}");
+                    assert!(bins.iter().all(|b| b.1.is_finite() && b.1 >= 0.0));
+                }
+            }
+        }
+    }
+
+    /// One car crossing the image, detected with a high score except for frames 11–14; a
+    /// false box with a middling score appears once, far from it.
+    fn occlusion_scene() -> Vec<Vec<Detection>> {
+        (0..30)
+            .map(|k| {
+                let mut f = Vec::new();
+                if !(10..14).contains(&k) {
+                    f.push(detection(100.0 + 8.0 * k as f64, 180.0, 80.0, 50.0, 4.0));
+                }
+                if k == 20 {
+                    f.push(detection(900.0, 150.0, 60.0, 40.0, 0.5));
+                }
+                f
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_missed_object_keeps_its_id_and_a_one_frame_false_box_is_no_track() {
+        let frames = occlusion_scene();
+        for config in modes() {
+            // p_S and p_D under which four misses in a row leave the object probably alive.
+            let config = ParticleConfig {
+                report_max_missed: 10,
+                survival: 0.999,
+                detection: 0.7,
+                ..config
+            };
+            let out = run(&config, &frames, 1);
+            let ids: Vec<u64> = out.iter().flatten().map(|r| r.id).collect();
+            let mut distinct = ids.clone();
+            distinct.sort();
+            distinct.dedup();
+            assert_eq!(distinct.len(), 1, "{:?}: one track, one ID: {out:?}", config.detection_sets);
+            assert!(out[9].len() == 1 && out[15].len() == 1, "tracked before and after the gap");
+            assert!(out.iter().flatten().all(|r| r.bbox.x < 800.0), "the false box is never reported");
+        }
+    }
+
+    #[test]
+    fn coasting_tracks_are_reported_only_within_report_max_missed() {
+        let frames = occlusion_scene();
+        let config = ParticleConfig {
+            report_max_missed: 1,
+            survival: 0.999,
+            detection: 0.7,
+            ..ParticleConfig::default()
+        };
+        let out = run(&config, &frames, 1);
+        assert_eq!(out[10].len(), 1, "first missed frame: still reported");
+        assert!(!out[10][0].detected);
+        assert!(out[11].is_empty() && out[13].is_empty(), "later missed frames: not reported");
+        assert_eq!(out[14].len(), 1);
+        assert!(out[14][0].detected && out[14][0].age_frames > 10);
+    }
+
+    #[test]
+    fn bad_boxes_are_rejected_and_leave_the_tracker_as_it_was() {
+        let frames = occlusion_scene();
+        let config = ParticleConfig::default();
+        let bad_frames = [
+            vec![detection(10.0, 10.0, -5.0, 10.0, 1.0)],
+            vec![detection(10.0, 10.0, 5.0, 10.0, f64::NAN)],
+            vec![detection(f64::INFINITY, 10.0, 5.0, 10.0, 1.0)],
+            vec![Detection {
+                variance_px2: Some([1.0, -1.0, 1.0, 1.0]),
+                ..detection(10.0, 10.0, 5.0, 10.0, 1.0)
+            }],
+        ];
+        for bad in &bad_frames {
+            let mut t = ParticleTracker::new(config.clone(), 1242.0, 375.0).unwrap();
+            let mut rng = Rng::seed_from_u64(1);
+            let mut ids = IdSource::new();
+            let mut out = Vec::new();
+            for (k, f) in frames.iter().enumerate() {
+                if k == 5 {
+                    let err = t.step(0.1, Frame::Boxes(bad), &mut rng, &mut ids).unwrap_err();
+                    assert!(matches!(err, InputError::Box { index: 0, .. }), "{err}");
+                }
+                out.push(t.step(0.1, Frame::Boxes(f), &mut rng, &mut ids).unwrap().to_vec());
+            }
+            assert_eq!(out, run(&config, &frames, 1), "a rejected frame changes nothing");
+        }
+        let mut t = ParticleTracker::new(config, 1242.0, 375.0).unwrap();
+        let err = t.step(0.0, Frame::Boxes(&[]), &mut Rng::seed_from_u64(1), &mut IdSource::new());
+        assert_eq!(err.unwrap_err(), InputError::TimeStep(0.0));
+    }
+
+    #[test]
+    fn invalid_configs_say_which_value() {
+        let bad = ParticleConfig {
+            detection: 1.0,
+            ..ParticleConfig::default()
+        };
+        let err = ParticleTracker::new(bad, 100.0, 100.0).unwrap_err().to_string();
+        assert!(err.contains("detection"), "{err}");
+        assert!(ParticleTracker::new(ParticleConfig::default(), 0.0, 100.0).is_err());
+    }
+
+    #[test]
+    fn monte_carlo_passes_of_one_object_give_one_track() {
+        // Five passes, each a jittered copy of the same box: the births of all passes share an
+        // origin, so one track results.
+        let frames: Vec<Vec<Vec<Detection>>> = (0..15)
+            .map(|k| {
+                (0..5)
+                    .map(|p| vec![detection(200.0 + 5.0 * k as f64 + p as f64, 150.0 - p as f64, 90.0, 60.0, 3.0)])
+                    .collect()
+            })
+            .collect();
+        let config = ParticleConfig {
+            detection_sets: SetMode::MonteCarlo,
+            ..ParticleConfig::default()
+        };
+        let mut t = ParticleTracker::new(config, 1242.0, 375.0).unwrap();
+        let mut rng = Rng::seed_from_u64(2);
+        let mut ids = IdSource::new();
+        let mut seen = Vec::new();
+        for f in &frames {
+            for r in t.step(0.1, Frame::Samples(f), &mut rng, &mut ids).unwrap() {
+                seen.push(r.id);
+            }
+        }
+        seen.dedup();
+        assert_eq!(seen.len(), 1, "{seen:?}");
+        let err = t.step(0.1, Frame::Samples(&[]), &mut rng, &mut ids).unwrap_err();
+        assert_eq!(err, InputError::NoPasses);
+    }
 }
