@@ -44,6 +44,7 @@ SPACE = {
     "report_existence": (0.1, 0.95, "lin"),
     "report_max_missed": (0, 3, "int"),
     "report_min_hits": (1, 4, "int"),
+    "report_detected_share": (0.02, 1.0, "log"),
 }
 CHOICES = {"weighting": ["joint", "per_set"]}
 # The tracker's built-in defaults (src/core/particle/tracker.rs), where the search starts.
@@ -51,7 +52,7 @@ DEFAULTS = {
     "survival": 0.99, "detection": 0.9, "clutter_per_frame": 1.0, "birth_per_frame": 0.2,
     "gate_mahalanobis2": 25.0, "measurement_std_position": 0.05, "measurement_std_size": 0.08,
     "acceleration_std_position": 1.0, "acceleration_std_size": 1.0, "birth_rate_std": 1.0,
-    "report_existence": 0.5, "report_max_missed": 0, "report_min_hits": 1,
+    "report_existence": 0.5, "report_max_missed": 0, "report_min_hits": 1, "report_detected_share": 0.5,
 }
 BASELINE_SPACE = {"threshold": (0.3, 0.95, "lin")}
 
@@ -115,6 +116,14 @@ def run_trial(args, params, workdir, index):
     m = json.loads(res.stdout)["combined"]
     shutil.rmtree(d, ignore_errors=True)
     return m["hota"] + m["mota"] + m["idf1"], m
+
+
+def write_best(args, score, params, m):
+    """The best section so far (rewritten on every improvement, so an interrupted search keeps it)."""
+    with open(args.output, "w") as f:
+        f.write(f"# tuned by tools/tune_particle.py on {args.seqs or 'all sequences'}: score {score:.4f} "
+                f"(HOTA {m['hota']:.4f} MOTA {m['mota']:.4f} IDF1 {m['idf1']:.4f})\n")
+        f.write(toml_section(args.tracker, params, None))
 
 
 def main():
@@ -204,15 +213,13 @@ def main():
                     continue
                 results.append((score, p, m))
                 best = max(r[0] for r in results)
+                if score == best:
+                    write_best(args, score, p, m)
                 print(f"trial {index:4d} score {score:.4f} HOTA {m['hota']:.4f} MOTA {m['mota']:.4f} IDF1 {m['idf1']:.4f}"
                       f" IDSW {m['idsw']} FP {m['fp']} FN {m['fn']} best {best:.4f}", flush=True)
                 index += 1
     shutil.rmtree(workdir, ignore_errors=True)
     score, params, m = max(results, key=lambda r: r[0])
-    with open(args.output, "w") as f:
-        f.write(f"# tuned by tools/tune_particle.py on {args.seqs or 'all sequences'}: score {score:.4f} "
-                f"(HOTA {m['hota']:.4f} MOTA {m['mota']:.4f} IDF1 {m['idf1']:.4f})\n")
-        f.write(toml_section(args.tracker, params, None))
     print(f"best: score {score:.4f} HOTA {m['hota']:.4f} MOTA {m['mota']:.4f} IDF1 {m['idf1']:.4f} -> {args.output}")
 
 

@@ -278,7 +278,14 @@ impl ReplayReport {
     pub fn table(&self) -> String {
         let mut out = format!(
             "{:<16} {:>7} {:>9} {:>10} {:>11} {:>12} {:>7} {:>8}\n",
-            "sequence", "frames", "seconds", "frames/s", "tracker s", "tracker f/s", "boxes", "skipped"
+            "sequence",
+            "frames",
+            "seconds",
+            "frames/s",
+            "tracker s",
+            "tracker f/s",
+            "boxes",
+            "skipped"
         );
         for f in self.sequences.iter().chain([&self.total]) {
             out.push_str(&format!(

@@ -65,15 +65,27 @@ pub enum BoxReplayError {
 }
 
 /// Detection files under `input`, by sequence name.
-fn sequences(input: &Path, format: DataFormat) -> Result<BTreeMap<String, PathBuf>, BoxReplayError> {
+fn sequences(
+    input: &Path,
+    format: DataFormat,
+) -> Result<BTreeMap<String, PathBuf>, BoxReplayError> {
     if input.is_file() {
-        let stem = input.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        let stem = input
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
         // `<seq>/det/det.txt` is named by its sequence folder.
         let name = match (stem.as_str(), input.parent().and_then(Path::parent)) {
-            ("det", Some(seq)) if input.parent().and_then(Path::file_name).is_some_and(|d| d == "det") => seq
-                .file_name()
-                .map(|n| n.to_string_lossy().into_owned())
-                .unwrap_or(stem),
+            ("det", Some(seq))
+                if input
+                    .parent()
+                    .and_then(Path::file_name)
+                    .is_some_and(|d| d == "det") =>
+            {
+                seq.file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or(stem)
+            }
             _ => stem,
         };
         return Ok(BTreeMap::from([(name, input.to_path_buf())]));
@@ -92,7 +104,9 @@ fn seqinfo(det: &Path) -> Option<(f64, f64, f64)> {
     let get = |key: &str| {
         text.lines().find_map(|l| {
             let (k, v) = l.split_once('=')?;
-            (k.trim().eq_ignore_ascii_case(key)).then(|| v.trim().parse::<f64>().ok()).flatten()
+            (k.trim().eq_ignore_ascii_case(key))
+                .then(|| v.trim().parse::<f64>().ok())
+                .flatten()
         })
     };
     let rate = get("frameRate")?;
@@ -103,7 +117,14 @@ fn seqinfo(det: &Path) -> Option<(f64, f64, f64)> {
 /// gaps from the first output frame (1) to the last detection; and the number of boxes skipped
 /// for having no area (the KITTI detections hold a few zero-width projections, which no tracker
 /// can use as a measurement).
-fn read_frames(path: &Path, format: DataFormat, class: KittiClass) -> Result<(Vec<(u32, Vec<Detection>)>, usize), BoxReplayError> {
+/// A sequence's frames: (output frame number, its detections).
+type Frames = Vec<(u32, Vec<Detection>)>;
+
+fn read_frames(
+    path: &Path,
+    format: DataFormat,
+    class: KittiClass,
+) -> Result<(Frames, usize), BoxReplayError> {
     let mut by_frame: BTreeMap<u32, Vec<Detection>> = BTreeMap::new();
     match format {
         DataFormat::Kitti => {
@@ -134,7 +155,12 @@ fn read_frames(path: &Path, format: DataFormat, class: KittiClass) -> Result<(Ve
         boxes.retain(|d| d.bbox.w > 0.0 && d.bbox.h > 0.0);
         skipped += before - boxes.len();
     }
-    Ok(((1..=last).map(|f| (f, by_frame.remove(&f).unwrap_or_default())).collect(), skipped))
+    Ok((
+        (1..=last)
+            .map(|f| (f, by_frame.remove(&f).unwrap_or_default()))
+            .collect(),
+        skipped,
+    ))
 }
 
 pub fn run(config: &BoxReplayConfig) -> Result<ReplayReport, BoxReplayError> {
@@ -149,7 +175,8 @@ pub fn run(config: &BoxReplayConfig) -> Result<ReplayReport, BoxReplayError> {
     };
     std::fs::create_dir_all(&config.output).map_err(write_error(&config.output))?;
     let mut report = Vec::new();
-    let (mut all_frames, mut all_total, mut all_tracker, mut all_boxes, mut all_skipped) = (0, Duration::ZERO, Duration::ZERO, 0, 0);
+    let (mut all_frames, mut all_total, mut all_tracker, mut all_boxes, mut all_skipped) =
+        (0, Duration::ZERO, Duration::ZERO, 0, 0);
     for (name, path) in seqs {
         let started = Instant::now();
         let (frames, skipped) = read_frames(&path, config.format, config.class)?;
@@ -165,12 +192,18 @@ pub fn run(config: &BoxReplayConfig) -> Result<ReplayReport, BoxReplayError> {
             ProgressBar::hidden()
         };
         progress.set_style(
-            ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} frames {per_sec} eta {eta}")
-                .expect("static template")
-                .progress_chars("=> "),
+            ProgressStyle::with_template(
+                "{prefix} [{bar:30}] {pos}/{len} frames {per_sec} eta {eta}",
+            )
+            .expect("static template")
+            .progress_chars("=> "),
         );
         progress.set_prefix(name.clone());
-        let mut tracker = ParticleTracker::new(settings.tracker.clone(), settings.image_width_px, settings.image_height_px)?;
+        let mut tracker = ParticleTracker::new(
+            settings.tracker.clone(),
+            settings.image_width_px,
+            settings.image_height_px,
+        )?;
         let mut rng = Rng::seed_from_u64(sequence_seed(config.seed, &name));
         let mut ids = IdSource::new();
         let mut boxes = Vec::new();
@@ -178,7 +211,12 @@ pub fn run(config: &BoxReplayConfig) -> Result<ReplayReport, BoxReplayError> {
         for (frame, detections) in &frames {
             let t = Instant::now();
             let out = tracker
-                .step(settings.frame_interval_s, Frame::Boxes(detections), &mut rng, &mut ids)
+                .step(
+                    settings.frame_interval_s,
+                    Frame::Boxes(detections),
+                    &mut rng,
+                    &mut ids,
+                )
                 .map_err(|source| BoxReplayError::Input {
                     path: path.clone(),
                     frame: *frame,
@@ -210,7 +248,13 @@ pub fn run(config: &BoxReplayConfig) -> Result<ReplayReport, BoxReplayError> {
         all_skipped += skipped;
         report.push(f);
     }
-    let mut total = figures("TOTAL".into(), all_frames, all_total, all_tracker, all_boxes);
+    let mut total = figures(
+        "TOTAL".into(),
+        all_frames,
+        all_total,
+        all_tracker,
+        all_boxes,
+    );
     total.skipped_boxes = all_skipped;
     Ok(ReplayReport {
         sequences: report,

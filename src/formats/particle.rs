@@ -66,7 +66,7 @@ pub enum ParticleFileError {
         path: PathBuf,
         section: &'static str,
         #[source]
-        source: CalibrationFileError,
+        source: Box<CalibrationFileError>,
     },
 }
 
@@ -101,6 +101,7 @@ struct Section {
     birth_rate_std: Option<f64>,
     report_existence: Option<f64>,
     report_max_missed: Option<u32>,
+    report_detected_share: Option<f64>,
     report_min_hits: Option<u32>,
     label_iou: Option<f64>,
     max_bins: Option<usize>,
@@ -156,9 +157,11 @@ fn apply(variant: Variant, s: Section, path: &Path) -> Result<ParticleSettings, 
     t.particles = s.particles.unwrap_or(t.particles);
     let threshold = s.threshold.unwrap_or(BASELINE_THRESHOLD);
     t.detection_sets = match (variant, s.detection_sets.as_deref()) {
-        (Variant::Baseline, None | Some("threshold")) | (Variant::Particle, Some("threshold")) => SetMode::Threshold {
-            probability: threshold,
-        },
+        (Variant::Baseline, None | Some("threshold")) | (Variant::Particle, Some("threshold")) => {
+            SetMode::Threshold {
+                probability: threshold,
+            }
+        }
         (Variant::Baseline, Some(other)) => {
             return Err(value_error(format!(
                 "detection_sets: the baseline uses \"threshold\" sets, got \"{other}\""
@@ -174,13 +177,19 @@ fn apply(variant: Variant, s: Section, path: &Path) -> Result<ParticleSettings, 
         }
     };
     if s.threshold.is_some() && !matches!(t.detection_sets, SetMode::Threshold { .. }) {
-        return Err(value_error("threshold applies only to detection_sets = \"threshold\"".into()));
+        return Err(value_error(
+            "threshold applies only to detection_sets = \"threshold\"".into(),
+        ));
     }
     t.weighting = match s.weighting.as_deref() {
         None => t.weighting,
         Some("joint") => Weighting::Joint,
         Some("per_set") => Weighting::PerSet,
-        Some(other) => return Err(value_error(format!("weighting must be \"joint\" or \"per_set\", got \"{other}\""))),
+        Some(other) => {
+            return Err(value_error(format!(
+                "weighting must be \"joint\" or \"per_set\", got \"{other}\""
+            )))
+        }
     };
     if let Some(c) = s.calibration.as_deref() {
         t.calibration = match c {
@@ -192,7 +201,7 @@ fn apply(variant: Variant, s: Section, path: &Path) -> Result<ParticleSettings, 
                     .map_err(|source| ParticleFileError::Calibration {
                         path: path.to_path_buf(),
                         section,
-                        source,
+                        source: Box::new(source),
                     })?
                     .1
             }
@@ -215,6 +224,7 @@ fn apply(variant: Variant, s: Section, path: &Path) -> Result<ParticleSettings, 
         birth_rate_std,
         report_existence,
         report_max_missed,
+        report_detected_share,
         report_min_hits,
         label_iou,
         max_bins,
@@ -226,13 +236,23 @@ fn apply(variant: Variant, s: Section, path: &Path) -> Result<ParticleSettings, 
         source,
     })?;
     for (name, value, slot) in [
-        ("frame_interval_s", s.frame_interval_s, &mut out.frame_interval_s),
+        (
+            "frame_interval_s",
+            s.frame_interval_s,
+            &mut out.frame_interval_s,
+        ),
         ("image_width_px", s.image_width_px, &mut out.image_width_px),
-        ("image_height_px", s.image_height_px, &mut out.image_height_px),
+        (
+            "image_height_px",
+            s.image_height_px,
+            &mut out.image_height_px,
+        ),
     ] {
         if let Some(v) = value {
             if !(v > 0.0 && v.is_finite()) {
-                return Err(value_error(format!("{name} must be positive and finite, got {v}")));
+                return Err(value_error(format!(
+                    "{name} must be positive and finite, got {v}"
+                )));
             }
             *slot = v;
         }
@@ -242,7 +262,11 @@ fn apply(variant: Variant, s: Section, path: &Path) -> Result<ParticleSettings, 
 
 /// Parses a config file's text for one variant; `path` names it in errors and anchors relative
 /// calibration paths.
-pub fn parse(text: &str, path: &Path, variant: Variant) -> Result<ParticleSettings, ParticleFileError> {
+pub fn parse(
+    text: &str,
+    path: &Path,
+    variant: Variant,
+) -> Result<ParticleSettings, ParticleFileError> {
     let file: File = parse_toml(text, path)?;
     let section = match variant {
         Variant::Particle => file.particle,
@@ -268,7 +292,10 @@ mod tests {
         let p = parse("", Path::new("c.toml"), Variant::Particle).unwrap();
         assert_eq!(p, defaults(Variant::Particle));
         let b = parse("", Path::new("c.toml"), Variant::Baseline).unwrap();
-        assert_eq!(b.tracker.detection_sets, SetMode::Threshold { probability: 0.7 });
+        assert_eq!(
+            b.tracker.detection_sets,
+            SetMode::Threshold { probability: 0.7 }
+        );
     }
 
     #[test]
@@ -279,7 +306,10 @@ mod tests {
         assert_eq!(p.tracker.weighting, Weighting::Joint);
         assert_eq!(p.tracker.survival, ParticleConfig::default().survival);
         let b = parse(text, Path::new("c.toml"), Variant::Baseline).unwrap();
-        assert_eq!(b.tracker.detection_sets, SetMode::Threshold { probability: 0.5 });
+        assert_eq!(
+            b.tracker.detection_sets,
+            SetMode::Threshold { probability: 0.5 }
+        );
         assert_eq!(b.tracker.survival, 0.9);
     }
 
@@ -287,19 +317,34 @@ mod tests {
     fn bad_values_and_typos_are_errors_naming_file_and_section() {
         let cases = [
             ("[particle]\nparticle = 5\n", "c.toml"),
-            ("[particle]\ndetection = 1.5\n", "[particle]: detection must be in (0, 1)"),
-            ("[baseline]\ndetection_sets = \"stochastic\"\n", "[baseline] detection_sets"),
+            (
+                "[particle]\ndetection = 1.5\n",
+                "[particle]: detection must be in (0, 1)",
+            ),
+            (
+                "[baseline]\ndetection_sets = \"stochastic\"\n",
+                "[baseline] detection_sets",
+            ),
             ("[particle]\nthreshold = 0.5\n", "threshold applies only"),
             ("[particle]\nweighting = \"best\"\n", "weighting must be"),
-            ("[particle]\nimage_width_px = 0\n", "image_width_px must be positive"),
-            ("[particle]\ncalibration = \"missing.toml\"\n", "[particle] calibration"),
+            (
+                "[particle]\nimage_width_px = 0\n",
+                "image_width_px must be positive",
+            ),
+            (
+                "[particle]\ncalibration = \"missing.toml\"\n",
+                "[particle] calibration",
+            ),
         ];
         for (text, needle) in cases {
             let err = parse(text, Path::new("c.toml"), Variant::Particle)
                 .and_then(|_| parse(text, Path::new("c.toml"), Variant::Baseline))
                 .expect_err(text)
                 .to_string();
-            assert!(err.contains(needle) && err.contains("c.toml"), "{text:?} gave {err}");
+            assert!(
+                err.contains(needle) && err.contains("c.toml"),
+                "{text:?} gave {err}"
+            );
         }
     }
 }

@@ -107,7 +107,10 @@ pub fn generate(config: &BoxSceneConfig, seed: u64) -> BoxScene {
         }
         // Objects that left the image (or grew out of proportion) are replaced.
         for o in objects.iter_mut() {
-            let gone = o.cx + o.w / 2.0 < 0.0 || o.cx - o.w / 2.0 > c.width_px || o.h < 10.0 || o.h > c.height_px * 0.6;
+            let gone = o.cx + o.w / 2.0 < 0.0
+                || o.cx - o.w / 2.0 > c.width_px
+                || o.h < 10.0
+                || o.h > c.height_px * 0.6;
             if gone {
                 *o = new_object(&mut rng, next_id, c);
                 next_id += 1;
@@ -180,7 +183,10 @@ pub fn generate(config: &BoxSceneConfig, seed: u64) -> BoxScene {
         }
         frames.push(detections);
     }
-    BoxScene { frames, ground_truth }
+    BoxScene {
+        frames,
+        ground_truth,
+    }
 }
 
 #[cfg(test)]
@@ -200,7 +206,14 @@ mod tests {
         assert_eq!(a.frames.len(), 50);
         assert_eq!(a.ground_truth.len(), 50 * 30);
         let boxes: usize = a.frames.iter().map(Vec::len).sum();
-        assert!(boxes > 50 * 30 * 8 / 10, "most objects are detected: {boxes}");
-        assert!(a.frames.iter().flatten().all(|d| d.bbox.w > 0.0 && d.bbox.h > 0.0));
+        assert!(
+            boxes > 50 * 30 * 8 / 10,
+            "most objects are detected: {boxes}"
+        );
+        assert!(a
+            .frames
+            .iter()
+            .flatten()
+            .all(|d| d.bbox.w > 0.0 && d.bbox.h > 0.0));
     }
 }

@@ -64,7 +64,13 @@ pub struct PairTable {
 impl PairTable {
     /// Rebuilds the table from `fill(i, j)`, the pair's `log g` (`-inf` = gated out), and
     /// precomputes the ratios for each of `offsets` (`log r = log g + offset`).
-    pub fn rebuild(&mut self, objects: usize, detections: usize, offsets: &[f64], fill: impl FnMut(usize, usize) -> f64) {
+    pub fn rebuild(
+        &mut self,
+        objects: usize,
+        detections: usize,
+        offsets: &[f64],
+        fill: impl FnMut(usize, usize) -> f64,
+    ) {
         assert!(objects <= MAX_MEMBERS && detections <= MAX_MEMBERS);
         self.objects = objects;
         self.detections = detections;
@@ -122,7 +128,8 @@ impl PairTable {
             let is_pair_member = if node < objects {
                 (0..detections).any(|j| self.log_pair[node * detections + j] > f64::NEG_INFINITY)
             } else {
-                (0..objects).any(|i| self.log_pair[i * detections + node - objects] > f64::NEG_INFINITY)
+                (0..objects)
+                    .any(|i| self.log_pair[i * detections + node - objects] > f64::NEG_INFINITY)
             };
             if !is_pair_member {
                 continue; // a singleton contributes a factor of 1
@@ -267,7 +274,11 @@ impl Solved {
             self.domain[k] &= before;
             before |= self.neighbours[self.order[k]];
         }
-        if self.domain.iter().any(|d| d.count_ones() as usize > EXACT_LIMIT) {
+        if self
+            .domain
+            .iter()
+            .any(|d| d.count_ones() as usize > EXACT_LIMIT)
+        {
             return false;
         }
         self.offsets.clear();
@@ -290,7 +301,8 @@ impl Solved {
                 while free != 0 {
                     let t = free.trailing_zeros() as usize;
                     free &= free - 1;
-                    v += self.ratio[member * s + t] * self.table[there + compress((used | 1 << t) & next, next)];
+                    v += self.ratio[member * s + t]
+                        * self.table[there + compress((used | 1 << t) & next, next)];
                 }
                 self.table[here + ci] = v;
             }
@@ -424,7 +436,10 @@ impl ClusterSolver {
                 }
                 self.solve(st, table, offset, a, z, c);
                 if a.count_ones() > 1 || z.count_ones() > 1 {
-                    table.memo.borrow_mut().insert((ci as u32, offset as u32, a, z), st.log_sum);
+                    table
+                        .memo
+                        .borrow_mut()
+                        .insert((ci as u32, offset as u32, a, z), st.log_sum);
                 }
             }
             total += st.log_sum;
@@ -435,7 +450,15 @@ impl ClusterSolver {
         total
     }
 
-    fn solve(&mut self, st: &mut Solved, table: &PairTable, offset: usize, a: Mask, z: Mask, c: &Cluster) {
+    fn solve(
+        &mut self,
+        st: &mut Solved,
+        table: &PairTable,
+        offset: usize,
+        a: Mask,
+        z: Mask,
+        c: &Cluster,
+    ) {
         st.key = Some((a, z));
         st.approximate = None;
         let (na, nz) = (a.count_ones(), z.count_ones());
@@ -455,7 +478,8 @@ impl ClusterSolver {
         for &x in &st.large {
             for &y in &st.small {
                 let (i, j) = if st.transposed { (y, x) } else { (x, y) };
-                st.ratio.push(ratios[i as usize * table.detections + j as usize]);
+                st.ratio
+                    .push(ratios[i as usize * table.detections + j as usize]);
             }
         }
         if st.small.len() == 1 {
@@ -493,7 +517,11 @@ impl ClusterSolver {
         }
         let mut best = Vec::new();
         // Every walked member can stay unmatched at cost 0: a complete assignment exists.
-        if self.assignment.solve(l, width, &self.cost, &mut self.pairs).is_ok() {
+        if self
+            .assignment
+            .solve(l, width, &self.cost, &mut self.pairs)
+            .is_ok()
+        {
             for &(k, col) in &self.pairs {
                 if col < s && self.cost[k * width + col] < FORBIDDEN {
                     best.push((k, col));
@@ -511,8 +539,22 @@ mod tests {
 
     /// Brute force: every one-to-one partial matching of the alive objects to the included
     /// detections, with its product of ratios.
-    fn matchings(rows: &[usize], cols: &[usize], r: &dyn Fn(usize, usize) -> f64) -> Vec<(Vec<(usize, usize)>, f64)> {
-        fn go(k: usize, rows: &[usize], cols: &[usize], used: &mut Vec<bool>, pairs: &mut Vec<(usize, usize)>, weight: f64, r: &dyn Fn(usize, usize) -> f64, out: &mut Vec<(Vec<(usize, usize)>, f64)>) {
+    fn matchings(
+        rows: &[usize],
+        cols: &[usize],
+        r: &dyn Fn(usize, usize) -> f64,
+    ) -> Vec<(Vec<(usize, usize)>, f64)> {
+        #[allow(clippy::too_many_arguments)]
+        fn go(
+            k: usize,
+            rows: &[usize],
+            cols: &[usize],
+            used: &mut Vec<bool>,
+            pairs: &mut Vec<(usize, usize)>,
+            weight: f64,
+            r: &dyn Fn(usize, usize) -> f64,
+            out: &mut Vec<(Vec<(usize, usize)>, f64)>,
+        ) {
             if k == rows.len() {
                 out.push((pairs.clone(), weight));
                 return;
@@ -532,11 +574,26 @@ mod tests {
             }
         }
         let mut out = Vec::new();
-        go(0, rows, cols, &mut vec![false; cols.len()], &mut Vec::new(), 1.0, r, &mut out);
+        go(
+            0,
+            rows,
+            cols,
+            &mut vec![false; cols.len()],
+            &mut Vec::new(),
+            1.0,
+            r,
+            &mut out,
+        );
         out
     }
 
-    fn random_table(rng: &mut Rng, objects: usize, detections: usize, gate: f64, offset: f64) -> PairTable {
+    fn random_table(
+        rng: &mut Rng,
+        objects: usize,
+        detections: usize,
+        gate: f64,
+        offset: f64,
+    ) -> PairTable {
         let mut values = vec![f64::NEG_INFINITY; objects * detections];
         for v in &mut values {
             if rng.chance(gate) {
@@ -544,7 +601,9 @@ mod tests {
             }
         }
         let mut table = PairTable::default();
-        table.rebuild(objects, detections, &[offset], |i, j| values[i * detections + j]);
+        table.rebuild(objects, detections, &[offset], |i, j| {
+            values[i * detections + j]
+        });
         table
     }
 
@@ -568,13 +627,22 @@ mod tests {
             assert_eq!(got, again, "memoised value");
             let r = |i: usize, j: usize| {
                 let v = table.log_pair(i, j);
-                if v > f64::NEG_INFINITY { (v + offset).exp() } else { 0.0 }
+                if v > f64::NEG_INFINITY {
+                    (v + offset).exp()
+                } else {
+                    0.0
+                }
             };
-            let expected: f64 = matchings(&members(alive, objects), &members(included, detections), &r)
-                .iter()
-                .map(|(_, w)| w)
-                .sum();
-            assert!((got - expected.ln()).abs() < 1e-9 * (1.0 + expected.ln().abs()), "case {case}: {got} vs {}", expected.ln());
+            let expected: f64 =
+                matchings(&members(alive, objects), &members(included, detections), &r)
+                    .iter()
+                    .map(|(_, w)| w)
+                    .sum();
+            assert!(
+                (got - expected.ln()).abs() < 1e-9 * (1.0 + expected.ln().abs()),
+                "case {case}: {got} vs {}",
+                expected.ln()
+            );
         }
     }
 
@@ -590,7 +658,11 @@ mod tests {
             let included: Mask = (1 << detections) - 1;
             let r = |i: usize, j: usize| {
                 let v = table.log_pair(i, j);
-                if v > f64::NEG_INFINITY { v.exp() } else { 0.0 }
+                if v > f64::NEG_INFINITY {
+                    v.exp()
+                } else {
+                    0.0
+                }
             };
             let all = matchings(&members(alive, objects), &members(included, detections), &r);
             let total: f64 = all.iter().map(|(_, w)| w).sum();
@@ -600,7 +672,13 @@ mod tests {
             let mut draw_rng = Rng::seed_from_u64(case);
             for _ in 0..draws {
                 let mut uniform = || draw_rng.uniform();
-                solver.log_sum(&table, alive, included, 0, Some((&mut uniform, &mut assigned)));
+                solver.log_sum(
+                    &table,
+                    alive,
+                    included,
+                    0,
+                    Some((&mut uniform, &mut assigned)),
+                );
                 let mut pairs: Vec<(usize, usize)> = (0..objects)
                     .filter(|&i| assigned[i] != NONE)
                     .map(|i| (i, assigned[i] as usize))
@@ -613,14 +691,19 @@ mod tests {
                         p.sort();
                         p == pairs
                     })
-                    .unwrap_or_else(|| panic!("case {case}: sampled {pairs:?} is not a gated matching"));
+                    .unwrap_or_else(|| {
+                        panic!("case {case}: sampled {pairs:?} is not a gated matching")
+                    });
                 counts[k] += 1;
             }
             for (k, (_, w)) in all.iter().enumerate() {
                 let p = w / total;
                 let seen = counts[k] as f64 / draws as f64;
                 let sd = (p * (1.0 - p) / draws as f64).sqrt();
-                assert!((seen - p).abs() < 5.0 * sd + 1e-3, "case {case}: matching {k} p {p} seen {seen}");
+                assert!(
+                    (seen - p).abs() < 5.0 * sd + 1e-3,
+                    "case {case}: matching {k} p {p} seen {seen}"
+                );
             }
         }
     }

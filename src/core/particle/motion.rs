@@ -278,7 +278,10 @@ mod tests {
         two.add(1.0, &b);
         let g = two.gaussian().unwrap();
         assert!((g.axes[CX].position - 0.51).abs() < 1e-12);
-        assert!((g.axes[CX].pp - (1e-4 + 1e-4)).abs() < 1e-12, "variance + spread 0.01²");
+        assert!(
+            (g.axes[CX].pp - (1e-4 + 1e-4)).abs() < 1e-12,
+            "variance + spread 0.01²"
+        );
         assert!(Moments::default().gaussian().is_none());
     }
 }

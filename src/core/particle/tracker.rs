@@ -100,8 +100,11 @@ pub struct ParticleConfig {
     pub birth_rate_std: f64,
     /// Tracks are reported at or above this existence probability…
     pub report_existence: f64,
-    /// …when detected in one of the last `report_max_missed + 1` frames…
+    /// …when detected in one of the last `report_max_missed + 1` frames, "detected" meaning
+    /// that at least `report_detected_share` of the weight holding the track associates it with
+    /// a box (with stochastic sets a true box of probability p is in about p of the sets)…
     pub report_max_missed: u32,
+    pub report_detected_share: f64,
     /// …and once detected in at least this many frames (the confirmation of SORT-like
     /// trackers; 1 reports a track as soon as it wins the output frame).
     pub report_min_hits: u32,
@@ -133,6 +136,7 @@ impl Default for ParticleConfig {
             birth_rate_std: 1.0,
             report_existence: 0.5,
             report_max_missed: 0,
+            report_detected_share: 0.5,
             report_min_hits: 1,
             label_iou: 0.5,
             max_bins: 8,
@@ -165,27 +169,47 @@ impl ParticleConfig {
             }
         };
         let n = self.particles as f64;
-        check("particles", n, (1.0..=100_000.0).contains(&n), "in 1..=100000")?;
+        check(
+            "particles",
+            n,
+            (1.0..=100_000.0).contains(&n),
+            "in 1..=100000",
+        )?;
         if let SetMode::Threshold { probability } = self.detection_sets {
-            check("threshold", probability, (0.0..=1.0).contains(&probability), "in [0, 1]")?;
+            check(
+                "threshold",
+                probability,
+                (0.0..=1.0).contains(&probability),
+                "in [0, 1]",
+            )?;
         }
         let s = self.survival;
         check("survival", s, s > 0.0 && s <= 1.0, "in (0, 1]")?;
         let d = self.detection;
         check("detection", d, d > 0.0 && d < 1.0, "in (0, 1)")?;
-        let positive = |name, v: f64| check(name, v, v > 0.0 && v.is_finite(), "positive and finite");
+        let positive =
+            |name, v: f64| check(name, v, v > 0.0 && v.is_finite(), "positive and finite");
         positive("clutter_per_frame", self.clutter_per_frame)?;
         positive("birth_per_frame", self.birth_per_frame)?;
         positive("gate_mahalanobis2", self.gate_mahalanobis2)?;
         positive("measurement_std_position", self.measurement_std_position)?;
         positive("measurement_std_size", self.measurement_std_size)?;
         positive("measurement_std_floor_px", self.measurement_std_floor_px)?;
-        let non_negative = |name, v: f64| check(name, v, v >= 0.0 && v.is_finite(), "non-negative and finite");
+        let non_negative = |name, v: f64| {
+            check(
+                name,
+                v,
+                v >= 0.0 && v.is_finite(),
+                "non-negative and finite",
+            )
+        };
         non_negative("acceleration_std_position", self.acceleration_std_position)?;
         non_negative("acceleration_std_size", self.acceleration_std_size)?;
         positive("birth_rate_std", self.birth_rate_std)?;
         let r = self.report_existence;
         check("report_existence", r, (0.0..=1.0).contains(&r), "in [0, 1]")?;
+        let d = self.report_detected_share;
+        check("report_detected_share", d, d > 0.0 && d <= 1.0, "in (0, 1]")?;
         let l = self.label_iou;
         check("label_iou", l, l > 0.0 && l <= 1.0, "in (0, 1]")?;
         let b = self.max_bins as f64;
@@ -415,14 +439,22 @@ impl ParticleTracker {
 
     /// Cardinality bins of P_{k+1} and their weights (for tests and diagnostics).
     pub fn bins(&self) -> Vec<(usize, f64)> {
-        self.bins.iter().map(|b| (b.components.len(), b.weight)).collect()
+        self.bins
+            .iter()
+            .map(|b| (b.components.len(), b.weight))
+            .collect()
     }
 
     /// Normalised measurement of a pixel box.
     fn measurement(&self, d: &Detection) -> Measurement {
         let (sw, sh) = (self.width_px, self.height_px);
         let b = d.bbox;
-        let z = [(b.x + b.w / 2.0) / sw, (b.y + b.h / 2.0) / sh, b.w / sw, b.h / sh];
+        let z = [
+            (b.x + b.w / 2.0) / sw,
+            (b.y + b.h / 2.0) / sh,
+            b.w / sw,
+            b.h / sh,
+        ];
         let c = &self.config;
         let floor = c.measurement_std_floor_px;
         let variance = match d.variance_px2 {
@@ -487,7 +519,11 @@ impl ParticleTracker {
                     None
                 };
                 if let Some(what) = what {
-                    return Err(InputError::Box { pass: p, index, what });
+                    return Err(InputError::Box {
+                        pass: p,
+                        index,
+                        what,
+                    });
                 }
             }
         }
@@ -563,7 +599,13 @@ impl ParticleTracker {
     }
 
     /// One frame: `dt_s` seconds after the previous one. Returns the reported tracks.
-    pub fn step(&mut self, dt_s: f64, frame: Frame<'_>, rng: &mut Rng, ids: &mut IdSource) -> Result<&[TrackReport], InputError> {
+    pub fn step(
+        &mut self,
+        dt_s: f64,
+        frame: Frame<'_>,
+        rng: &mut Rng,
+        ids: &mut IdSource,
+    ) -> Result<&[TrackReport], InputError> {
         if !(dt_s > 0.0 && dt_s.is_finite()) {
             return Err(InputError::TimeStep(dt_s));
         }
@@ -599,11 +641,17 @@ impl ParticleTracker {
                 state.predict(dt_s, accel, min_size);
                 let (cx, cy) = (state.axes[CX].position, state.axes[CY].position);
                 let (w, h) = (state.axes[W].position, state.axes[H].position);
-                let inside = cx + w / 2.0 > 0.0 && cx - w / 2.0 < 1.0 && cy + h / 2.0 > 0.0 && cy - h / 2.0 < 1.0;
+                let inside = cx + w / 2.0 > 0.0
+                    && cx - w / 2.0 < 1.0
+                    && cy + h / 2.0 > 0.0
+                    && cy - h / 2.0 < 1.0;
                 if inside {
                     alive |= 1 << k;
                 }
-                s.predicted.push(Component { key: comp.key, state });
+                s.predicted.push(Component {
+                    key: comp.key,
+                    state,
+                });
             }
             s.bin_alive.push(alive);
         }
@@ -623,14 +671,19 @@ impl ParticleTracker {
             let comps = &s.predicted[s.bin_base[b]..s.bin_base[b + 1]];
             for p in 0..k_passes {
                 let boxes: &[Box] = s.passes.get(p).map_or(&[], |v| v.as_slice());
-                s.tables[b * k_passes + p].rebuild(comps.len(), boxes.len(), &[offset, offset_eff], |i, j| {
-                    let (d2, log_l) = comps[i].state.log_likelihood(&boxes[j].measurement);
-                    if d2 <= c.gate_mahalanobis2 {
-                        log_l
-                    } else {
-                        f64::NEG_INFINITY
-                    }
-                });
+                s.tables[b * k_passes + p].rebuild(
+                    comps.len(),
+                    boxes.len(),
+                    &[offset, offset_eff],
+                    |i, j| {
+                        let (d2, log_l) = comps[i].state.log_likelihood(&boxes[j].measurement);
+                        if d2 <= c.gate_mahalanobis2 {
+                            log_l
+                        } else {
+                            f64::NEG_INFINITY
+                        }
+                    },
+                );
             }
         }
 
@@ -655,7 +708,11 @@ impl ParticleTracker {
                 cumulative += self.bins[bin].weight / total_bin_weight;
             }
             let b = bin;
-            let p = if matches!(c.detection_sets, SetMode::MonteCarlo) { i % k_passes } else { 0 };
+            let p = if matches!(c.detection_sets, SetMode::MonteCarlo) {
+                i % k_passes
+            } else {
+                0
+            };
             let boxes: &[Box] = s.passes.get(p).map_or(&[], |v| v.as_slice());
             let base = s.bin_base[b];
             let count = s.bin_base[b + 1] - base;
@@ -683,10 +740,20 @@ impl ParticleTracker {
             s.assigned.resize(count, NONE);
             let table = &s.tables[b * k_passes + p];
             let mut uniform = || rng.uniform();
-            let log_sum = s.solver.log_sum(table, alive, included, 0, Some((&mut uniform, &mut s.assigned)));
+            let log_sum = s.solver.log_sum(
+                table,
+                alive,
+                included,
+                0,
+                Some((&mut uniform, &mut s.assigned)),
+            );
             let mut log_w = alive_count * ln_miss + included_count * ln_unassociated + log_sum;
             if c.weighting == Weighting::PerSet {
-                let cached = s.evidence_cache.iter().find(|e| e.0 == p && e.1 == included).map(|e| e.2);
+                let cached = s
+                    .evidence_cache
+                    .iter()
+                    .find(|e| e.0 == p && e.1 == included)
+                    .map(|e| e.2);
                 let evidence = match cached {
                     Some(v) => v,
                     None => {
@@ -727,17 +794,26 @@ impl ParticleTracker {
                     s.entries.push((birth_base + s.pass_base[p] + j) as u32);
                 }
             }
-            s.cardinality.push((s.entries.len() - s.entry_start[i]) as u32);
+            s.cardinality
+                .push((s.entries.len() - s.entry_start[i]) as u32);
             s.log_weight.push(log_w);
         }
         s.entry_start.push(s.entries.len());
         self.last.approximate_clusters = s.solver.approximate - approximate_before;
 
         // Normalise.
-        let max = s.log_weight.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        let max = s
+            .log_weight
+            .iter()
+            .copied()
+            .fold(f64::NEG_INFINITY, f64::max);
         let mut sum = 0.0;
         for w in &mut s.log_weight {
-            *w = if max.is_finite() { (*w - max).exp() } else { 1.0 };
+            *w = if max.is_finite() {
+                (*w - max).exp()
+            } else {
+                1.0
+            };
             sum += *w;
         }
         for w in &mut s.log_weight {
@@ -764,10 +840,10 @@ impl ParticleTracker {
         let sources = birth_base + total_boxes;
         s.source_weight.clear();
         s.source_weight.resize(slots * sources, 0.0);
-        for i in 0..n {
+        for (i, &w) in weights.iter().enumerate() {
             let slot = s.slot_of_cardinality[s.cardinality[i] as usize];
             for &src in &s.entries[s.entry_start[i]..s.entry_start[i + 1]] {
-                s.source_weight[slot * sources + src as usize] += weights[i];
+                s.source_weight[slot * sources + src as usize] += w;
             }
         }
 
@@ -810,7 +886,11 @@ impl ParticleTracker {
 
         // Which slots survive: heaviest first, at most max_bins, above the floor.
         let mut order: Vec<usize> = (0..slots).collect();
-        order.sort_by(|&a, &b| s.slot_weight[b].total_cmp(&s.slot_weight[a]).then(s.slot_cardinality[a].cmp(&s.slot_cardinality[b])));
+        order.sort_by(|&a, &b| {
+            s.slot_weight[b]
+                .total_cmp(&s.slot_weight[a])
+                .then(s.slot_cardinality[a].cmp(&s.slot_cardinality[b]))
+        });
         let winner = order[0];
         let kept: Vec<usize> = order
             .iter()
@@ -853,13 +933,23 @@ impl ParticleTracker {
                 }
             }
             let card = s.slot_cardinality[slot] as usize;
-            let mut members: Vec<usize> = (0..key_count).filter(|&k| s.key_moments[k].weight > 0.0).collect();
-            members.sort_by(|&a, &b| s.key_moments[b].weight.total_cmp(&s.key_moments[a].weight).then(s.keys[a].cmp(&s.keys[b])));
+            let mut members: Vec<usize> = (0..key_count)
+                .filter(|&k| s.key_moments[k].weight > 0.0)
+                .collect();
+            members.sort_by(|&a, &b| {
+                s.key_moments[b]
+                    .weight
+                    .total_cmp(&s.key_moments[a].weight)
+                    .then(s.keys[a].cmp(&s.keys[b]))
+            });
             members.truncate(card);
             let mut components = Vec::with_capacity(members.len());
             for &k in &members {
                 if let Some(state) = s.key_moments[k].gaussian() {
-                    components.push(Component { key: s.keys[k], state });
+                    components.push(Component {
+                        key: s.keys[k],
+                        state,
+                    });
                 }
                 if slot == winner {
                     winner_detected.push((s.keys[k], s.key_detected[k] / s.key_moments[k].weight));
@@ -879,7 +969,12 @@ impl ParticleTracker {
                 }
             }
         }
-        let existence_of = |key: u64| s.keys.iter().position(|&k| k == key).map_or(0.0, |k| s.key_existence[k].min(1.0));
+        let existence_of = |key: u64| {
+            s.keys
+                .iter()
+                .position(|&k| k == key)
+                .map_or(0.0, |k| s.key_existence[k].min(1.0))
+        };
 
         // 6. Output frame: metadata, labels, reports.
         let steps = self.steps;
@@ -887,8 +982,11 @@ impl ParticleTracker {
         reports.clear();
         let winner_bin = &new_bins[0];
         for comp in &winner_bin.components {
-            let detected_share = winner_detected.iter().find(|d| d.0 == comp.key).map_or(0.0, |d| d.1);
-            let detected = detected_share >= 0.5;
+            let detected_share = winner_detected
+                .iter()
+                .find(|d| d.0 == comp.key)
+                .map_or(0.0, |d| d.1);
+            let detected = detected_share >= c.report_detected_share;
             let meta = match self.meta.iter_mut().position(|m| m.key == comp.key) {
                 Some(i) => &mut self.meta[i],
                 None => {
@@ -913,14 +1011,27 @@ impl ParticleTracker {
             let confirmed = meta.id.is_some() || meta.hits >= c.report_min_hits;
             if existence >= c.report_existence && meta.missed <= c.report_max_missed && confirmed {
                 let id = *meta.id.get_or_insert_with(|| ids.take());
-                reports.push(report(id, &comp.state, existence, meta, steps, detected, self.width_px, self.height_px));
+                reports.push(report(
+                    id,
+                    &comp.state,
+                    existence,
+                    meta,
+                    steps,
+                    detected,
+                    self.width_px,
+                    self.height_px,
+                ));
             }
         }
         // Labels for the other bins: an unreported component overlapping a reported track.
         let labelled: Vec<(u64, BoxXywh)> = winner_bin
             .components
             .iter()
-            .filter(|comp| self.meta.iter().any(|m| m.key == comp.key && m.id.is_some()))
+            .filter(|comp| {
+                self.meta
+                    .iter()
+                    .any(|m| m.key == comp.key && m.id.is_some())
+            })
             .map(|comp| (comp.key, pixels(&comp.state, self.width_px, self.height_px)))
             .collect();
         for bin in new_bins.iter_mut().skip(1) {
@@ -942,7 +1053,11 @@ impl ParticleTracker {
             }
         }
         // Forget keys held by no bin.
-        self.meta.retain(|m| new_bins.iter().any(|b| b.components.iter().any(|c| c.key == m.key)));
+        self.meta.retain(|m| {
+            new_bins
+                .iter()
+                .any(|b| b.components.iter().any(|c| c.key == m.key))
+        });
         let total: f64 = new_bins.iter().map(|b| b.weight).sum();
         for b in &mut new_bins {
             b.weight /= total;
@@ -969,7 +1084,16 @@ fn pixels(state: &BoxState, sw: f64, sh: f64) -> BoxXywh {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn report(id: u64, state: &BoxState, existence: f64, meta: &Meta, steps: u64, detected: bool, sw: f64, sh: f64) -> TrackReport {
+fn report(
+    id: u64,
+    state: &BoxState,
+    existence: f64,
+    meta: &Meta,
+    steps: u64,
+    detected: bool,
+    sw: f64,
+    sh: f64,
+) -> TrackReport {
     {
         let scale = [sw, sh, sw, sh];
         let mut variance_px2 = [0.0; 4];
@@ -1016,7 +1140,11 @@ mod tests {
         let mut ids = IdSource::new();
         frames
             .iter()
-            .map(|f| t.step(0.1, Frame::Boxes(f), &mut rng, &mut ids).unwrap().to_vec())
+            .map(|f| {
+                t.step(0.1, Frame::Boxes(f), &mut rng, &mut ids)
+                    .unwrap()
+                    .to_vec()
+            })
             .collect()
     }
 
@@ -1037,11 +1165,25 @@ mod tests {
 
     #[test]
     fn same_inputs_and_seed_give_identical_tracks() {
-        let scene = generate(&BoxSceneConfig { frames: 60, ..BoxSceneConfig::default() }, 5);
+        let scene = generate(
+            &BoxSceneConfig {
+                frames: 60,
+                ..BoxSceneConfig::default()
+            },
+            5,
+        );
         for config in modes() {
             let a = run(&config, &scene.frames, 9);
-            assert_eq!(a, run(&config, &scene.frames, 9), "{:?}", config.detection_sets);
-            assert!(a.iter().map(Vec::len).sum::<usize>() > 100, "the scene is tracked");
+            assert_eq!(
+                a,
+                run(&config, &scene.frames, 9),
+                "{:?}",
+                config.detection_sets
+            );
+            assert!(
+                a.iter().map(Vec::len).sum::<usize>() > 100,
+                "the scene is tracked"
+            );
         }
     }
 
@@ -1064,7 +1206,10 @@ mod tests {
                 let mut ids = IdSource::new();
                 let mut first_seen: Vec<u64> = Vec::new();
                 for f in &scene.frames {
-                    let out = t.step(0.1, Frame::Boxes(f), &mut rng, &mut ids).unwrap().to_vec();
+                    let out = t
+                        .step(0.1, Frame::Boxes(f), &mut rng, &mut ids)
+                        .unwrap()
+                        .to_vec();
                     let mut frame_ids: Vec<u64> = out.iter().map(|r| r.id).collect();
                     frame_ids.sort();
                     frame_ids.dedup();
@@ -1073,19 +1218,29 @@ mod tests {
                         assert!((0.0..=1.0).contains(&r.existence), "{r:?}");
                         assert!(r.existence >= config.report_existence);
                         let b = r.bbox;
-                        let all = [b.x, b.y, b.w, b.h].into_iter().chain(r.variance_px2).chain(r.velocity_px_s);
+                        let all = [b.x, b.y, b.w, b.h]
+                            .into_iter()
+                            .chain(r.variance_px2)
+                            .chain(r.velocity_px_s);
                         assert!(all.into_iter().all(f64::is_finite), "{r:?}");
                         assert!(r.variance_px2.iter().all(|&v| v >= 0.0));
                         if !first_seen.contains(&r.id) {
                             // A new ID is larger than every ID handed out before it.
-                            assert!(first_seen.iter().all(|&old| old < r.id), "ID {} reused or out of order", r.id);
+                            assert!(
+                                first_seen.iter().all(|&old| old < r.id),
+                                "ID {} reused or out of order",
+                                r.id
+                            );
                             first_seen.push(r.id);
                         }
                     }
                     let bins = t.bins();
                     assert!(bins.len() <= config.max_bins);
                     let total: f64 = bins.iter().map(|b| b.1).sum();
-                    assert!((total - 1.0).abs() < 1e-9, "bin weights are normalised: {total}");
+                    assert!(
+                        (total - 1.0).abs() < 1e-9,
+                        "bin weights are normalised: {total}"
+                    );
                     assert!(bins.iter().all(|b| b.1.is_finite() && b.1 >= 0.0));
                 }
             }
@@ -1125,9 +1280,20 @@ mod tests {
             let mut distinct = ids.clone();
             distinct.sort();
             distinct.dedup();
-            assert_eq!(distinct.len(), 1, "{:?}: one track, one ID: {out:?}", config.detection_sets);
-            assert!(out[9].len() == 1 && out[15].len() == 1, "tracked before and after the gap");
-            assert!(out.iter().flatten().all(|r| r.bbox.x < 800.0), "the false box is never reported");
+            assert_eq!(
+                distinct.len(),
+                1,
+                "{:?}: one track, one ID: {out:?}",
+                config.detection_sets
+            );
+            assert!(
+                out[9].len() == 1 && out[15].len() == 1,
+                "tracked before and after the gap"
+            );
+            assert!(
+                out.iter().flatten().all(|r| r.bbox.x < 800.0),
+                "the false box is never reported"
+            );
         }
     }
 
@@ -1143,7 +1309,10 @@ mod tests {
         let out = run(&config, &frames, 1);
         assert_eq!(out[10].len(), 1, "first missed frame: still reported");
         assert!(!out[10][0].detected);
-        assert!(out[11].is_empty() && out[13].is_empty(), "later missed frames: not reported");
+        assert!(
+            out[11].is_empty() && out[13].is_empty(),
+            "later missed frames: not reported"
+        );
         assert_eq!(out[14].len(), 1);
         assert!(out[14][0].detected && out[14][0].age_frames > 10);
     }
@@ -1168,15 +1337,30 @@ mod tests {
             let mut out = Vec::new();
             for (k, f) in frames.iter().enumerate() {
                 if k == 5 {
-                    let err = t.step(0.1, Frame::Boxes(bad), &mut rng, &mut ids).unwrap_err();
+                    let err = t
+                        .step(0.1, Frame::Boxes(bad), &mut rng, &mut ids)
+                        .unwrap_err();
                     assert!(matches!(err, InputError::Box { index: 0, .. }), "{err}");
                 }
-                out.push(t.step(0.1, Frame::Boxes(f), &mut rng, &mut ids).unwrap().to_vec());
+                out.push(
+                    t.step(0.1, Frame::Boxes(f), &mut rng, &mut ids)
+                        .unwrap()
+                        .to_vec(),
+                );
             }
-            assert_eq!(out, run(&config, &frames, 1), "a rejected frame changes nothing");
+            assert_eq!(
+                out,
+                run(&config, &frames, 1),
+                "a rejected frame changes nothing"
+            );
         }
         let mut t = ParticleTracker::new(config, 1242.0, 375.0).unwrap();
-        let err = t.step(0.0, Frame::Boxes(&[]), &mut Rng::seed_from_u64(1), &mut IdSource::new());
+        let err = t.step(
+            0.0,
+            Frame::Boxes(&[]),
+            &mut Rng::seed_from_u64(1),
+            &mut IdSource::new(),
+        );
         assert_eq!(err.unwrap_err(), InputError::TimeStep(0.0));
     }
 
@@ -1186,7 +1370,9 @@ mod tests {
             detection: 1.0,
             ..ParticleConfig::default()
         };
-        let err = ParticleTracker::new(bad, 100.0, 100.0).unwrap_err().to_string();
+        let err = ParticleTracker::new(bad, 100.0, 100.0)
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("detection"), "{err}");
         assert!(ParticleTracker::new(ParticleConfig::default(), 0.0, 100.0).is_err());
     }
@@ -1198,7 +1384,15 @@ mod tests {
         let frames: Vec<Vec<Vec<Detection>>> = (0..15)
             .map(|k| {
                 (0..5)
-                    .map(|p| vec![detection(200.0 + 5.0 * k as f64 + p as f64, 150.0 - p as f64, 90.0, 60.0, 3.0)])
+                    .map(|p| {
+                        vec![detection(
+                            200.0 + 5.0 * k as f64 + p as f64,
+                            150.0 - p as f64,
+                            90.0,
+                            60.0,
+                            3.0,
+                        )]
+                    })
                     .collect()
             })
             .collect();
@@ -1217,7 +1411,9 @@ mod tests {
         }
         seen.dedup();
         assert_eq!(seen.len(), 1, "{seen:?}");
-        let err = t.step(0.1, Frame::Samples(&[]), &mut rng, &mut ids).unwrap_err();
+        let err = t
+            .step(0.1, Frame::Samples(&[]), &mut rng, &mut ids)
+            .unwrap_err();
         assert_eq!(err, InputError::NoPasses);
     }
 }

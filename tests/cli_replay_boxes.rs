@@ -1,0 +1,211 @@
+//! `tracker replay --format mot|kitti --tracker particle|baseline`: detections in, MOT text out,
+//! scored by `tracker eval`; deterministic; clear errors for bad input.
+
+mod common;
+
+use std::fs;
+use std::path::Path;
+
+use common::{eval_json, run, shared_data, stderr, stdout};
+use tracker::synth::boxes::{generate, BoxSceneConfig};
+
+/// A generated MOTChallenge sequence `dir/scene`: det, gt and seqinfo.ini (10 Hz, 1242 × 375).
+fn write_scene(dir: &Path, config: &BoxSceneConfig, seed: u64) {
+    let scene = generate(config, seed);
+    let seq = dir.join("scene");
+    fs::create_dir_all(seq.join("det")).unwrap();
+    fs::create_dir_all(seq.join("gt")).unwrap();
+    let mut det = String::new();
+    for (k, frame) in scene.frames.iter().enumerate() {
+        for d in frame {
+            let b = d.bbox;
+            det.push_str(&format!(
+                "{},-1,{},{},{},{},{},-1,-1,-1\n",
+                k + 1,
+                b.x,
+                b.y,
+                b.w,
+                b.h,
+                d.score
+            ));
+        }
+    }
+    fs::write(seq.join("det/det.txt"), det).unwrap();
+    let mut gt = Vec::new();
+    tracker::formats::mot::write_ground_truth(&mut gt, &scene.ground_truth).unwrap();
+    fs::write(seq.join("gt/gt.txt"), gt).unwrap();
+    fs::write(
+        seq.join("seqinfo.ini"),
+        format!(
+            "[Sequence]\nname=scene\nframeRate=10\nseqLength={}\nimWidth=1242\nimHeight=375\n",
+            config.frames
+        ),
+    )
+    .unwrap();
+}
+
+fn replay(
+    input: &Path,
+    format: &str,
+    tracker: &str,
+    output: &Path,
+    extra: &[&str],
+) -> std::process::Output {
+    let mut args = vec![
+        "replay",
+        "--input",
+        input.to_str().unwrap(),
+        "--format",
+        format,
+        "--tracker",
+        tracker,
+        "--output",
+        output.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    run(&args)
+}
+
+#[test]
+fn generated_scene_is_tracked_scored_and_replayed_identically() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = BoxSceneConfig {
+        frames: 150,
+        objects: 6,
+        ..BoxSceneConfig::default()
+    };
+    write_scene(dir.path(), &config, 4);
+    for tracker in ["particle", "baseline"] {
+        let out = dir.path().join(tracker);
+        let o = replay(dir.path(), "mot", tracker, &out, &["--seed", "3", "--json"]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let figures: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!(figures["total"]["frames"], 150);
+        assert!(
+            figures["total"]["tracker_frames_per_second"]
+                .as_f64()
+                .unwrap()
+                > 0.0
+        );
+        let first = fs::read(out.join("scene.txt")).unwrap();
+        let again = dir.path().join(format!("{tracker}-again"));
+        assert!(replay(dir.path(), "mot", tracker, &again, &["--seed", "3"])
+            .status
+            .success());
+        assert_eq!(
+            first,
+            fs::read(again.join("scene.txt")).unwrap(),
+            "same inputs and seed, same bytes"
+        );
+        let gt = dir.path().join("scene/gt/gt.txt");
+        let m = eval_json(&[
+            "--gt",
+            gt.to_str().unwrap(),
+            "--results",
+            out.join("scene.txt").to_str().unwrap(),
+        ]);
+        let mota = m["combined"]["mota"].as_f64().unwrap();
+        let idf1 = m["combined"]["idf1"].as_f64().unwrap();
+        assert!(
+            mota > 0.75 && idf1 > 0.75,
+            "{tracker}: MOTA {mota} IDF1 {idf1}"
+        );
+    }
+}
+
+#[test]
+fn bad_detections_and_mismatched_flags_are_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let cases = [
+        ("1,-1,10,10,-5,20,0.9,-1,-1,-1\n", "det.txt:1"),
+        ("1,-1,10,10,5,20,nan,-1,-1,-1\n", "det.txt:1"),
+        ("1,-1,10,10,5\n", "det.txt:1"),
+    ];
+    for (text, needle) in cases {
+        let det = dir.path().join("det.txt");
+        fs::write(&det, text).unwrap();
+        let o = replay(&det, "mot", "particle", &dir.path().join("out"), &[]);
+        assert!(!o.status.success());
+        assert!(stderr(&o).contains(needle), "{text:?}: {}", stderr(&o));
+    }
+    let det = dir.path().join("det.txt");
+    fs::write(&det, "1,-1,10,10,5,20,0.9,-1,-1,-1\n").unwrap();
+    let o = replay(&det, "mot", "occupancy", &dir.path().join("out"), &[]);
+    assert!(
+        stderr(&o).contains("does not read --format mot"),
+        "{}",
+        stderr(&o)
+    );
+    let o = replay(
+        &det,
+        "mot",
+        "particle",
+        &dir.path().join("out"),
+        &["--class", "car"],
+    );
+    assert!(stderr(&o).contains("--class"), "{}", stderr(&o));
+    let config = dir.path().join("c.toml");
+    fs::write(&config, "[particle]\nsurvival = 2\n").unwrap();
+    let o = replay(
+        &det,
+        "mot",
+        "particle",
+        &dir.path().join("out"),
+        &["--config", config.to_str().unwrap()],
+    );
+    assert!(
+        stderr(&o).contains("c.toml") && stderr(&o).contains("survival"),
+        "{}",
+        stderr(&o)
+    );
+    // The file-level check passes this frame, but a box must have area to be a measurement: it is
+    // skipped and counted.
+    fs::write(
+        &det,
+        "1,-1,10,10,0,20,0.9,-1,-1,-1\n2,-1,10,10,5,20,0.9,-1,-1,-1\n",
+    )
+    .unwrap();
+    let o = replay(
+        &det,
+        "mot",
+        "particle",
+        &dir.path().join("out"),
+        &["--json"],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let figures: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(figures["total"]["skipped_boxes"], 1, "{}", stdout(&o));
+}
+
+#[test]
+fn shared_kitti_cars_replay_with_the_shipped_config() {
+    let Some(data) = shared_data("shared_kitti_cars_replay_with_the_shipped_config") else {
+        return;
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let input = data.join("kitti/detections/pointrcnn_Car/0006.txt");
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/kitti_pointrcnn.toml");
+    for tracker in ["particle", "baseline"] {
+        let out = dir.path().join(tracker);
+        let o = replay(
+            &input,
+            "kitti",
+            tracker,
+            &out,
+            &["--config", config.to_str().unwrap(), "--class", "car"],
+        );
+        assert!(o.status.success(), "{}", stderr(&o));
+        let text = fs::read_to_string(out.join("0006.txt")).unwrap();
+        assert!(text.lines().count() > 100, "tracks were written");
+        let m = eval_json(&[
+            "--gt",
+            data.join("kitti/label_02").to_str().unwrap(),
+            "--results",
+            out.to_str().unwrap(),
+            "--format",
+            "kitti",
+        ]);
+        let mota = m["combined"]["mota"].as_f64().unwrap();
+        assert!(mota > 0.6, "{tracker} on 0006: MOTA {mota}");
+    }
+}
