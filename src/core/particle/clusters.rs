@@ -10,19 +10,26 @@
 //! side; beyond, the sum is the lower bound of [`crate::core::association`] and the sample is the
 //! best assignment (counted in [`ClusterSolver::approximate`]).
 //!
-//! Ratios are handled in linear space with `log r` clamped to [−700, [`MAX_LOG_RATIO`]] so that a
-//! product over at most [`EXACT_LIMIT`] pairs cannot overflow; a ratio of e^50 is decisive anyway.
+//! Ratios are handled in linear space with `log r` clamped to [−700, [`MAX_LOG_RATIO`]] (a
+//! ratio of e^50 is decisive anyway), and every step of the dynamic programme is renormalised,
+//! so a long chain of strong pairs cannot overflow.
 
 use std::cell::RefCell;
 use std::collections::HashMap;
 
 use crate::core::assignment::AssignmentSolver;
-use crate::core::association::AssociationSolver;
 
-pub use crate::core::association::EXACT_LIMIT;
+/// Most "open" members a step of the frontier programme may carry (2^8 states): larger
+/// clusters are approximated. Dense scenes (30 overlapping objects) otherwise spend
+/// milliseconds per particle on sums whose extra terms barely move the weights.
+pub const EXACT_LIMIT: usize = 8;
 
 /// Largest `log r` used; larger values are clamped (see the module docs).
 pub const MAX_LOG_RATIO: f64 = 50.0;
+
+/// `ln 10⁶`: a pair this much less likely than the best pair of its object and than the best
+/// pair of its detection is dropped from the table (see [`PairTable::rebuild`]).
+pub const RELATIVE_PRUNE: f64 = 13.815_510_557_964_274;
 
 /// No detection: the object was missed (or, for a detection, it is clutter or a birth).
 pub const NONE: u32 = u32::MAX;
@@ -83,6 +90,25 @@ impl PairTable {
         for i in 0..objects {
             for j in 0..detections {
                 self.log_pair.push(fill(i, j));
+            }
+        }
+        // A pair far weaker than the best pair of its object and the best pair of its detection
+        // carries no weight in any sum that matters: gate it out so clusters stay small.
+        let mut row_best = vec![f64::NEG_INFINITY; objects];
+        let mut col_best = vec![f64::NEG_INFINITY; detections];
+        for i in 0..objects {
+            for j in 0..detections {
+                let v = self.log_pair[i * detections + j];
+                row_best[i] = row_best[i].max(v);
+                col_best[j] = col_best[j].max(v);
+            }
+        }
+        for i in 0..objects {
+            for j in 0..detections {
+                let v = &mut self.log_pair[i * detections + j];
+                if *v < row_best[i] - RELATIVE_PRUNE && *v < col_best[j] - RELATIVE_PRUNE {
+                    *v = f64::NEG_INFINITY;
+                }
             }
         }
         self.ratios.resize_with(offsets.len(), Vec::new);
@@ -180,6 +206,8 @@ struct Solved {
     domain: Vec<Mask>,
     offsets: Vec<usize>,
     table: Vec<f64>,
+    /// `f_k = table_k · e^{scale_k}`: each step is renormalised so long chains cannot overflow.
+    scale: Vec<f64>,
     log_sum: f64,
     /// Beyond the exact limit: the best assignment, (large index, small index), is the sample.
     approximate: Option<Vec<(usize, usize)>>,
@@ -290,6 +318,8 @@ impl Solved {
         self.table.clear();
         self.table.resize(size, 0.0);
         self.table[self.offsets[l]] = 1.0;
+        self.scale.clear();
+        self.scale.resize(l + 1, 0.0);
         for k in (0..l).rev() {
             let member = self.order[k];
             let (d, next) = (self.domain[k], self.domain[k + 1]);
@@ -305,6 +335,18 @@ impl Solved {
                         * self.table[there + compress((used | 1 << t) & next, next)];
                 }
                 self.table[here + ci] = v;
+            }
+            let n = 1usize << d.count_ones();
+            let max = self.table[here..here + n]
+                .iter()
+                .copied()
+                .fold(0.0, f64::max);
+            self.scale[k] = self.scale[k + 1];
+            if max > 0.0 && max.is_finite() {
+                for v in &mut self.table[here..here + n] {
+                    *v /= max;
+                }
+                self.scale[k] += max.ln();
             }
         }
         true
@@ -356,8 +398,10 @@ impl Solved {
         let mut used: Mask = 0;
         for k in 0..self.large.len() {
             let member = self.order[k];
+            // Values of step k + 1 in the units of step k.
+            let step = (self.scale[k + 1] - self.scale[k]).exp();
             let here = self.value(k, used);
-            let mut u = uniform() * here - self.value(k + 1, used);
+            let mut u = uniform() * here - step * self.value(k + 1, used);
             if u < 0.0 {
                 continue;
             }
@@ -366,7 +410,7 @@ impl Solved {
             while free != 0 {
                 let t = free.trailing_zeros() as usize;
                 free &= free - 1;
-                let mass = self.ratio[member * s + t] * self.value(k + 1, used | 1 << t);
+                let mass = step * self.ratio[member * s + t] * self.value(k + 1, used | 1 << t);
                 if mass > 0.0 {
                     chosen = Some(t);
                     u -= mass;
@@ -387,7 +431,6 @@ impl Solved {
 #[derive(Debug, Default)]
 pub struct ClusterSolver {
     assignment: AssignmentSolver,
-    association: AssociationSolver,
     log_r: Vec<f64>,
     cost: Vec<f64>,
     pairs: Vec<(usize, usize)>,
@@ -487,16 +530,17 @@ impl ClusterSolver {
             return;
         }
         if st.frontier() {
-            st.log_sum = st.table[st.offsets[0]].ln();
+            st.log_sum = st.table[st.offsets[0]].ln() + st.scale[0];
             return;
         }
-        // Beyond the exact limit: the association module's lower bound, and the best
-        // assignment (pairs worth more than leaving both unmatched) as the sample.
+        // Beyond the exact limit: the best assignment (pairs worth more than leaving both
+        // unmatched) is the sample, and the sum is its term plus the terms of the matchings
+        // that drop one of its pairs — a lower bound of the exact sum, like
+        // `crate::core::association`'s approximation.
         self.approximate += 1;
         let (l, s) = (st.large.len(), st.small.len());
         self.log_r.clear();
         self.log_r.extend(st.ratio.iter().map(|r| r.ln()));
-        st.log_sum = self.association.log_sum(l, s, &self.log_r).log_sum;
         let width = s + l;
         self.cost.clear();
         for k in 0..l {
@@ -528,6 +572,12 @@ impl ClusterSolver {
                 }
             }
         }
+        let log_best: f64 = best.iter().map(|&(k, t)| self.log_r[k * s + t]).sum();
+        let drops: f64 = best
+            .iter()
+            .map(|&(k, t)| (-self.log_r[k * s + t]).exp())
+            .sum();
+        st.log_sum = log_best + drops.ln_1p();
         st.approximate = Some(best);
     }
 }
