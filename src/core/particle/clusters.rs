@@ -96,19 +96,15 @@ impl PairTable {
         // carries no weight in any sum that matters: gate it out so clusters stay small.
         let mut row_best = vec![f64::NEG_INFINITY; objects];
         let mut col_best = vec![f64::NEG_INFINITY; detections];
-        for i in 0..objects {
-            for j in 0..detections {
-                let v = self.log_pair[i * detections + j];
-                row_best[i] = row_best[i].max(v);
-                col_best[j] = col_best[j].max(v);
-            }
+        for (k, &v) in self.log_pair.iter().enumerate() {
+            let (i, j) = (k / detections, k % detections);
+            row_best[i] = row_best[i].max(v);
+            col_best[j] = col_best[j].max(v);
         }
-        for i in 0..objects {
-            for j in 0..detections {
-                let v = &mut self.log_pair[i * detections + j];
-                if *v < row_best[i] - RELATIVE_PRUNE && *v < col_best[j] - RELATIVE_PRUNE {
-                    *v = f64::NEG_INFINITY;
-                }
+        for (k, v) in self.log_pair.iter_mut().enumerate() {
+            let (i, j) = (k / detections, k % detections);
+            if *v < row_best[i] - RELATIVE_PRUNE && *v < col_best[j] - RELATIVE_PRUNE {
+                *v = f64::NEG_INFINITY;
             }
         }
         self.ratios.resize_with(offsets.len(), Vec::new);
