@@ -13,7 +13,8 @@ fn main() -> ExitCode {
     ) {
         Ok(()) => ExitCode::SUCCESS,
         Err(error) => {
-            eprintln!("error: {error:#}");
+            // Every error type writes its causes into its own message, so the top level says all.
+            eprintln!("error: {error}");
             ExitCode::FAILURE
         }
     }

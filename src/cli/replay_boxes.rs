@@ -49,7 +49,7 @@ pub enum BoxReplayError {
     Format(#[from] FormatError),
     #[error("{} holds no detection files", .0.display())]
     NoSequences(PathBuf),
-    #[error("{}, frame {frame}", path.display())]
+    #[error("{}, frame {frame}: {source}", path.display())]
     Input {
         path: PathBuf,
         frame: u32,
