@@ -112,6 +112,31 @@ pub(crate) fn figures(
     }
 }
 
+/// A progress bar over a sequence's `len` items (hidden when `show` is false, e.g. off a terminal).
+pub(crate) fn progress_bar(show: bool, len: usize, name: &str, unit: &str) -> ProgressBar {
+    let bar = if show {
+        ProgressBar::new(len as u64)
+    } else {
+        ProgressBar::hidden()
+    };
+    let template =
+        format!("{{prefix}} [{{bar:30}}] {{pos}}/{{len}} {unit} {{per_sec}} eta {{eta}}");
+    bar.set_style(
+        ProgressStyle::with_template(&template)
+            .expect("template is well formed")
+            .progress_chars("=> "),
+    );
+    bar.set_prefix(name.to_owned());
+    bar
+}
+
+/// Writes one sequence's tracks as MOT text.
+pub(crate) fn write_tracks(path: &Path, boxes: &[MotTrackBox]) -> std::io::Result<()> {
+    let mut text = Vec::new();
+    mot::write_results(&mut text, boxes)?;
+    std::fs::write(path, text)
+}
+
 /// Whether `dir` is a sequence folder: `Ok(false)` when it holds no frame maps, an error when
 /// it holds broken ones (two files for one frame, …).
 fn is_sequence(dir: &Path) -> Result<bool, ReplayError> {
@@ -183,19 +208,7 @@ pub fn run(config: &ReplayConfig) -> Result<ReplayReport, ReplayError> {
     for (name, dir) in seqs {
         let started = Instant::now();
         let frames = occupancy::list_sequence_frames(&dir)?;
-        let progress = if config.progress {
-            ProgressBar::new(frames.len() as u64)
-        } else {
-            ProgressBar::hidden()
-        };
-        progress.set_style(
-            ProgressStyle::with_template(
-                "{prefix} [{bar:30}] {pos}/{len} maps {per_sec} eta {eta}",
-            )
-            .expect("static template")
-            .progress_chars("=> "),
-        );
-        progress.set_prefix(name.clone());
+        let progress = progress_bar(config.progress, frames.len(), &name, "maps");
         let uncertainty_dir = config.uncertainty.as_ref().map(|d| d.join(&name));
         if let Some(d) = &uncertainty_dir {
             std::fs::create_dir_all(d).map_err(write_error(d))?;
@@ -252,9 +265,7 @@ pub fn run(config: &ReplayConfig) -> Result<ReplayReport, ReplayError> {
         }
         progress.finish_and_clear();
         let out_path = config.output.join(format!("{name}.txt"));
-        let mut text = Vec::new();
-        mot::write_results(&mut text, &boxes).map_err(write_error(&out_path))?;
-        std::fs::write(&out_path, text).map_err(write_error(&out_path))?;
+        write_tracks(&out_path, &boxes).map_err(write_error(&out_path))?;
         let total = started.elapsed();
         all_frames += frames.len();
         all_total += total;

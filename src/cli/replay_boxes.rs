@@ -11,10 +11,9 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use indicatif::{ProgressBar, ProgressStyle};
 use thiserror::Error;
 
-use super::replay::{figures, sequence_seed, ReplayReport};
+use super::replay::{figures, progress_bar, sequence_seed, write_tracks, ReplayReport};
 use crate::core::particle::tracker::{Detection, Frame, IdSource, InputError, ParticleTracker};
 use crate::core::rng::Rng;
 use crate::formats::kitti::{self, KittiClass};
@@ -186,19 +185,7 @@ pub fn run(config: &BoxReplayConfig) -> Result<ReplayReport, BoxReplayError> {
             settings.image_width_px = w;
             settings.image_height_px = h;
         }
-        let progress = if config.progress {
-            ProgressBar::new(frames.len() as u64)
-        } else {
-            ProgressBar::hidden()
-        };
-        progress.set_style(
-            ProgressStyle::with_template(
-                "{prefix} [{bar:30}] {pos}/{len} frames {per_sec} eta {eta}",
-            )
-            .expect("static template")
-            .progress_chars("=> "),
-        );
-        progress.set_prefix(name.clone());
+        let progress = progress_bar(config.progress, frames.len(), &name, "frames");
         let mut tracker = ParticleTracker::new(
             settings.tracker.clone(),
             settings.image_width_px,
@@ -235,9 +222,7 @@ pub fn run(config: &BoxReplayConfig) -> Result<ReplayReport, BoxReplayError> {
         }
         progress.finish_and_clear();
         let out_path = config.output.join(format!("{name}.txt"));
-        let mut text = Vec::new();
-        mot::write_results(&mut text, &boxes).map_err(write_error(&out_path))?;
-        std::fs::write(&out_path, text).map_err(write_error(&out_path))?;
+        write_tracks(&out_path, &boxes).map_err(write_error(&out_path))?;
         let total = started.elapsed();
         all_frames += frames.len();
         all_total += total;

@@ -33,7 +33,8 @@ pub struct AssociationSum {
     pub exact: bool,
 }
 
-fn log_add(a: f64, b: f64) -> f64 {
+/// `ln(e^a + e^b)` without overflow (`-inf` is the log of 0).
+pub(crate) fn log_add(a: f64, b: f64) -> f64 {
     if a == f64::NEG_INFINITY {
         return b;
     }

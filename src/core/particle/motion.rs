@@ -23,6 +23,14 @@ pub struct Axis {
 }
 
 impl Axis {
+    pub const ZERO: Axis = Axis {
+        position: 0.0,
+        rate: 0.0,
+        pp: 0.0,
+        pv: 0.0,
+        vv: 0.0,
+    };
+
     /// Constant-velocity prediction over `dt_s` with acceleration spectral density `q`.
     #[inline]
     pub fn predict(&mut self, dt_s: f64, q: f64) {
@@ -81,13 +89,7 @@ impl BoxState {
     /// rates zero with standard deviation `rate_std_fraction` × size per second.
     pub fn born(m: &Measurement, rate_std_fraction: f64) -> Self {
         let size = [m.z[W], m.z[H], m.z[W], m.z[H]];
-        let mut axes = [Axis {
-            position: 0.0,
-            rate: 0.0,
-            pp: 0.0,
-            pv: 0.0,
-            vv: 0.0,
-        }; 4];
+        let mut axes = [Axis::ZERO; 4];
         for (a, axis) in axes.iter_mut().enumerate() {
             let rate_std = rate_std_fraction * size[a];
             *axis = Axis {
@@ -163,13 +165,7 @@ impl Moments {
             return None;
         }
         let w = self.weight;
-        let mut axes = [Axis {
-            position: 0.0,
-            rate: 0.0,
-            pp: 0.0,
-            pv: 0.0,
-            vv: 0.0,
-        }; 4];
+        let mut axes = [Axis::ZERO; 4];
         for (a, axis) in axes.iter_mut().enumerate() {
             let p = self.sum[a][0] / w;
             let v = self.sum[a][1] / w;

@@ -46,6 +46,7 @@ use thiserror::Error;
 
 use super::clusters::{ClusterSolver, Mask, PairTable, MAX_MEMBERS, NONE};
 use super::motion::{BoxState, Measurement, Moments, CX, CY, H, W};
+use crate::core::association::log_add;
 use crate::core::calibration::Calibration;
 use crate::core::geometry::{iou, BoxXywh};
 use crate::core::rng::Rng;
@@ -386,18 +387,6 @@ impl fmt::Display for SetMode {
             SetMode::MonteCarlo => f.write_str("mc"),
         }
     }
-}
-
-/// `ln(e^a + e^b)` without overflow.
-fn log_add(a: f64, b: f64) -> f64 {
-    if a == f64::NEG_INFINITY {
-        return b;
-    }
-    if b == f64::NEG_INFINITY {
-        return a;
-    }
-    let hi = a.max(b);
-    hi + ((a - hi).exp() + (b - hi).exp()).ln()
 }
 
 impl ParticleTracker {
