@@ -1,5 +1,31 @@
 //! Messages on the wire: `Frame`, `TrackUpdate`, `UncertaintyMap` and session configuration,
-//! as protobuf (from `proto/`) and JSON.
+//! as protobuf (from `proto/tracker/v1/tracker.proto`) and as JSON.
 //!
-//! Boundary: the only module that knows protobuf and JSON encodings; conversions to and from
-//! core types live here and nowhere else. Empty until the service issue (#6).
+//! Boundary: the only module that knows protobuf and JSON encodings.
+//! - [`pb`]: the prost types generated from `proto/`.
+//! - [`message`]: the same messages as serde types (the JSON bodies of HTTP and of JSON samples
+//!   on Zenoh), with OpenAPI schemas.
+//! - [`convert`]: protobuf ↔ JSON types, and JSON types ↔ validated core inputs and outputs.
+//!   The core never sees either encoding.
+
+pub mod convert;
+pub mod message;
+
+/// Generated from `proto/tracker/v1/tracker.proto` by `build.rs`.
+#[allow(clippy::all, missing_docs)]
+pub mod pb {
+    include!(concat!(env!("OUT_DIR"), "/tracker.v1.rs"));
+}
+
+/// Encodings of Zenoh samples and HTTP bodies.
+pub mod encoding {
+    pub const JSON: &str = "application/json";
+    pub const PROTOBUF: &str = "application/protobuf";
+    pub const PNG: &str = "image/png";
+    pub const JPEG: &str = "image/jpeg";
+    /// Schema names set on protobuf samples (`application/protobuf;<schema>`).
+    pub const FRAME_SCHEMA: &str = "tracker.v1.Frame";
+    pub const TRACK_UPDATE_SCHEMA: &str = "tracker.v1.TrackUpdate";
+    pub const UNCERTAINTY_SCHEMA: &str = "tracker.v1.UncertaintyMap";
+    pub const STREAM_SCHEMA: &str = "tracker.v1.StreamMessage";
+}

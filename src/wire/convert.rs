@@ -1,0 +1,862 @@
+//! Conversions, all of them: protobuf ↔ JSON types, and JSON types → validated core inputs,
+//! core outputs → JSON types.
+//!
+//! A frame is checked here completely (sizes, limits, NaNs, the payload's fit with the
+//! session's mode) before any tracker sees it, so a bad frame can never leave a session half
+//! stepped: the session either takes the whole frame or none of it.
+
+use std::collections::BTreeMap;
+
+use thiserror::Error;
+
+use super::message::{
+    BoundingBox2D, CompressedImage, Detection, Frame, Mode, OccupancyMap as MapMsg, Payload,
+    RawImage, Track, TrackUpdate, UncertaintyMap,
+};
+use super::pb;
+use crate::core::geometry::BoxXywh;
+use crate::core::occupancy::map::{MapError, OccupancyMap};
+use crate::core::occupancy::tracker::TrackReport as OccupancyTrack;
+use crate::core::particle::tracker::{Detection as CoreDetection, TrackReport as ParticleTrack};
+use crate::formats::occupancy::{self, DecodeError};
+
+/// What a frame may hold at most (the service's `[limits]`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct FrameLimits {
+    pub max_image_pixels: u64,
+    pub max_detections: usize,
+    pub max_samples: usize,
+    pub max_classes: usize,
+}
+
+/// Why a frame is refused. Each variant has a stable [`code`](FrameError::code).
+#[derive(Debug, Error)]
+pub enum FrameError {
+    #[error("malformed frame: {0}")]
+    Malformed(String),
+    #[error("the frame has no payload (one of image, raw_image, detections, samples, occupancy)")]
+    MissingPayload,
+    #[error("the frame names session \"{body}\" but was sent to session \"{path}\"")]
+    SessionMismatch { path: String, body: String },
+    #[error("pass {pass}, box {index}: {what}")]
+    InvalidDetection {
+        pass: usize,
+        index: usize,
+        what: String,
+    },
+    #[error("{got} detections in one pass, more than the limit of {limit}")]
+    TooManyDetections { got: usize, limit: usize },
+    #[error("{got} Monte-Carlo passes, more than the limit of {limit}")]
+    TooManySamples { got: usize, limit: usize },
+    #[error("{got} classes in one frame, more than the limit of {limit}")]
+    TooManyClasses { got: usize, limit: usize },
+    #[error("a {mode} session cannot take a {payload} payload")]
+    WrongPayload {
+        mode: &'static str,
+        payload: &'static str,
+    },
+    #[error(
+        "a particle session needs boxes: image frames need a detector, which this service does not \
+         run yet; send detections or samples"
+    )]
+    NoDetector,
+    #[error("image of {width} × {height} = {pixels} pixels is more than the limit of {limit}")]
+    ImageTooLarge {
+        width: u64,
+        height: u64,
+        pixels: u64,
+        limit: u64,
+    },
+    #[error("image format \"{0}\" is not supported here (an occupancy session reads PNG maps)")]
+    UnsupportedImage(String),
+    #[error("raw image: {0}")]
+    InvalidRawImage(String),
+    #[error("image: {0}")]
+    InvalidImage(#[from] DecodeError),
+    #[error("occupancy map: {0}")]
+    InvalidMap(#[from] MapError),
+}
+
+impl FrameError {
+    /// Stable, machine-readable name of the error (HTTP bodies, drop reasons on Zenoh).
+    pub fn code(&self) -> &'static str {
+        match self {
+            FrameError::Malformed(_) => "malformed_frame",
+            FrameError::MissingPayload => "missing_payload",
+            FrameError::SessionMismatch { .. } => "session_mismatch",
+            FrameError::InvalidDetection { .. } => "invalid_detection",
+            FrameError::TooManyDetections { .. } => "too_many_detections",
+            FrameError::TooManySamples { .. } => "too_many_samples",
+            FrameError::TooManyClasses { .. } => "too_many_classes",
+            FrameError::WrongPayload { .. } => "wrong_payload",
+            FrameError::NoDetector => "no_detector",
+            FrameError::ImageTooLarge { .. } => "image_too_large",
+            FrameError::UnsupportedImage(_) => "unsupported_image",
+            FrameError::InvalidRawImage(_) => "invalid_image",
+            FrameError::InvalidImage(_) => "invalid_image",
+            FrameError::InvalidMap(_) => "invalid_map",
+        }
+    }
+}
+
+/// A frame's validated content, ready for the trackers.
+#[derive(Clone, Debug, PartialEq)]
+pub enum FrameContent {
+    /// One detector pass, by class (every class of the frame, in name order).
+    Boxes(BTreeMap<String, Vec<CoreDetection>>),
+    /// K passes, by class: every class gets all K passes (empty where it had no box).
+    Samples(BTreeMap<String, Vec<Vec<CoreDetection>>>),
+    Occupancy(OccupancyMap),
+}
+
+/// A validated frame.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FrameInput {
+    pub sequence: u64,
+    pub timestamp_ns: u64,
+    pub content: FrameContent,
+    /// Boxes of zero width or height, left out (detectors emit a few; no tracker can use them).
+    pub skipped_boxes: usize,
+}
+
+impl Payload {
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Payload::Image(_) => "image",
+            Payload::RawImage(_) => "raw_image",
+            Payload::Detections(_) => "detections",
+            Payload::Samples(_) => "samples",
+            Payload::Occupancy(_) => "occupancy",
+        }
+    }
+}
+
+/// Checks a frame against the session's mode and the limits and converts it.
+pub fn frame_input(
+    frame: Frame,
+    mode: Mode,
+    default_class: &str,
+    limits: &FrameLimits,
+) -> Result<FrameInput, FrameError> {
+    let mut skipped_boxes = 0;
+    let content = match (mode, frame.payload) {
+        (Mode::Particle, Payload::Detections(boxes)) => {
+            let pass = detection_pass(&boxes, 0, default_class, limits, &mut skipped_boxes)?;
+            let mut by_class: BTreeMap<String, Vec<CoreDetection>> = BTreeMap::new();
+            for (class, d) in pass {
+                by_class.entry(class).or_default().push(d);
+            }
+            check_classes(by_class.len(), limits)?;
+            FrameContent::Boxes(by_class)
+        }
+        (Mode::Particle, Payload::Samples(passes)) => {
+            if passes.len() > limits.max_samples {
+                return Err(FrameError::TooManySamples {
+                    got: passes.len(),
+                    limit: limits.max_samples,
+                });
+            }
+            let mut checked = Vec::with_capacity(passes.len());
+            for (p, boxes) in passes.iter().enumerate() {
+                checked.push(detection_pass(
+                    boxes,
+                    p,
+                    default_class,
+                    limits,
+                    &mut skipped_boxes,
+                )?);
+            }
+            let mut by_class: BTreeMap<String, Vec<Vec<CoreDetection>>> = BTreeMap::new();
+            for (p, pass) in checked.into_iter().enumerate() {
+                for (class, d) in pass {
+                    by_class
+                        .entry(class)
+                        .or_insert_with(|| vec![Vec::new(); passes.len()])[p]
+                        .push(d);
+                }
+            }
+            check_classes(by_class.len(), limits)?;
+            FrameContent::Samples(by_class)
+        }
+        (Mode::Particle, Payload::Image(_) | Payload::RawImage(_)) => {
+            return Err(FrameError::NoDetector)
+        }
+        (Mode::Particle, Payload::Occupancy(_)) => {
+            return Err(FrameError::WrongPayload {
+                mode: "particle",
+                payload: "occupancy",
+            })
+        }
+        (Mode::Occupancy, Payload::Occupancy(map)) => FrameContent::Occupancy(occupancy_map(map, limits)?),
+        (Mode::Occupancy, Payload::Image(image)) => FrameContent::Occupancy(png_map(&image, limits)?),
+        (Mode::Occupancy, Payload::RawImage(raw)) => FrameContent::Occupancy(raw_map(&raw, limits)?),
+        (Mode::Occupancy, p @ (Payload::Detections(_) | Payload::Samples(_))) => {
+            return Err(FrameError::WrongPayload {
+                mode: "occupancy",
+                payload: p.kind(),
+            })
+        }
+    };
+    Ok(FrameInput {
+        sequence: frame.sequence,
+        timestamp_ns: frame.timestamp_ns,
+        content,
+        skipped_boxes,
+    })
+}
+
+fn check_classes(got: usize, limits: &FrameLimits) -> Result<(), FrameError> {
+    if got > limits.max_classes {
+        return Err(FrameError::TooManyClasses {
+            got,
+            limit: limits.max_classes,
+        });
+    }
+    Ok(())
+}
+
+/// One pass's boxes as core detections with their class; zero-area boxes are counted and left
+/// out; anything not finite, negative, or a malformed covariance refuses the frame.
+fn detection_pass(
+    boxes: &[Detection],
+    pass: usize,
+    default_class: &str,
+    limits: &FrameLimits,
+    skipped: &mut usize,
+) -> Result<Vec<(String, CoreDetection)>, FrameError> {
+    if boxes.len() > limits.max_detections {
+        return Err(FrameError::TooManyDetections {
+            got: boxes.len(),
+            limit: limits.max_detections,
+        });
+    }
+    let mut out = Vec::with_capacity(boxes.len());
+    for (index, d) in boxes.iter().enumerate() {
+        let invalid = |what: &str| FrameError::InvalidDetection {
+            pass,
+            index,
+            what: what.to_string(),
+        };
+        let b = d.bbox;
+        if ![b.center_x, b.center_y, b.size_x, b.size_y]
+            .iter()
+            .all(|v| v.is_finite())
+        {
+            return Err(invalid("box is not finite"));
+        }
+        if b.size_x < 0.0 || b.size_y < 0.0 {
+            return Err(invalid("box size is negative"));
+        }
+        if !d.score.is_finite() {
+            return Err(invalid("score is not finite"));
+        }
+        let variance_px2 = match d.covariance.len() {
+            0 => None,
+            4 => Some([d.covariance[0], d.covariance[1], d.covariance[2], d.covariance[3]]),
+            16 => Some([d.covariance[0], d.covariance[5], d.covariance[10], d.covariance[15]]),
+            n => {
+                return Err(invalid(&format!(
+                    "covariance needs 16 values (4×4) or 4 (its diagonal), got {n}"
+                )))
+            }
+        };
+        if !d.covariance.iter().all(|v| v.is_finite())
+            || variance_px2.is_some_and(|v| v.iter().any(|&x| x < 0.0))
+        {
+            return Err(invalid(
+                "covariance must be finite with a non-negative diagonal",
+            ));
+        }
+        if d.class_id.len() > 64 {
+            return Err(invalid("class_id is longer than 64 bytes"));
+        }
+        if b.size_x == 0.0 || b.size_y == 0.0 {
+            *skipped += 1;
+            continue;
+        }
+        let class = if d.class_id.is_empty() {
+            default_class.to_string()
+        } else {
+            d.class_id.clone()
+        };
+        out.push((
+            class,
+            CoreDetection {
+                bbox: BoxXywh {
+                    x: b.center_x - b.size_x / 2.0,
+                    y: b.center_y - b.size_y / 2.0,
+                    w: b.size_x,
+                    h: b.size_y,
+                },
+                score: d.score,
+                variance_px2,
+            },
+        ));
+    }
+    Ok(out)
+}
+
+fn check_pixels(width: u64, height: u64, limits: &FrameLimits) -> Result<(), FrameError> {
+    let pixels = width.saturating_mul(height);
+    if pixels > limits.max_image_pixels {
+        return Err(FrameError::ImageTooLarge {
+            width,
+            height,
+            pixels,
+            limit: limits.max_image_pixels,
+        });
+    }
+    Ok(())
+}
+
+fn occupancy_map(map: MapMsg, limits: &FrameLimits) -> Result<OccupancyMap, FrameError> {
+    check_pixels(u64::from(map.width), u64::from(map.height), limits)?;
+    Ok(OccupancyMap::new(
+        map.width as usize,
+        map.height as usize,
+        map.probability,
+    )?)
+}
+
+fn png_map(image: &CompressedImage, limits: &FrameLimits) -> Result<OccupancyMap, FrameError> {
+    if !image.format.eq_ignore_ascii_case("png") {
+        return Err(FrameError::UnsupportedImage(image.format.clone()));
+    }
+    // The PNG header (signature, IHDR length and type, then width and height, big-endian):
+    // refuse a hostile size before the decoder allocates anything.
+    if let Some(size) = image.data.get(16..24) {
+        let width = u32::from_be_bytes([size[0], size[1], size[2], size[3]]);
+        let height = u32::from_be_bytes([size[4], size[5], size[6], size[7]]);
+        check_pixels(u64::from(width), u64::from(height), limits)?;
+    }
+    Ok(occupancy::decode_png(&image.data)?)
+}
+
+fn raw_map(raw: &RawImage, limits: &FrameLimits) -> Result<OccupancyMap, FrameError> {
+    let (width, height) = (raw.width as usize, raw.height as usize);
+    check_pixels(u64::from(raw.width), u64::from(raw.height), limits)?;
+    let bytes_per_pixel = match raw.encoding.as_str() {
+        "mono8" => 1,
+        "mono16" => 2,
+        "32FC1" => 4,
+        other => {
+            return Err(FrameError::InvalidRawImage(format!(
+                "encoding must be mono8, mono16 or 32FC1, got \"{other}\""
+            )))
+        }
+    };
+    let row = width * bytes_per_pixel;
+    let step = if raw.step == 0 { row } else { raw.step as usize };
+    if step < row {
+        return Err(FrameError::InvalidRawImage(format!(
+            "step {step} is shorter than a row of {row} bytes"
+        )));
+    }
+    let needed = if height == 0 {
+        0
+    } else {
+        step * (height - 1) + row
+    };
+    if raw.data.len() < needed {
+        return Err(FrameError::InvalidRawImage(format!(
+            "{width} × {height} {} with step {step} needs {needed} bytes, got {}",
+            raw.encoding,
+            raw.data.len()
+        )));
+    }
+    let mut probability = Vec::with_capacity(width * height);
+    for y in 0..height {
+        let line = &raw.data[y * step..y * step + row];
+        match bytes_per_pixel {
+            1 => probability.extend(line.iter().map(|&v| f32::from(v) / 255.0)),
+            2 => probability.extend(
+                line.chunks_exact(2)
+                    .map(|c| f32::from(u16::from_le_bytes([c[0], c[1]])) / 65535.0),
+            ),
+            _ => probability.extend(
+                line.chunks_exact(4)
+                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])),
+            ),
+        }
+    }
+    Ok(OccupancyMap::new(width, height, probability)?)
+}
+
+/// The Autoware-style 16-byte object id of a track: a UUID (version 8, RFC 9562 variant) made
+/// of a hash of the session id and the track id, so it is the same on every run and transport.
+pub fn object_id(session: &str, id: u64) -> [u8; 16] {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in session.bytes() {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    let mut out = [0; 16];
+    out[..8].copy_from_slice(&h.to_be_bytes());
+    out[8..].copy_from_slice(&id.to_be_bytes());
+    out[6] = (out[6] & 0x0f) | 0x80;
+    out[8] = (out[8] & 0x3f) | 0x80;
+    out
+}
+
+fn uuid_text(bytes: &[u8; 16]) -> String {
+    let hex: String = bytes.iter().map(|b| format!("{b:02x}")).collect();
+    format!(
+        "{}-{}-{}-{}-{}",
+        &hex[0..8],
+        &hex[8..12],
+        &hex[12..16],
+        &hex[16..20],
+        &hex[20..32]
+    )
+}
+
+fn uuid_bytes(text: &str) -> Vec<u8> {
+    let hex: String = text.chars().filter(|c| *c != '-').collect();
+    (0..hex.len() / 2)
+        .filter_map(|i| u8::from_str_radix(&hex[2 * i..2 * i + 2], 16).ok())
+        .collect()
+}
+
+fn diagonal(v: [f64; 4]) -> Vec<f64> {
+    let mut c = vec![0.0; 16];
+    for (i, x) in v.into_iter().enumerate() {
+        c[i * 5] = x;
+    }
+    c
+}
+
+/// A particle tracker's report as a track of `class`.
+pub fn particle_track(session: &str, class: &str, t: &ParticleTrack) -> Track {
+    Track {
+        id: t.id,
+        object_id: uuid_text(&object_id(session, t.id)),
+        class_id: class.to_string(),
+        bbox: BoundingBox2D {
+            center_x: t.bbox.x + t.bbox.w / 2.0,
+            center_y: t.bbox.y + t.bbox.h / 2.0,
+            size_x: t.bbox.w,
+            size_y: t.bbox.h,
+        },
+        covariance: diagonal(t.variance_px2),
+        velocity_x: t.velocity_px_s[0],
+        velocity_y: t.velocity_px_s[1],
+        existence_probability: t.existence,
+        age_frames: t.age_frames,
+    }
+}
+
+/// An occupancy tracker's report (class "object": the occupancy network has no classes).
+pub fn occupancy_track(session: &str, t: &OccupancyTrack) -> Track {
+    Track {
+        id: t.id,
+        object_id: uuid_text(&object_id(session, t.id)),
+        class_id: "object".into(),
+        bbox: BoundingBox2D {
+            center_x: t.cx,
+            center_y: t.cy,
+            size_x: t.w,
+            size_y: t.h,
+        },
+        covariance: t.box_covariance.iter().flatten().copied().collect(),
+        velocity_x: t.vx,
+        velocity_y: t.vy,
+        existence_probability: t.existence,
+        age_frames: t.age,
+    }
+}
+
+/// A track's box in the MOTChallenge layout (top-left corner and size).
+pub fn track_box(t: &Track) -> BoxXywh {
+    BoxXywh {
+        x: t.bbox.center_x - t.bbox.size_x / 2.0,
+        y: t.bbox.center_y - t.bbox.size_y / 2.0,
+        w: t.bbox.size_x,
+        h: t.bbox.size_y,
+    }
+}
+
+// ---- protobuf ↔ JSON types ----
+
+fn pb_box(b: Option<pb::BoundingBox2D>) -> BoundingBox2D {
+    let b = b.unwrap_or_default();
+    BoundingBox2D {
+        center_x: b.center_x,
+        center_y: b.center_y,
+        size_x: b.size_x,
+        size_y: b.size_y,
+    }
+}
+
+fn box_pb(b: BoundingBox2D) -> pb::BoundingBox2D {
+    pb::BoundingBox2D {
+        center_x: b.center_x,
+        center_y: b.center_y,
+        size_x: b.size_x,
+        size_y: b.size_y,
+    }
+}
+
+fn pb_detections(set: pb::DetectionSet) -> Vec<Detection> {
+    set.detections
+        .into_iter()
+        .map(|d| Detection {
+            bbox: pb_box(d.bbox),
+            class_id: d.class_id,
+            score: d.score,
+            covariance: d.covariance,
+        })
+        .collect()
+}
+
+fn detections_pb(boxes: &[Detection]) -> pb::DetectionSet {
+    pb::DetectionSet {
+        detections: boxes
+            .iter()
+            .map(|d| pb::Detection {
+                bbox: Some(box_pb(d.bbox)),
+                class_id: d.class_id.clone(),
+                score: d.score,
+                covariance: d.covariance.clone(),
+            })
+            .collect(),
+    }
+}
+
+impl TryFrom<pb::Frame> for Frame {
+    type Error = FrameError;
+
+    fn try_from(f: pb::Frame) -> Result<Self, FrameError> {
+        use pb::frame::Payload as P;
+        let payload = match f.payload.ok_or(FrameError::MissingPayload)? {
+            P::Image(i) => Payload::Image(CompressedImage {
+                format: i.format,
+                data: i.data,
+            }),
+            P::RawImage(r) => Payload::RawImage(RawImage {
+                width: r.width,
+                height: r.height,
+                encoding: r.encoding,
+                step: r.step,
+                data: r.data,
+            }),
+            P::Detections(d) => Payload::Detections(pb_detections(d)),
+            P::Samples(s) => Payload::Samples(s.samples.into_iter().map(pb_detections).collect()),
+            P::Occupancy(m) => Payload::Occupancy(MapMsg {
+                width: m.width,
+                height: m.height,
+                probability: m.probability,
+            }),
+        };
+        Ok(Frame {
+            session: f.session,
+            sequence: f.sequence,
+            timestamp_ns: f.timestamp_ns,
+            payload,
+        })
+    }
+}
+
+impl From<&Frame> for pb::Frame {
+    fn from(f: &Frame) -> Self {
+        use pb::frame::Payload as P;
+        let payload = match &f.payload {
+            Payload::Image(i) => P::Image(pb::CompressedImage {
+                format: i.format.clone(),
+                data: i.data.clone(),
+            }),
+            Payload::RawImage(r) => P::RawImage(pb::RawImage {
+                width: r.width,
+                height: r.height,
+                encoding: r.encoding.clone(),
+                step: r.step,
+                data: r.data.clone(),
+            }),
+            Payload::Detections(d) => P::Detections(detections_pb(d)),
+            Payload::Samples(s) => P::Samples(pb::DetectionSamples {
+                samples: s.iter().map(|p| detections_pb(p)).collect(),
+            }),
+            Payload::Occupancy(m) => P::Occupancy(pb::OccupancyMap {
+                width: m.width,
+                height: m.height,
+                probability: m.probability.clone(),
+            }),
+        };
+        pb::Frame {
+            session: f.session.clone(),
+            sequence: f.sequence,
+            timestamp_ns: f.timestamp_ns,
+            payload: Some(payload),
+        }
+    }
+}
+
+fn mode_pb(mode: Mode) -> pb::Mode {
+    match mode {
+        Mode::Particle => pb::Mode::Particle,
+        Mode::Occupancy => pb::Mode::Occupancy,
+    }
+}
+
+impl From<&TrackUpdate> for pb::TrackUpdate {
+    fn from(u: &TrackUpdate) -> Self {
+        pb::TrackUpdate {
+            session: u.session.clone(),
+            sequence: u.sequence,
+            timestamp_ns: u.timestamp_ns,
+            mode: mode_pb(u.mode) as i32,
+            tracks: u
+                .tracks
+                .iter()
+                .map(|t| pb::Track {
+                    id: t.id,
+                    object_id: uuid_bytes(&t.object_id),
+                    class_id: t.class_id.clone(),
+                    bbox: Some(box_pb(t.bbox)),
+                    covariance: t.covariance.clone(),
+                    velocity_x: t.velocity_x,
+                    velocity_y: t.velocity_y,
+                    existence_probability: t.existence_probability,
+                    age_frames: t.age_frames,
+                })
+                .collect(),
+        }
+    }
+}
+
+/// Why a protobuf track update cannot be read back (clients and tests read what the service
+/// publishes).
+#[derive(Debug, Error, PartialEq, Eq)]
+#[error("track update: mode {0} is neither particle nor occupancy")]
+pub struct UnknownMode(pub i32);
+
+impl TryFrom<pb::TrackUpdate> for TrackUpdate {
+    type Error = UnknownMode;
+
+    fn try_from(u: pb::TrackUpdate) -> Result<Self, UnknownMode> {
+        let mode = match pb::Mode::try_from(u.mode) {
+            Ok(pb::Mode::Particle) => Mode::Particle,
+            Ok(pb::Mode::Occupancy) => Mode::Occupancy,
+            _ => return Err(UnknownMode(u.mode)),
+        };
+        Ok(TrackUpdate {
+            session: u.session,
+            sequence: u.sequence,
+            timestamp_ns: u.timestamp_ns,
+            mode,
+            tracks: u
+                .tracks
+                .into_iter()
+                .map(|t| Track {
+                    id: t.id,
+                    object_id: t
+                        .object_id
+                        .as_slice()
+                        .try_into()
+                        .map(uuid_text)
+                        .unwrap_or_default(),
+                    class_id: t.class_id,
+                    bbox: pb_box(t.bbox),
+                    covariance: t.covariance,
+                    velocity_x: t.velocity_x,
+                    velocity_y: t.velocity_y,
+                    existence_probability: t.existence_probability,
+                    age_frames: t.age_frames,
+                })
+                .collect(),
+        })
+    }
+}
+
+impl UncertaintyMap {
+    /// As protobuf: raw bytes, or (with `png`) the PNG encoding instead.
+    pub fn to_pb(&self, png: bool) -> pb::UncertaintyMap {
+        let (u8, png) = if png {
+            (Vec::new(), self.png())
+        } else {
+            (self.u8.clone(), Vec::new())
+        };
+        pb::UncertaintyMap {
+            session: self.session.clone(),
+            sequence: self.sequence,
+            timestamp_ns: self.timestamp_ns,
+            width: self.width,
+            height: self.height,
+            u8,
+            png,
+        }
+    }
+
+    /// The map as an 8-bit grayscale PNG.
+    pub fn png(&self) -> Vec<u8> {
+        occupancy::encode_uncertainty_png(self.width as usize, self.height as usize, &self.u8)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use prost::Message;
+
+    const LIMITS: FrameLimits = FrameLimits {
+        max_image_pixels: 1 << 20,
+        max_detections: 8,
+        max_samples: 4,
+        max_classes: 2,
+    };
+
+    fn detection(cx: f64, size: f64, class: &str) -> Detection {
+        Detection {
+            bbox: BoundingBox2D {
+                center_x: cx,
+                center_y: 50.0,
+                size_x: size,
+                size_y: size,
+            },
+            class_id: class.into(),
+            score: 1.5,
+            covariance: Vec::new(),
+        }
+    }
+
+    fn frame(payload: Payload) -> Frame {
+        Frame {
+            session: String::new(),
+            sequence: 1,
+            timestamp_ns: 0,
+            payload,
+        }
+    }
+
+    #[test]
+    fn protobuf_frames_round_trip_through_the_json_types() {
+        let f = Frame {
+            session: "s1".into(),
+            sequence: 7,
+            timestamp_ns: 123,
+            payload: Payload::Samples(vec![
+                vec![detection(10.0, 4.0, "car")],
+                vec![detection(11.0, 4.0, "")],
+            ]),
+        };
+        let bytes = pb::Frame::from(&f).encode_to_vec();
+        let back = Frame::try_from(pb::Frame::decode(bytes.as_slice()).unwrap()).unwrap();
+        assert_eq!(back, f);
+    }
+
+    #[test]
+    fn boxes_are_grouped_by_class_and_zero_area_boxes_skipped() {
+        let f = frame(Payload::Detections(vec![
+            detection(10.0, 4.0, "car"),
+            detection(20.0, 0.0, "car"),
+            detection(30.0, 4.0, ""),
+            detection(40.0, 4.0, "pedestrian"),
+        ]));
+        let input = frame_input(f, Mode::Particle, "car", &LIMITS).unwrap();
+        assert_eq!(input.skipped_boxes, 1);
+        let FrameContent::Boxes(by_class) = input.content else {
+            panic!()
+        };
+        assert_eq!(by_class["car"].len(), 2);
+        assert_eq!(by_class["pedestrian"].len(), 1);
+        assert_eq!(by_class["car"][0].bbox.x, 8.0);
+    }
+
+    #[test]
+    fn every_class_gets_every_pass() {
+        let f = frame(Payload::Samples(vec![
+            vec![detection(10.0, 4.0, "car")],
+            vec![detection(40.0, 4.0, "pedestrian")],
+        ]));
+        let FrameContent::Samples(by_class) =
+            frame_input(f, Mode::Particle, "car", &LIMITS).unwrap().content
+        else {
+            panic!()
+        };
+        assert_eq!(by_class["car"].iter().map(Vec::len).collect::<Vec<_>>(), [1, 0]);
+        assert_eq!(by_class["pedestrian"].iter().map(Vec::len).collect::<Vec<_>>(), [0, 1]);
+    }
+
+    #[test]
+    fn bad_frames_get_their_codes() {
+        let code = |payload: Payload, mode: Mode| {
+            frame_input(frame(payload), mode, "car", &LIMITS)
+                .unwrap_err()
+                .code()
+        };
+        let mut nan = detection(10.0, 4.0, "");
+        nan.bbox.center_y = f64::NAN;
+        assert_eq!(code(Payload::Detections(vec![nan]), Mode::Particle), "invalid_detection");
+        let mut cov = detection(10.0, 4.0, "");
+        cov.covariance = vec![1.0; 5];
+        assert_eq!(code(Payload::Detections(vec![cov]), Mode::Particle), "invalid_detection");
+        assert_eq!(
+            code(Payload::Detections(vec![detection(1.0, 1.0, ""); 9]), Mode::Particle),
+            "too_many_detections"
+        );
+        assert_eq!(
+            code(
+                Payload::Detections(vec![
+                    detection(1.0, 1.0, "a"),
+                    detection(1.0, 1.0, "b"),
+                    detection(1.0, 1.0, "c")
+                ]),
+                Mode::Particle
+            ),
+            "too_many_classes"
+        );
+        let map = MapMsg {
+            width: 4,
+            height: 2,
+            probability: vec![0.5; 7],
+        };
+        assert_eq!(code(Payload::Occupancy(map.clone()), Mode::Occupancy), "invalid_map");
+        assert_eq!(code(Payload::Occupancy(map), Mode::Particle), "wrong_payload");
+        let png = CompressedImage {
+            format: "png".into(),
+            data: vec![1, 2, 3],
+        };
+        assert_eq!(code(Payload::Image(png.clone()), Mode::Particle), "no_detector");
+        assert_eq!(code(Payload::Image(png), Mode::Occupancy), "invalid_image");
+        let huge = RawImage {
+            width: 1 << 16,
+            height: 1 << 16,
+            encoding: "mono8".into(),
+            step: 0,
+            data: Vec::new(),
+        };
+        assert_eq!(code(Payload::RawImage(huge), Mode::Occupancy), "image_too_large");
+    }
+
+    #[test]
+    fn raw_images_become_maps_with_row_padding() {
+        let raw = RawImage {
+            width: 2,
+            height: 2,
+            encoding: "mono8".into(),
+            step: 3,
+            data: vec![0, 255, 9, 51, 102],
+        };
+        let FrameContent::Occupancy(map) = frame_input(
+            frame(Payload::RawImage(raw)),
+            Mode::Occupancy,
+            "car",
+            &LIMITS,
+        )
+        .unwrap()
+        .content
+        else {
+            panic!()
+        };
+        assert_eq!(map.probabilities(), [0.0, 1.0, 0.2, 0.4]);
+    }
+
+    #[test]
+    fn object_ids_are_version_8_uuids_that_read_back() {
+        let id = object_id("kitti_0006", 42);
+        assert_eq!(id[6] >> 4, 8);
+        assert_eq!(id[8] >> 6, 2);
+        assert_eq!(uuid_bytes(&uuid_text(&id)), id);
+        assert_ne!(object_id("kitti_0006", 43), id);
+        assert_ne!(object_id("kitti_0007", 42), id);
+    }
+}

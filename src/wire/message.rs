@@ -1,0 +1,294 @@
+//! The messages as JSON (serde) types: HTTP bodies and JSON samples on Zenoh.
+//!
+//! Field names and meanings are those of `proto/tracker/v1/tracker.proto`; the JSON differs from
+//! proto3's canonical mapping in three documented ways: a frame's payload is one of the keys
+//! `image`, `raw_image`, `detections` (an array of boxes), `samples` (an array of arrays) or
+//! `occupancy`; bytes are base64 strings; `mode` is `"particle"` or `"occupancy"`.
+//! `timestamp_ns` is a number or a decimal string (JavaScript clients cannot hold every u64).
+
+use serde::{Deserialize, Deserializer, Serialize};
+use utoipa::ToSchema;
+
+/// An axis-aligned box, centre and size in pixels (vision_msgs/BoundingBox2D).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct BoundingBox2D {
+    pub center_x: f64,
+    pub center_y: f64,
+    pub size_x: f64,
+    pub size_y: f64,
+}
+
+/// One detector box.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct Detection {
+    pub bbox: BoundingBox2D,
+    /// Class name; empty or absent: the session's default class.
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub class_id: String,
+    /// The detector's raw score (the session's calibration maps it to P(box is real)).
+    pub score: f64,
+    /// Covariance of (center_x, center_y, size_x, size_y), pixels²: 16 values (row-major 4×4),
+    /// 4 (the diagonal) or none.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub covariance: Vec<f64>,
+}
+
+/// An encoded image (foxglove.CompressedImage).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CompressedImage {
+    /// `"png"` or `"jpeg"`.
+    pub format: String,
+    /// The file's bytes, base64.
+    #[serde(with = "base64_bytes")]
+    #[schema(value_type = String, format = Byte)]
+    pub data: Vec<u8>,
+}
+
+/// Raw pixels (foxglove.RawImage): `mono8`, `mono16` or `32FC1`, little-endian.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct RawImage {
+    pub width: u32,
+    pub height: u32,
+    pub encoding: String,
+    /// Bytes per row; 0 or absent: tightly packed.
+    #[serde(default)]
+    pub step: u32,
+    #[serde(with = "base64_bytes")]
+    #[schema(value_type = String, format = Byte)]
+    pub data: Vec<u8>,
+}
+
+/// Per-pixel occupancy probabilities, row-major from the top-left corner.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct OccupancyMap {
+    pub width: u32,
+    pub height: u32,
+    pub probability: Vec<f32>,
+}
+
+/// A frame's one payload.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Payload {
+    /// Occupancy sessions read a grayscale PNG as a probability map (value / max).
+    Image(CompressedImage),
+    RawImage(RawImage),
+    /// One pass of the detector.
+    Detections(Vec<Detection>),
+    /// K Monte-Carlo passes of the detector.
+    Samples(Vec<Vec<Detection>>),
+    Occupancy(OccupancyMap),
+}
+
+/// A frame into a session.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Frame {
+    /// Session id; may be left out where the path or key expression names the session.
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub session: String,
+    /// Strictly increasing within a session.
+    pub sequence: u64,
+    /// Capture time, nanoseconds (any origin, increasing).
+    #[serde(deserialize_with = "u64_or_string")]
+    #[schema(value_type = u64)]
+    pub timestamp_ns: u64,
+    #[serde(flatten)]
+    pub payload: Payload,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Mode {
+    Particle,
+    Occupancy,
+}
+
+impl Mode {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Mode::Particle => "particle",
+            Mode::Occupancy => "occupancy",
+        }
+    }
+}
+
+/// One tracked object (Autoware TrackedObject).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Track {
+    /// Stable within the session, never reused.
+    pub id: u64,
+    /// UUID (Autoware object_id) derived from the session and the id.
+    pub object_id: String,
+    pub class_id: String,
+    pub bbox: BoundingBox2D,
+    /// Covariance of (center_x, center_y, size_x, size_y), pixels², row-major 4×4.
+    pub covariance: Vec<f64>,
+    /// Velocity of the box centre, pixels per second.
+    pub velocity_x: f64,
+    pub velocity_y: f64,
+    pub existence_probability: f64,
+    /// Frames since the track was born.
+    pub age_frames: u32,
+}
+
+/// A session's tracks after one frame.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct TrackUpdate {
+    pub session: String,
+    pub sequence: u64,
+    pub timestamp_ns: u64,
+    pub mode: Mode,
+    pub tracks: Vec<Track>,
+}
+
+/// An occupancy frame's uncertainty map, 8-bit (0 = certain, 255 = u of 1).
+#[derive(Clone, Debug, PartialEq)]
+pub struct UncertaintyMap {
+    pub session: String,
+    pub sequence: u64,
+    pub timestamp_ns: u64,
+    pub width: u32,
+    pub height: u32,
+    /// `width × height` bytes, row-major.
+    pub u8: Vec<u8>,
+}
+
+/// `POST /v1/sessions`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SessionSpec {
+    /// Letters, digits, `_`, `-`, `.`; at most 64 bytes. Absent: the service picks one.
+    #[serde(default)]
+    pub id: Option<String>,
+    /// Absent: the service's default mode.
+    #[serde(default)]
+    pub mode: Option<Mode>,
+    /// Seed of the session's random draws. Absent: 0.
+    #[serde(default)]
+    pub seed: Option<u64>,
+    /// Tracker settings: the keys of the tracker config file's section for the mode
+    /// (`[particle]`/`[baseline]` or `[occupancy]`), plus for particle sessions `variant`
+    /// (`"particle"` or `"baseline"`) and `default_class`. Absent: the service's defaults.
+    #[serde(default)]
+    #[schema(value_type = Option<Object>)]
+    pub config: Option<serde_json::Map<String, serde_json::Value>>,
+}
+
+/// A session as the API shows it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct SessionInfo {
+    pub id: String,
+    pub mode: Mode,
+    pub seed: u64,
+    /// The tracker settings the session was created with (as given).
+    #[schema(value_type = Object)]
+    pub config: serde_json::Map<String, serde_json::Value>,
+    /// Frames accepted into the queue.
+    pub frames_accepted: u64,
+    /// Frames the tracker has processed.
+    pub frames_processed: u64,
+    /// Frames dropped after acceptance (queue overflow).
+    pub frames_dropped: u64,
+    /// Frames waiting.
+    pub queued: u64,
+    /// Sequence number of the last accepted frame.
+    pub last_sequence: Option<u64>,
+    /// Tracks in the latest update.
+    pub tracks: u64,
+    /// Seconds since the last frame.
+    pub idle_s: f64,
+}
+
+/// Every error body: `{"error": {"code": "...", "message": "..."}}`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ErrorBody {
+    pub error: ErrorDetail,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ErrorDetail {
+    /// Stable, machine-readable (`unknown_session`, `sequence_conflict`, ...).
+    pub code: String,
+    pub message: String,
+}
+
+/// The answer to an accepted frame (`POST .../frames` without `wait`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct FrameAccepted {
+    pub session: String,
+    pub sequence: u64,
+    /// Frames waiting in the session's queue, this one included.
+    pub queued: u64,
+}
+
+fn u64_or_string<'de, D: Deserializer<'de>>(d: D) -> Result<u64, D::Error> {
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum Either {
+        Number(u64),
+        Text(String),
+    }
+    match Either::deserialize(d)? {
+        Either::Number(n) => Ok(n),
+        Either::Text(s) => s.parse().map_err(serde::de::Error::custom),
+    }
+}
+
+mod base64_bytes {
+    use base64::engine::general_purpose::STANDARD;
+    use base64::Engine;
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(bytes: &[u8], s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(&STANDARD.encode(bytes))
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<u8>, D::Error> {
+        let text = <&str>::deserialize(d).or_else(|_| Err(serde::de::Error::custom("base64")))?;
+        STANDARD.decode(text).map_err(serde::de::Error::custom)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_frame_in_json_names_its_payload_by_key() {
+        let f: Frame = serde_json::from_str(
+            r#"{"sequence": 3, "timestamp_ns": "300000000",
+                "detections": [{"bbox": {"center_x": 10, "center_y": 20, "size_x": 4, "size_y": 8},
+                                "score": 0.9}]}"#,
+        )
+        .unwrap();
+        assert_eq!(f.sequence, 3);
+        assert_eq!(f.timestamp_ns, 300_000_000);
+        let Payload::Detections(d) = &f.payload else {
+            panic!("{f:?}")
+        };
+        assert_eq!(d[0].bbox.size_y, 8.0);
+        let back: Frame = serde_json::from_str(&serde_json::to_string(&f).unwrap()).unwrap();
+        assert_eq!(back, f);
+    }
+
+    #[test]
+    fn images_travel_as_base64() {
+        let f = Frame {
+            session: "s".into(),
+            sequence: 1,
+            timestamp_ns: 0,
+            payload: Payload::Image(CompressedImage {
+                format: "png".into(),
+                data: vec![0, 1, 254, 255],
+            }),
+        };
+        let text = serde_json::to_string(&f).unwrap();
+        assert!(text.contains(r#""data":"AAH+/w==""#), "{text}");
+        assert_eq!(serde_json::from_str::<Frame>(&text).unwrap(), f);
+    }
+}
