@@ -14,7 +14,7 @@ use thiserror::Error;
 
 use crate::core::geometry::BoxXywh;
 use crate::core::occupancy::tracker::{ConfigError, OccupancyTracker};
-use crate::core::rng::Rng;
+use crate::core::rng::{sequence_seed, Rng};
 use crate::formats::config::{self, ConfigFileError, OccupancySettings};
 use crate::formats::mot::{self, MotTrackBox};
 use crate::formats::occupancy::{self, OccupancyFileError};
@@ -178,17 +178,6 @@ fn sequences(input: &Path) -> Result<Vec<(String, PathBuf)>, ReplayError> {
         return Err(ReplayError::NoSequences(input.to_path_buf()));
     }
     Ok(found)
-}
-
-/// A per-sequence seed: the run's seed mixed with the sequence name (FNV-1a), so a sequence's
-/// tracks do not depend on which other sequences are replayed with it.
-pub(crate) fn sequence_seed(seed: u64, name: &str) -> u64 {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in name.bytes() {
-        h ^= u64::from(b);
-        h = h.wrapping_mul(0x0100_0000_01b3);
-    }
-    seed ^ h
 }
 
 pub fn run(config: &ReplayConfig) -> Result<ReplayReport, ReplayError> {

@@ -13,9 +13,9 @@ use std::time::{Duration, Instant};
 
 use thiserror::Error;
 
-use super::replay::{figures, progress_bar, sequence_seed, write_tracks, ReplayReport};
+use super::replay::{figures, progress_bar, write_tracks, ReplayReport};
 use crate::core::particle::tracker::{Detection, Frame, IdSource, InputError, ParticleTracker};
-use crate::core::rng::Rng;
+use crate::core::rng::{sequence_seed, Rng};
 use crate::formats::kitti::{self, KittiClass};
 use crate::formats::layout::{self, DataFormat, LayoutError, Side};
 use crate::formats::mot::{self, MotTrackBox};

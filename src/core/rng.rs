@@ -89,6 +89,23 @@ impl Rng {
     }
 }
 
+/// FNV-1a hash of a name (64 bits): stable across runs, platforms and Rust versions.
+pub fn fnv1a(name: &str) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in name.bytes() {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    h
+}
+
+/// A per-sequence seed: the run's seed mixed with the sequence (or session) name, so a
+/// sequence's tracks do not depend on which other sequences are replayed with it, and a
+/// session named like a sequence draws what its replay draws.
+pub fn sequence_seed(seed: u64, name: &str) -> u64 {
+    seed ^ fnv1a(name)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -2,4 +2,9 @@
 //! subscribers, the HTTP API.
 //!
 //! Boundary: async code lives here and only here; tracking work runs off the async runtime.
-//! Empty until the service issue (#6).
+
+pub mod session;
+pub mod config;
+pub mod metrics;
+pub mod registry;
+pub mod zenoh;

@@ -385,11 +385,7 @@ fn raw_map(raw: &RawImage, limits: &FrameLimits) -> Result<OccupancyMap, FrameEr
 /// The Autoware-style 16-byte object id of a track: a UUID (version 8, RFC 9562 variant) made
 /// of a hash of the session id and the track id, so it is the same on every run and transport.
 pub fn object_id(session: &str, id: u64) -> [u8; 16] {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in session.bytes() {
-        h ^= u64::from(b);
-        h = h.wrapping_mul(0x0100_0000_01b3);
-    }
+    let h = crate::core::rng::fnv1a(session);
     let mut out = [0; 16];
     out[..8].copy_from_slice(&h.to_be_bytes());
     out[8..].copy_from_slice(&id.to_be_bytes());

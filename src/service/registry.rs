@@ -1,0 +1,535 @@
+//! Sessions: each owns its trackers, seed, queue and subscribers.
+//!
+//! Frames enter through [`Registry::submit`] (from HTTP and Zenoh alike), are checked in full,
+//! then queued per session. One worker per session at a time (on tokio's blocking pool, never on
+//! the async runtime) takes them in order, steps the trackers and publishes the update: to the
+//! [`Sink`] (Zenoh), to the session's broadcast (SSE, WebSocket) and to its history (export,
+//! SSE resumption).
+//!
+//! Queue policy: a session holds at most `queue_frames` waiting frames; with `latest_wins` a new
+//! frame pushes out the oldest waiting one (dropped, reason `queue_overflow`), with `reject` the
+//! new frame is refused (`queue_full`). Sequence numbers must increase strictly and timestamps
+//! too; late and repeated frames are refused (`sequence_conflict`).
+
+use std::collections::{BTreeMap, VecDeque};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard, RwLock};
+use std::time::{Duration, Instant};
+
+use thiserror::Error;
+use tokio::sync::{broadcast, oneshot};
+
+use super::config::{valid_name, QueuePolicy, ServiceSettings};
+use super::metrics::{Gauges, Metrics, Transport};
+use super::session::{settings_from_json, SessionTrackers, SettingsError, TrackerSettings};
+use crate::wire::convert::{self, FrameError};
+use crate::wire::message::{Frame, Mode, SessionInfo, SessionSpec, TrackUpdate, UncertaintyMap};
+
+/// Why a session cannot be created or a frame cannot be taken. Each has a stable code.
+#[derive(Debug, Error)]
+pub enum ServiceError {
+    #[error("no session \"{0}\"")]
+    UnknownSession(String),
+    #[error("session \"{0}\" already exists")]
+    SessionExists(String),
+    #[error("session id \"{0}\" must be 1-64 letters, digits, '_', '-' or '.'")]
+    InvalidSessionId(String),
+    #[error("the service holds its limit of {0} sessions")]
+    SessionLimit(usize),
+    #[error(transparent)]
+    Settings(#[from] SettingsError),
+    #[error(transparent)]
+    Frame(#[from] FrameError),
+    #[error("sequence {got} is not after {last}, the session's last accepted frame (late or repeated)")]
+    SequenceConflict { got: u64, last: u64 },
+    #[error("timestamp {got} ns is not after {last} ns, the session's last accepted frame")]
+    Timestamp { got: u64, last: u64 },
+    #[error("the session's queue holds its limit of {0} frames")]
+    QueueFull(usize),
+    #[error("a newer frame pushed this one out of the session's queue (latest wins)")]
+    Overflowed,
+    #[error("the tracker refused the frame: {0}")]
+    Step(String, &'static str),
+    #[error("the session was closed before the frame was processed")]
+    SessionClosed,
+    #[error("the service is shutting down")]
+    Draining,
+}
+
+impl ServiceError {
+    pub fn code(&self) -> &'static str {
+        match self {
+            ServiceError::UnknownSession(_) => "unknown_session",
+            ServiceError::SessionExists(_) => "session_exists",
+            ServiceError::InvalidSessionId(_) => "invalid_session_id",
+            ServiceError::SessionLimit(_) => "session_limit",
+            ServiceError::Settings(_) => "invalid_config",
+            ServiceError::Frame(e) => e.code(),
+            ServiceError::SequenceConflict { .. } => "sequence_conflict",
+            ServiceError::Timestamp { .. } => "timestamp_not_increasing",
+            ServiceError::QueueFull(_) => "queue_full",
+            ServiceError::Overflowed => "queue_overflow",
+            ServiceError::Step(_, code) => code,
+            ServiceError::SessionClosed => "session_closed",
+            ServiceError::Draining => "draining",
+        }
+    }
+}
+
+/// What one processed frame publishes.
+#[derive(Debug)]
+pub struct Published {
+    pub update: Arc<TrackUpdate>,
+    pub uncertainty: Option<Arc<UncertaintyMap>>,
+    /// When the frame reached the service.
+    pub received_at: Instant,
+}
+
+/// Where sessions publish besides their own subscribers (the Zenoh side).
+pub trait Sink: Send + Sync {
+    /// Declares a session's outputs; dropping the result undeclares them.
+    fn open(&self, session: &str) -> Box<dyn SessionSink>;
+}
+
+pub trait SessionSink: Send + Sync {
+    fn publish(&self, published: &Published, metrics: &Metrics);
+}
+
+struct Pending {
+    input: convert::FrameInput,
+    transport: Transport,
+    received_at: Instant,
+    reply: Option<oneshot::Sender<Result<Arc<Published>, ServiceError>>>,
+}
+
+#[derive(Default)]
+struct Queue {
+    pending: VecDeque<Pending>,
+    last_sequence: Option<u64>,
+    last_timestamp_ns: Option<u64>,
+    worker_running: bool,
+}
+
+/// One session.
+pub struct Session {
+    pub id: String,
+    pub mode: Mode,
+    pub seed: u64,
+    pub config: serde_json::Map<String, serde_json::Value>,
+    settings: TrackerSettings,
+    queue: Mutex<Queue>,
+    trackers: Mutex<SessionTrackers>,
+    updates: broadcast::Sender<Arc<Published>>,
+    latest: Mutex<Option<Arc<Published>>>,
+    history: Mutex<VecDeque<Arc<TrackUpdate>>>,
+    history_frames: usize,
+    accepted: AtomicU64,
+    processed: AtomicU64,
+    dropped: AtomicU64,
+    last_activity: Mutex<Instant>,
+    closed: AtomicBool,
+    sink: Box<dyn SessionSink>,
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    // A panic while holding a lock would be a bug; the data behind it stays consistent
+    // (every critical section leaves it whole), so carry on rather than poison the service.
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+impl Session {
+    /// Live updates from now on.
+    pub fn subscribe(&self) -> broadcast::Receiver<Arc<Published>> {
+        self.updates.subscribe()
+    }
+
+    pub fn latest(&self) -> Option<Arc<Published>> {
+        lock(&self.latest).clone()
+    }
+
+    /// Kept updates with a sequence number after `after` (all with `None`), oldest first.
+    pub fn history_after(&self, after: Option<u64>) -> Vec<Arc<TrackUpdate>> {
+        lock(&self.history)
+            .iter()
+            .filter(|u| after.is_none_or(|a| u.sequence > a))
+            .cloned()
+            .collect()
+    }
+
+    pub fn queued(&self) -> usize {
+        lock(&self.queue).pending.len()
+    }
+
+    /// True when nothing is waiting or being processed.
+    pub fn idle(&self) -> bool {
+        let q = lock(&self.queue);
+        q.pending.is_empty() && !q.worker_running
+    }
+
+    pub fn info(&self) -> SessionInfo {
+        let q = lock(&self.queue);
+        SessionInfo {
+            id: self.id.clone(),
+            mode: self.mode,
+            seed: self.seed,
+            config: self.config.clone(),
+            frames_accepted: self.accepted.load(Ordering::Relaxed),
+            frames_processed: self.processed.load(Ordering::Relaxed),
+            frames_dropped: self.dropped.load(Ordering::Relaxed),
+            queued: q.pending.len() as u64,
+            last_sequence: q.last_sequence,
+            tracks: self
+                .latest()
+                .map_or(0, |p| p.update.tracks.len() as u64),
+            idle_s: lock(&self.last_activity).elapsed().as_secs_f64(),
+        }
+    }
+}
+
+/// A frame accepted into a session's queue.
+pub struct Submitted {
+    pub session: Arc<Session>,
+    pub queued: usize,
+    /// The frame's outcome, once the tracker has it (when asked for).
+    pub outcome: Option<oneshot::Receiver<Result<Arc<Published>, ServiceError>>>,
+}
+
+/// All sessions of the service.
+pub struct Registry {
+    settings: Arc<ServiceSettings>,
+    pub metrics: Arc<Metrics>,
+    sessions: RwLock<BTreeMap<String, Arc<Session>>>,
+    sink: Arc<dyn Sink>,
+    runtime: tokio::runtime::Handle,
+    draining: AtomicBool,
+    next_id: AtomicU64,
+}
+
+impl Registry {
+    /// Must be called inside a tokio runtime (workers go to its blocking pool).
+    pub fn new(settings: Arc<ServiceSettings>, metrics: Arc<Metrics>, sink: Arc<dyn Sink>) -> Self {
+        Registry {
+            settings,
+            metrics,
+            sessions: RwLock::new(BTreeMap::new()),
+            sink,
+            runtime: tokio::runtime::Handle::current(),
+            draining: AtomicBool::new(false),
+            next_id: AtomicU64::new(1),
+        }
+    }
+
+    pub fn settings(&self) -> &ServiceSettings {
+        &self.settings
+    }
+
+    pub fn get(&self, id: &str) -> Option<Arc<Session>> {
+        self.sessions
+            .read()
+            .unwrap_or_else(|e| e.into_inner())
+            .get(id)
+            .cloned()
+    }
+
+    pub fn list(&self) -> Vec<Arc<Session>> {
+        self.sessions
+            .read()
+            .unwrap_or_else(|e| e.into_inner())
+            .values()
+            .cloned()
+            .collect()
+    }
+
+    pub fn gauges(&self) -> Gauges {
+        let sessions = self.list();
+        Gauges {
+            sessions: sessions.len() as u64,
+            queued_frames: sessions.iter().map(|s| s.queued() as u64).sum(),
+            ready: !self.draining(),
+        }
+    }
+
+    pub fn draining(&self) -> bool {
+        self.draining.load(Ordering::SeqCst)
+    }
+
+    /// Stops intake: from now on frames and new sessions are refused (`draining`).
+    pub fn start_draining(&self) {
+        self.draining.store(true, Ordering::SeqCst);
+    }
+
+    /// Waits (blocking) until every queue is empty and no worker runs, or `timeout` passes.
+    /// Returns whether everything finished.
+    pub fn wait_idle(&self, timeout: Duration) -> bool {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if self.list().iter().all(|s| s.idle()) {
+                return true;
+            }
+            if Instant::now() >= deadline {
+                return false;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+
+    /// Creates a session from a spec (HTTP) or with the defaults (`SessionSpec::default()`).
+    pub fn create(&self, spec: SessionSpec) -> Result<Arc<Session>, ServiceError> {
+        if self.draining() {
+            return Err(ServiceError::Draining);
+        }
+        let defaults = &self.settings.sessions;
+        let mode = spec.mode.unwrap_or(defaults.mode);
+        let (settings, config) = match spec.config {
+            Some(config) => (
+                settings_from_json(
+                    mode,
+                    &config,
+                    &defaults.base_dir,
+                    defaults.particle.default_class(),
+                )?,
+                config,
+            ),
+            None => (defaults.settings(mode).clone(), serde_json::Map::new()),
+        };
+        let seed = spec.seed.unwrap_or(0);
+        let mut sessions = self.sessions.write().unwrap_or_else(|e| e.into_inner());
+        let id = match spec.id {
+            Some(id) => {
+                if !valid_name(&id) {
+                    return Err(ServiceError::InvalidSessionId(id));
+                }
+                if sessions.contains_key(&id) {
+                    return Err(ServiceError::SessionExists(id));
+                }
+                id
+            }
+            None => loop {
+                let id = format!("session_{}", self.next_id.fetch_add(1, Ordering::Relaxed));
+                if !sessions.contains_key(&id) {
+                    break id;
+                }
+            },
+        };
+        if sessions.len() >= defaults.max_sessions {
+            return Err(ServiceError::SessionLimit(defaults.max_sessions));
+        }
+        let trackers = SessionTrackers::new(&id, seed, &settings, self.settings.limits.max_classes)
+            .expect("tracker settings are validated when they are read");
+        let session = Arc::new(Session {
+            sink: self.sink.open(&id),
+            id: id.clone(),
+            mode,
+            seed,
+            config,
+            settings,
+            queue: Mutex::new(Queue::default()),
+            trackers: Mutex::new(trackers),
+            updates: broadcast::channel(64).0,
+            latest: Mutex::new(None),
+            history: Mutex::new(VecDeque::new()),
+            history_frames: defaults.history_frames,
+            accepted: AtomicU64::new(0),
+            processed: AtomicU64::new(0),
+            dropped: AtomicU64::new(0),
+            last_activity: Mutex::new(Instant::now()),
+            closed: AtomicBool::new(false),
+        });
+        sessions.insert(id, session.clone());
+        self.metrics.session_created();
+        Ok(session)
+    }
+
+    /// Closes a session: waiting frames are dropped (`session_closed`), its Zenoh outputs
+    /// undeclared once the last reference goes.
+    pub fn remove(&self, id: &str, reason: &'static str) -> Option<Arc<Session>> {
+        let session = self
+            .sessions
+            .write()
+            .unwrap_or_else(|e| e.into_inner())
+            .remove(id)?;
+        session.closed.store(true, Ordering::SeqCst);
+        let pending: Vec<Pending> = lock(&session.queue).pending.drain(..).collect();
+        for p in pending {
+            self.metrics.dropped(p.transport, "session_closed");
+            session.dropped.fetch_add(1, Ordering::Relaxed);
+            if let Some(reply) = p.reply {
+                let _ = reply.send(Err(ServiceError::SessionClosed));
+            }
+        }
+        self.metrics.session_closed(reason);
+        Some(session)
+    }
+
+    /// Closes sessions without a frame for `idle_timeout_s`; returns how many.
+    pub fn expire_idle(&self) -> usize {
+        let timeout = Duration::from_secs_f64(self.settings.sessions.idle_timeout_s);
+        let stale: Vec<String> = self
+            .list()
+            .into_iter()
+            .filter(|s| s.idle() && lock(&s.last_activity).elapsed() > timeout)
+            .map(|s| s.id.clone())
+            .collect();
+        for id in &stale {
+            self.remove(id, "idle");
+        }
+        stale.len()
+    }
+
+    /// Checks a frame for session `id` (creating the session when allowed) and queues it.
+    /// The caller has counted the frame as received and counts the error as a drop.
+    pub fn submit(
+        &self,
+        id: &str,
+        frame: Frame,
+        transport: Transport,
+        received_at: Instant,
+        want_outcome: bool,
+    ) -> Result<Submitted, ServiceError> {
+        if self.draining() {
+            return Err(ServiceError::Draining);
+        }
+        if !frame.session.is_empty() && frame.session != id {
+            return Err(FrameError::SessionMismatch {
+                path: id.to_string(),
+                body: frame.session,
+            }
+            .into());
+        }
+        let session = match self.get(id) {
+            Some(s) => s,
+            None if self.settings.sessions.auto_create => {
+                match self.create(SessionSpec {
+                    id: Some(id.to_string()),
+                    ..SessionSpec::default()
+                }) {
+                    Ok(s) => s,
+                    // Another frame created it meanwhile.
+                    Err(ServiceError::SessionExists(_)) => self
+                        .get(id)
+                        .ok_or_else(|| ServiceError::UnknownSession(id.to_string()))?,
+                    Err(e) => return Err(e),
+                }
+            }
+            None => return Err(ServiceError::UnknownSession(id.to_string())),
+        };
+        let input = convert::frame_input(
+            frame,
+            session.mode,
+            session.settings.default_class(),
+            &self.settings.limits,
+        )?;
+        let (reply, outcome) = if want_outcome {
+            let (tx, rx) = oneshot::channel();
+            (Some(tx), Some(rx))
+        } else {
+            (None, None)
+        };
+        let mut q = lock(&session.queue);
+        if session.closed.load(Ordering::SeqCst) {
+            return Err(ServiceError::UnknownSession(id.to_string()));
+        }
+        if let Some(last) = q.last_sequence.filter(|&l| input.sequence <= l) {
+            return Err(ServiceError::SequenceConflict {
+                got: input.sequence,
+                last,
+            });
+        }
+        if let Some(last) = q.last_timestamp_ns.filter(|&l| input.timestamp_ns <= l) {
+            return Err(ServiceError::Timestamp {
+                got: input.timestamp_ns,
+                last,
+            });
+        }
+        let capacity = self.settings.sessions.queue_frames;
+        if q.pending.len() >= capacity {
+            match self.settings.sessions.queue_policy {
+                QueuePolicy::Reject => return Err(ServiceError::QueueFull(capacity)),
+                QueuePolicy::LatestWins => {
+                    if let Some(old) = q.pending.pop_front() {
+                        self.metrics.dropped(old.transport, "queue_overflow");
+                        session.dropped.fetch_add(1, Ordering::Relaxed);
+                        if let Some(reply) = old.reply {
+                            let _ = reply.send(Err(ServiceError::Overflowed));
+                        }
+                    }
+                }
+            }
+        }
+        q.last_sequence = Some(input.sequence);
+        q.last_timestamp_ns = Some(input.timestamp_ns);
+        q.pending.push_back(Pending {
+            input,
+            transport,
+            received_at,
+            reply,
+        });
+        session.accepted.fetch_add(1, Ordering::Relaxed);
+        *lock(&session.last_activity) = Instant::now();
+        let queued = q.pending.len();
+        if !q.worker_running {
+            q.worker_running = true;
+            let (worker_session, metrics) = (session.clone(), self.metrics.clone());
+            self.runtime
+                .spawn_blocking(move || drain(&worker_session, &metrics));
+        }
+        drop(q);
+        Ok(Submitted {
+            session,
+            queued,
+            outcome,
+        })
+    }
+}
+
+/// A session's worker: processes its queue in order until it is empty.
+fn drain(session: &Session, metrics: &Metrics) {
+    loop {
+        let pending = {
+            let mut q = lock(&session.queue);
+            match q.pending.pop_front() {
+                Some(p) => p,
+                None => {
+                    q.worker_running = false;
+                    return;
+                }
+            }
+        };
+        let started = Instant::now();
+        let result = lock(&session.trackers).step(&pending.input);
+        let outcome = match result {
+            Ok(out) => {
+                metrics.processed(started.elapsed(), pending.input.skipped_boxes);
+                session.processed.fetch_add(1, Ordering::Relaxed);
+                let published = Arc::new(Published {
+                    update: Arc::new(out.update),
+                    uncertainty: out.uncertainty.map(Arc::new),
+                    received_at: pending.received_at,
+                });
+                {
+                    let mut h = lock(&session.history);
+                    if h.len() >= session.history_frames {
+                        h.pop_front();
+                    }
+                    h.push_back(published.update.clone());
+                }
+                *lock(&session.latest) = Some(published.clone());
+                if !session.closed.load(Ordering::SeqCst) {
+                    session.sink.publish(&published, metrics);
+                }
+                // No receiver is fine: nobody is streaming this session.
+                let _ = session.updates.send(published.clone());
+                Ok(published)
+            }
+            Err(e) => {
+                tracing::warn!(session = %session.id, sequence = pending.input.sequence, "frame dropped: {e}");
+                metrics.dropped(pending.transport, e.code());
+                session.dropped.fetch_add(1, Ordering::Relaxed);
+                Err(ServiceError::Step(e.to_string(), e.code()))
+            }
+        };
+        if let Some(reply) = pending.reply {
+            let _ = reply.send(outcome);
+        }
+    }
+}

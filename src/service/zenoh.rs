@@ -1,0 +1,371 @@
+//! The Zenoh side: frames in, track updates and uncertainty maps out, a liveliness token and a
+//! queryable for a session's latest update.
+//!
+//! Key expressions (`<platform>` from the config):
+//! - `tracker/@v1/<platform>/sessions/<session>/in/frames`: frames in, `application/protobuf`
+//!   (`tracker.v1.Frame`; an unset encoding is read as protobuf too) or `application/json`.
+//! - `tracker/@v1/<platform>/sessions/<session>/out/tracks`: every processed frame's
+//!   `tracker.v1.TrackUpdate` (protobuf), whatever transport the frame came in by. A query on
+//!   this key answers with the session's latest update.
+//! - `tracker/@v1/<platform>/sessions/<session>/out/uncertainty`: occupancy sessions'
+//!   `tracker.v1.UncertaintyMap` (protobuf, raw 8-bit pixels).
+//! - `tracker/@v1/<platform>/replicas/<replica>`: liveliness token of this service.
+//!
+//! A sample that cannot be taken is dropped, logged and counted with its reason; nothing is
+//! answered on Zenoh (there is nobody to answer).
+
+use std::sync::{Arc, OnceLock};
+use std::time::Instant;
+
+use prost::Message;
+use thiserror::Error;
+use zenoh::bytes::Encoding;
+use zenoh::key_expr::KeyExpr;
+use zenoh::handlers::FifoChannelHandler;
+use zenoh::pubsub::{Publisher, Subscriber};
+use zenoh::sample::Sample;
+use zenoh::query::Queryable;
+use zenoh::{Session, Wait};
+
+use super::config::{ServiceSettings, ZenohMode};
+use super::metrics::{Metrics, Transport};
+use super::registry::{Published, Registry, ServiceError, SessionSink, Sink};
+use crate::wire::message::Frame;
+use crate::wire::{encoding, pb};
+
+#[derive(Debug, Error)]
+pub enum ZenohError {
+    #[error("zenoh config: {0}")]
+    Config(String),
+    #[error("cannot open the Zenoh session: {0}")]
+    Open(String),
+    #[error("cannot declare {what} on Zenoh: {message}")]
+    Declare { what: String, message: String },
+}
+
+/// The key-expression prefix of a platform.
+pub fn prefix(platform: &str) -> String {
+    format!("tracker/@v1/{platform}")
+}
+
+/// The Zenoh configuration the settings describe.
+pub fn zenoh_config(settings: &ServiceSettings) -> Result<zenoh::Config, ZenohError> {
+    let z = &settings.zenoh;
+    let config_error = |e: zenoh::Error| ZenohError::Config(e.to_string());
+    let mut config = match &z.config_file {
+        Some(path) => zenoh::Config::from_file(path)
+            .map_err(|e| ZenohError::Config(format!("{}: {e}", path.display())))?,
+        None => zenoh::Config::default(),
+    };
+    let mode = match z.mode {
+        ZenohMode::Peer => "\"peer\"",
+        ZenohMode::Client => "\"client\"",
+    };
+    config.insert_json5("mode", mode).map_err(config_error)?;
+    let list = |v: &[String]| serde_json::to_string(v).expect("strings serialise");
+    config
+        .insert_json5("listen/endpoints", &list(&z.listen))
+        .map_err(config_error)?;
+    config
+        .insert_json5("connect/endpoints", &list(&z.connect))
+        .map_err(config_error)?;
+    config
+        .insert_json5(
+            "scouting/multicast/enabled",
+            if z.multicast_scouting { "true" } else { "false" },
+        )
+        .map_err(config_error)?;
+    Ok(config)
+}
+
+pub async fn open(settings: &ServiceSettings) -> Result<Session, ZenohError> {
+    zenoh::open(zenoh_config(settings)?)
+        .await
+        .map_err(|e| ZenohError::Open(e.to_string()))
+}
+
+/// Publishes sessions' outputs on Zenoh.
+pub struct ZenohSink {
+    session: Session,
+    prefix: String,
+}
+
+impl ZenohSink {
+    pub fn new(session: Session, platform: &str) -> Self {
+        ZenohSink {
+            session,
+            prefix: prefix(platform),
+        }
+    }
+}
+
+struct ZenohSessionSink {
+    session: Session,
+    tracks_key: String,
+    uncertainty_key: String,
+    // Declared on first use, on the worker thread (declaring blocks; the HTTP handler that
+    // creates a session must not).
+    tracks: OnceLock<Option<Publisher<'static>>>,
+    uncertainty: OnceLock<Option<Publisher<'static>>>,
+}
+
+impl Sink for ZenohSink {
+    fn open(&self, session: &str) -> Box<dyn SessionSink> {
+        let base = format!("{}/sessions/{session}/out", self.prefix);
+        Box::new(ZenohSessionSink {
+            session: self.session.clone(),
+            tracks_key: format!("{base}/tracks"),
+            uncertainty_key: format!("{base}/uncertainty"),
+            tracks: OnceLock::new(),
+            uncertainty: OnceLock::new(),
+        })
+    }
+}
+
+impl ZenohSessionSink {
+    fn publisher<'a>(
+        &self,
+        slot: &'a OnceLock<Option<Publisher<'static>>>,
+        key: &str,
+        schema: &str,
+    ) -> Option<&'a Publisher<'static>> {
+        slot.get_or_init(|| {
+            match self
+                .session
+                .declare_publisher(key.to_string())
+                .encoding(Encoding::APPLICATION_PROTOBUF.with_schema(schema))
+                .wait()
+            {
+                Ok(p) => Some(p),
+                Err(e) => {
+                    tracing::error!("cannot declare a Zenoh publisher on {key}: {e}");
+                    None
+                }
+            }
+        })
+        .as_ref()
+    }
+}
+
+impl SessionSink for ZenohSessionSink {
+    fn publish(&self, published: &Published, metrics: &Metrics) {
+        let put = |publisher: Option<&Publisher<'static>>, bytes: Vec<u8>, channel| {
+            match publisher.map(|p| p.put(bytes).wait()) {
+                Some(Ok(())) => metrics.published(channel),
+                Some(Err(e)) => {
+                    tracing::warn!("Zenoh put failed: {e}");
+                    metrics.publish_error();
+                }
+                None => metrics.publish_error(),
+            }
+        };
+        let tracks = self.publisher(&self.tracks, &self.tracks_key, encoding::TRACK_UPDATE_SCHEMA);
+        put(
+            tracks,
+            pb::TrackUpdate::from(published.update.as_ref()).encode_to_vec(),
+            "zenoh_tracks",
+        );
+        if let Some(map) = &published.uncertainty {
+            let out = self.publisher(
+                &self.uncertainty,
+                &self.uncertainty_key,
+                encoding::UNCERTAINTY_SCHEMA,
+            );
+            put(out, map.to_pb(false).encode_to_vec(), "zenoh_uncertainty");
+        }
+    }
+}
+
+/// How a sample's payload is read.
+fn decode_frame(bytes: &[u8], encoding: &Encoding) -> Result<Frame, ServiceError> {
+    let text = encoding.to_string();
+    let malformed = |m: String| ServiceError::Frame(crate::wire::convert::FrameError::Malformed(m));
+    if text.starts_with(encoding::JSON) {
+        serde_json::from_slice(bytes).map_err(|e| malformed(format!("JSON: {e}")))
+    } else if text.starts_with(encoding::PROTOBUF) || *encoding == Encoding::ZENOH_BYTES {
+        let frame = pb::Frame::decode(bytes).map_err(|e| malformed(format!("protobuf: {e}")))?;
+        Ok(Frame::try_from(frame)?)
+    } else {
+        Err(ServiceError::Frame(
+            crate::wire::convert::FrameError::Malformed(format!(
+                "unsupported sample encoding \"{text}\" (use application/protobuf or application/json)"
+            )),
+        ))
+    }
+}
+
+/// The session id a frames key names (`.../sessions/<id>/in/frames`).
+fn session_of(key: &str) -> Option<&str> {
+    let rest = key.strip_suffix("/in/frames")?;
+    let (_, id) = rest.rsplit_once("/sessions/")?;
+    (!id.contains('/')).then_some(id)
+}
+
+/// The declarations that make the service reachable on Zenoh.
+pub struct ZenohBridge {
+    session: Session,
+    intake: Option<(tokio::sync::oneshot::Sender<()>, tokio::task::JoinHandle<()>)>,
+    queryable: Option<Queryable<()>>,
+    token: Option<zenoh::liveliness::LivelinessToken>,
+}
+
+impl ZenohBridge {
+    /// Declares the frames subscriber, the latest-update queryable and the liveliness token.
+    pub async fn start(session: Session, registry: Arc<Registry>) -> Result<Self, ZenohError> {
+        let settings = registry.settings();
+        let prefix = prefix(&settings.platform);
+        let declare_error = |what: &str| {
+            let what = what.to_string();
+            move |e: zenoh::Error| ZenohError::Declare {
+                what,
+                message: e.to_string(),
+            }
+        };
+        let frames_key = format!("{prefix}/sessions/*/in/frames");
+        let subscriber = session
+            .declare_subscriber(frames_key.clone())
+            .await
+            .map_err(declare_error(&frames_key))?;
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let intake = tokio::spawn(intake(subscriber, registry.clone(), stopped));
+        let tracks_key = format!("{prefix}/sessions/*/out/tracks");
+        let answers = registry.clone();
+        let queryable = session
+            .declare_queryable(tracks_key.clone())
+            .callback(move |query| {
+                for s in answers.list() {
+                    let key = format!("{}/sessions/{}/out/tracks", prefix_of(&answers), s.id);
+                    let Ok(k) = KeyExpr::try_from(key) else {
+                        continue;
+                    };
+                    if !query.key_expr().intersects(&k) {
+                        continue;
+                    }
+                    if let Some(latest) = s.latest() {
+                        let bytes = pb::TrackUpdate::from(latest.update.as_ref()).encode_to_vec();
+                        if let Err(e) = query
+                            .reply(k, bytes)
+                            .encoding(
+                                Encoding::APPLICATION_PROTOBUF
+                                    .with_schema(encoding::TRACK_UPDATE_SCHEMA),
+                            )
+                            .wait()
+                        {
+                            tracing::warn!("Zenoh reply failed: {e}");
+                        }
+                    }
+                }
+            })
+            .await
+            .map_err(declare_error(&tracks_key))?;
+        let token_key = format!("{prefix}/replicas/{}", settings.replica);
+        let token = session
+            .liveliness()
+            .declare_token(token_key.clone())
+            .await
+            .map_err(declare_error(&token_key))?;
+        tracing::info!(
+            "Zenoh {:?} {} up: frames on {frames_key}, token {token_key}",
+            settings.zenoh.mode,
+            session.zid()
+        );
+        Ok(ZenohBridge {
+            session,
+            intake: Some((stop, intake)),
+            queryable: Some(queryable),
+            token: Some(token),
+        })
+    }
+
+    /// Stops taking frames (the first step of a shutdown).
+    pub async fn stop_intake(&mut self) {
+        if let Some((stop, task)) = self.intake.take() {
+            let _ = stop.send(());
+            let _ = task.await;
+        }
+    }
+
+    /// Undoes every declaration and closes the session.
+    pub async fn close(mut self) {
+        self.stop_intake().await;
+        if let Some(q) = self.queryable.take() {
+            let _ = q.undeclare().await;
+        }
+        if let Some(t) = self.token.take() {
+            let _ = t.undeclare().await;
+        }
+        if let Err(e) = self.session.close().await {
+            tracing::warn!("closing the Zenoh session: {e}");
+        }
+    }
+}
+
+/// Takes frames samples in arrival order until told to stop, then undeclares the subscriber.
+async fn intake(
+    subscriber: Subscriber<FifoChannelHandler<Sample>>,
+    registry: Arc<Registry>,
+    mut stop: tokio::sync::oneshot::Receiver<()>,
+) {
+    loop {
+        let sample = tokio::select! {
+            _ = &mut stop => break,
+            sample = subscriber.recv_async() => match sample {
+                Ok(sample) => sample,
+                Err(_) => break,
+            },
+        };
+        let received_at = Instant::now();
+        registry.metrics.received(Transport::Zenoh);
+        let key = sample.key_expr().as_str().to_string();
+        let heavy = sample.payload().len() > HEAVY_BYTES;
+        let bytes = sample.payload().to_bytes().into_owned();
+        let encoding = sample.encoding().clone();
+        let submit = {
+            let registry = registry.clone();
+            move || {
+                let result = match session_of(&key) {
+                    None => Err(ServiceError::UnknownSession(key.clone())),
+                    Some(id) => decode_frame(&bytes, &encoding).and_then(|frame| {
+                        registry.submit(id, frame, Transport::Zenoh, received_at, false)
+                    }),
+                };
+                if let Err(e) = result {
+                    tracing::warn!("Zenoh frame on {key} dropped: {e}");
+                    registry.metrics.dropped(Transport::Zenoh, e.code());
+                }
+            }
+        };
+        // Images and maps are decoded on the blocking pool; the loop waits for each, so
+        // frames keep their arrival order.
+        if heavy {
+            let _ = tokio::task::spawn_blocking(submit).await;
+        } else {
+            submit();
+        }
+    }
+    if let Err(e) = subscriber.undeclare().await {
+        tracing::warn!("undeclaring the frames subscriber: {e}");
+    }
+}
+
+/// Samples larger than this are checked on the blocking pool (images and maps, not boxes).
+const HEAVY_BYTES: usize = 64 * 1024;
+
+fn prefix_of(registry: &Registry) -> String {
+    prefix(&registry.settings().platform)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frames_keys_name_their_session() {
+        assert_eq!(
+            session_of("tracker/@v1/taxi/sessions/cam_front/in/frames"),
+            Some("cam_front")
+        );
+        assert_eq!(session_of("tracker/@v1/taxi/sessions/a/b/in/frames"), None);
+        assert_eq!(session_of("tracker/@v1/taxi/sessions/a/out/tracks"), None);
+    }
+}
