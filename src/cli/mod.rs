@@ -7,6 +7,7 @@ pub mod calibrate;
 pub mod eval;
 pub mod replay;
 pub mod replay_boxes;
+pub mod serve;
 pub mod synth;
 
 use std::io::Write;
@@ -25,7 +26,7 @@ use crate::formats::particle::Variant;
 #[command(
     name = "tracker",
     version,
-    about = "Uncertainty-aware multi-object tracking: replay, scoring and (soon) a tracking service"
+    about = "Uncertainty-aware multi-object tracking: a service over Zenoh and HTTP, replay and scoring"
 )]
 pub struct Cli {
     #[command(subcommand)]
@@ -40,6 +41,10 @@ pub enum Command {
     Calibrate(CalibrateArgs),
     /// Run a tracker over recorded sequences and write its tracks as MOT text.
     Replay(ReplayArgs),
+    /// Run the tracking service (Zenoh and HTTP) until SIGINT or SIGTERM.
+    Serve(serve::ServeArgs),
+    /// Exit 0 when the service at --url answers 200 (for container health checks: no curl needed).
+    Healthcheck(serve::HealthcheckArgs),
     /// Generate test scenes with ground truth.
     Synth {
         #[command(subcommand)]
@@ -346,6 +351,8 @@ pub fn run(cli: Cli, stdout: &mut impl Write, stderr: &mut impl Write) -> Result
             emit(stdout, args.json, &report, report.table())
         }
         Command::Synth { command } => synth::run(&command, stdout),
+        Command::Serve(args) => serve::run(&args),
+        Command::Healthcheck(args) => serve::healthcheck(&args, stdout),
         Command::Calibrate(args) => {
             let config = args.validate()?;
             let report = calibrate::run(&config)?;

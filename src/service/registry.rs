@@ -189,6 +189,7 @@ impl Session {
 /// A frame accepted into a session's queue.
 pub struct Submitted {
     pub session: Arc<Session>,
+    pub sequence: u64,
     pub queued: usize,
     /// The frame's outcome, once the tracker has it (when asked for).
     pub outcome: Option<oneshot::Receiver<Result<Arc<Published>, ServiceError>>>,
@@ -467,6 +468,7 @@ impl Registry {
         session.accepted.fetch_add(1, Ordering::Relaxed);
         *lock(&session.last_activity) = Instant::now();
         let queued = q.pending.len();
+        let sequence = q.last_sequence.unwrap_or_default();
         if !q.worker_running {
             q.worker_running = true;
             let (worker_session, metrics) = (session.clone(), self.metrics.clone());
@@ -476,6 +478,7 @@ impl Registry {
         drop(q);
         Ok(Submitted {
             session,
+            sequence,
             queued,
             outcome,
         })

@@ -1,0 +1,697 @@
+//! The HTTP API (axum): sessions, frames, tracks, streams, health, metrics and the OpenAPI
+//! document generated from these handlers (`/openapi.json`).
+//!
+//! Every error is `{"error": {"code", "message"}}` with a stable code; the status follows the
+//! code (see [`status_of`]). Bodies are read with explicit limits, so an oversized body is a 413
+//! with that body, not a dropped connection.
+
+use std::convert::Infallible;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use axum::body::{Body, Bytes};
+use axum::extract::ws::{Message as WsMessage, WebSocket, WebSocketUpgrade};
+use axum::extract::{Path, Query, Request, State};
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::response::{IntoResponse, Response};
+use axum::routing::get;
+use axum::{Json, Router};
+use futures_util::stream::{self, Stream};
+use prost::Message;
+use serde::Deserialize;
+use tokio::sync::{broadcast, watch};
+use utoipa::OpenApi;
+
+use super::metrics::Transport;
+use super::registry::{Published, Registry, ServiceError};
+use crate::formats::mot::{self, MotTrackBox};
+use crate::wire::convert::{self, FrameError};
+use crate::wire::message::{
+    BoundingBox2D, CompressedImage, Detection, ErrorBody, ErrorDetail, Frame, FrameAccepted, Mode,
+    OccupancyMap, Payload, RawImage, SessionInfo, SessionSpec, Track, TrackUpdate,
+};
+use crate::wire::{encoding, pb};
+
+/// Bodies of the JSON control routes (sessions) are small.
+const CONTROL_BODY_BYTES: usize = 1 << 20;
+/// How long `?wait=true` waits for the tracker.
+const WAIT_TIMEOUT: Duration = Duration::from_secs(10);
+
+#[derive(Clone)]
+pub struct AppState {
+    pub registry: Arc<Registry>,
+    /// Turns true when the service shuts down: streams end.
+    pub shutdown: watch::Receiver<bool>,
+}
+
+/// An error answer.
+#[derive(Debug)]
+pub struct ApiError {
+    pub status: StatusCode,
+    pub code: &'static str,
+    pub message: String,
+}
+
+impl ApiError {
+    fn new(status: StatusCode, code: &'static str, message: impl Into<String>) -> Self {
+        ApiError {
+            status,
+            code,
+            message: message.into(),
+        }
+    }
+}
+
+/// The HTTP status of an error code.
+pub fn status_of(code: &str) -> StatusCode {
+    match code {
+        "unknown_session" | "not_found" | "no_update" | "no_uncertainty" => StatusCode::NOT_FOUND,
+        "session_exists" | "sequence_conflict" => StatusCode::CONFLICT,
+        "payload_too_large" | "image_too_large" => StatusCode::PAYLOAD_TOO_LARGE,
+        "unsupported_media_type" | "unsupported_image" => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+        "queue_full" | "queue_overflow" | "session_limit" => StatusCode::TOO_MANY_REQUESTS,
+        "draining" | "session_closed" | "timeout" => StatusCode::SERVICE_UNAVAILABLE,
+        "malformed_body" | "malformed_frame" | "missing_payload" | "session_mismatch"
+        | "invalid_session_id" | "missing_sequence" | "bad_query" => StatusCode::BAD_REQUEST,
+        "internal" => StatusCode::INTERNAL_SERVER_ERROR,
+        _ => StatusCode::UNPROCESSABLE_ENTITY,
+    }
+}
+
+impl From<ServiceError> for ApiError {
+    fn from(e: ServiceError) -> Self {
+        ApiError::new(status_of(e.code()), e.code(), e.to_string())
+    }
+}
+
+impl From<FrameError> for ApiError {
+    fn from(e: FrameError) -> Self {
+        ServiceError::Frame(e).into()
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let body = ErrorBody {
+            error: ErrorDetail {
+                code: self.code.to_string(),
+                message: self.message,
+            },
+        };
+        (self.status, Json(body)).into_response()
+    }
+}
+
+/// The routes, with `state`.
+pub fn router(state: AppState) -> Router {
+    Router::new()
+        .route("/v1/sessions", get(list_sessions).post(create_session))
+        .route(
+            "/v1/sessions/{id}",
+            get(get_session).delete(delete_session),
+        )
+        .route("/v1/sessions/{id}/frames", axum::routing::post(post_frame))
+        .route("/v1/sessions/{id}/tracks", get(get_tracks))
+        .route("/v1/sessions/{id}/events", get(events))
+        .route("/v1/sessions/{id}/stream", get(stream_ws))
+        .route("/v1/sessions/{id}/uncertainty.png", get(uncertainty_png))
+        .route("/v1/sessions/{id}/export", get(export))
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics))
+        .route("/openapi.json", get(openapi))
+        .fallback(|| async {
+            ApiError::new(StatusCode::NOT_FOUND, "not_found", "no such route")
+        })
+        .method_not_allowed_fallback(|| async {
+            ApiError::new(
+                StatusCode::METHOD_NOT_ALLOWED,
+                "method_not_allowed",
+                "this route does not take that method",
+            )
+        })
+        .with_state(state)
+}
+
+#[derive(OpenApi)]
+#[openapi(
+    info(
+        title = "uncertainty-tracker",
+        description = "Multi-object tracking that uses the detector's own uncertainty: sessions, frames in, tracks and uncertainty maps out. Every error is {\"error\": {\"code\", \"message\"}}."
+    ),
+    paths(
+        list_sessions, create_session, get_session, delete_session, post_frame, get_tracks,
+        events, stream_ws, uncertainty_png, export, healthz, readyz, metrics, openapi
+    ),
+    components(schemas(
+        SessionSpec, SessionInfo, Frame, Payload, Detection, BoundingBox2D, CompressedImage,
+        RawImage, OccupancyMap, TrackUpdate, Track, Mode, ErrorBody, ErrorDetail, FrameAccepted
+    ))
+)]
+pub struct ApiDoc;
+
+/// The OpenAPI document, pretty JSON.
+pub fn openapi_json() -> String {
+    ApiDoc::openapi()
+        .to_pretty_json()
+        .expect("the OpenAPI document serialises")
+}
+
+async fn read_body(body: Body, limit: usize) -> Result<Bytes, ApiError> {
+    axum::body::to_bytes(body, limit).await.map_err(|e| {
+        // axum wraps http-body-util's LengthLimitError; its message is the stable part.
+        let too_large = format!("{e:?}").contains("LengthLimitError");
+        if too_large {
+            ApiError::new(
+                StatusCode::PAYLOAD_TOO_LARGE,
+                "payload_too_large",
+                format!("the body is larger than the limit of {limit} bytes"),
+            )
+        } else {
+            ApiError::new(StatusCode::BAD_REQUEST, "malformed_body", format!("reading the body: {e}"))
+        }
+    })
+}
+
+fn content_type(headers: &HeaderMap) -> String {
+    headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .map(|v| v.split(';').next().unwrap_or("").trim().to_ascii_lowercase())
+        .unwrap_or_default()
+}
+
+fn session(registry: &Registry, id: &str) -> Result<Arc<super::registry::Session>, ApiError> {
+    registry
+        .get(id)
+        .ok_or_else(|| ServiceError::UnknownSession(id.to_string()).into())
+}
+
+/// List the sessions.
+#[utoipa::path(get, path = "/v1/sessions", tag = "sessions",
+    responses((status = 200, body = [SessionInfo])))]
+async fn list_sessions(State(app): State<AppState>) -> Json<Vec<SessionInfo>> {
+    Json(app.registry.list().iter().map(|s| s.info()).collect())
+}
+
+/// Create a session.
+#[utoipa::path(post, path = "/v1/sessions", tag = "sessions", request_body = SessionSpec,
+    responses(
+        (status = 201, body = SessionInfo),
+        (status = 400, body = ErrorBody, description = "malformed_body, invalid_session_id"),
+        (status = 409, body = ErrorBody, description = "session_exists"),
+        (status = 422, body = ErrorBody, description = "invalid_config"),
+        (status = 429, body = ErrorBody, description = "session_limit"),
+        (status = 503, body = ErrorBody, description = "draining"),
+    ))]
+async fn create_session(State(app): State<AppState>, request: Request) -> Result<Response, ApiError> {
+    let (parts, body) = request.into_parts();
+    let bytes = read_body(body, CONTROL_BODY_BYTES).await?;
+    let spec: SessionSpec = if bytes.iter().all(u8::is_ascii_whitespace) {
+        SessionSpec::default()
+    } else {
+        let kind = content_type(&parts.headers);
+        if !(kind.is_empty() || kind == encoding::JSON) {
+            return Err(ApiError::new(
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                "unsupported_media_type",
+                format!("sessions are created from application/json, got {kind}"),
+            ));
+        }
+        serde_json::from_slice(&bytes).map_err(|e| {
+            ApiError::new(StatusCode::BAD_REQUEST, "malformed_body", format!("session spec: {e}"))
+        })?
+    };
+    let registry = app.registry.clone();
+    // Reading a calibration file is I/O: off the async runtime.
+    let session = tokio::task::spawn_blocking(move || registry.create(spec))
+        .await
+        .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string()))??;
+    tracing::info!(session = %session.id, mode = session.mode.as_str(), "session created");
+    Ok((StatusCode::CREATED, Json(session.info())).into_response())
+}
+
+/// One session.
+#[utoipa::path(get, path = "/v1/sessions/{id}", tag = "sessions",
+    params(("id" = String, Path, description = "session id")),
+    responses((status = 200, body = SessionInfo), (status = 404, body = ErrorBody)))]
+async fn get_session(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<SessionInfo>, ApiError> {
+    Ok(Json(session(&app.registry, &id)?.info()))
+}
+
+/// Close a session (its queued frames are dropped).
+#[utoipa::path(delete, path = "/v1/sessions/{id}", tag = "sessions",
+    params(("id" = String, Path, description = "session id")),
+    responses((status = 204), (status = 404, body = ErrorBody)))]
+async fn delete_session(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<StatusCode, ApiError> {
+    app.registry
+        .remove(&id, "deleted")
+        .ok_or_else(|| ApiError::from(ServiceError::UnknownSession(id.clone())))?;
+    tracing::info!(session = %id, "session deleted");
+    Ok(StatusCode::NO_CONTENT)
+}
+
+#[derive(Debug, Default, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+struct FrameQuery {
+    /// Answer with the frame's track update once processed (200) instead of 202 at once.
+    #[serde(default)]
+    wait: bool,
+    /// Sequence number of a bare image body.
+    sequence: Option<u64>,
+    /// Timestamp (ns) of a bare image body.
+    timestamp_ns: Option<u64>,
+}
+
+/// Send a frame: JSON (`application/json`, a Frame), protobuf (`application/protobuf` or
+/// `application/x-protobuf`, a `tracker.v1.Frame`), or a bare `image/png` / `image/jpeg` with
+/// `?sequence=&timestamp_ns=`.
+#[utoipa::path(post, path = "/v1/sessions/{id}/frames", tag = "frames",
+    params(("id" = String, Path, description = "session id"), FrameQuery),
+    request_body(content = Frame, description = "JSON, protobuf or a bare image"),
+    responses(
+        (status = 200, body = TrackUpdate, description = "processed (with wait=true)"),
+        (status = 202, body = FrameAccepted, description = "queued"),
+        (status = 400, body = ErrorBody, description = "malformed_frame, missing_payload, session_mismatch, missing_sequence"),
+        (status = 404, body = ErrorBody, description = "unknown_session (when sessions are not created on first frame)"),
+        (status = 409, body = ErrorBody, description = "sequence_conflict: late or repeated"),
+        (status = 413, body = ErrorBody, description = "payload_too_large, image_too_large"),
+        (status = 415, body = ErrorBody, description = "unsupported_media_type, unsupported_image"),
+        (status = 422, body = ErrorBody, description = "invalid_detection, invalid_map, invalid_image, wrong_payload, no_detector, too_many_*, timestamp_not_increasing"),
+        (status = 429, body = ErrorBody, description = "queue_full, queue_overflow"),
+        (status = 503, body = ErrorBody, description = "draining"),
+    ))]
+async fn post_frame(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+    query: Result<Query<FrameQuery>, axum::extract::rejection::QueryRejection>,
+    request: Request,
+) -> Result<Response, ApiError> {
+    let received_at = Instant::now();
+    let registry = app.registry.clone();
+    registry.metrics.received(Transport::Http);
+    let submitted = match take_frame(&registry, &id, query, request, received_at).await {
+        Ok(s) => s,
+        Err(e) => {
+            registry.metrics.dropped(Transport::Http, e.code);
+            return Err(e);
+        }
+    };
+    // From here on the frame is in the queue: whatever becomes of it is counted where it
+    // happens (processed by the worker, or dropped there, or pushed out by a newer frame).
+    let Some(outcome) = submitted.outcome else {
+        return Ok((
+            StatusCode::ACCEPTED,
+            Json(FrameAccepted {
+                session: submitted.session.id.clone(),
+                sequence: submitted.sequence,
+                queued: submitted.queued as u64,
+            }),
+        )
+            .into_response());
+    };
+    let published = tokio::time::timeout(WAIT_TIMEOUT, outcome)
+        .await
+        .map_err(|_| {
+            ApiError::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "timeout",
+                "the frame was not processed within 10 s (it stays queued)",
+            )
+        })?
+        .map_err(|_| ApiError::from(ServiceError::SessionClosed))??;
+    Ok(Json(published.update.as_ref().clone()).into_response())
+}
+
+async fn take_frame(
+    registry: &Arc<Registry>,
+    id: &str,
+    query: Result<Query<FrameQuery>, axum::extract::rejection::QueryRejection>,
+    request: Request,
+    received_at: Instant,
+) -> Result<super::registry::Submitted, ApiError> {
+    let Query(query) = query
+        .map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, "bad_query", e.body_text()))?;
+    if registry.draining() {
+        return Err(ServiceError::Draining.into());
+    }
+    let limit = registry.settings().max_frame_bytes;
+    let (parts, body) = request.into_parts();
+    if let Some(length) = parts
+        .headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok()?.parse::<u64>().ok())
+    {
+        if length > limit as u64 {
+            return Err(ApiError::new(
+                StatusCode::PAYLOAD_TOO_LARGE,
+                "payload_too_large",
+                format!("the body of {length} bytes is larger than the limit of {limit} bytes"),
+            ));
+        }
+    }
+    let kind = content_type(&parts.headers);
+    let bytes = read_body(body, limit).await?;
+    let malformed = |m: String| ApiError::from(FrameError::Malformed(m));
+    let frame: Frame = match kind.as_str() {
+        encoding::JSON => serde_json::from_slice(&bytes).map_err(|e| malformed(format!("JSON: {e}")))?,
+        encoding::PROTOBUF | "application/x-protobuf" => Frame::try_from(
+            pb::Frame::decode(bytes.as_ref()).map_err(|e| malformed(format!("protobuf: {e}")))?,
+        )?,
+        encoding::PNG | encoding::JPEG => {
+            let (Some(sequence), Some(timestamp_ns)) = (query.sequence, query.timestamp_ns) else {
+                return Err(ApiError::new(
+                    StatusCode::BAD_REQUEST,
+                    "missing_sequence",
+                    "a bare image body needs ?sequence=N&timestamp_ns=T",
+                ));
+            };
+            Frame {
+                session: String::new(),
+                sequence,
+                timestamp_ns,
+                payload: Payload::Image(CompressedImage {
+                    format: if kind == encoding::PNG { "png" } else { "jpeg" }.into(),
+                    data: bytes.to_vec(),
+                }),
+            }
+        }
+        other => {
+            return Err(ApiError::new(
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                "unsupported_media_type",
+                format!(
+                    "frames are application/json, application/protobuf, image/png or image/jpeg; got \"{other}\""
+                ),
+            ))
+        }
+    };
+    let heavy = matches!(
+        frame.payload,
+        Payload::Image(_) | Payload::RawImage(_) | Payload::Occupancy(_)
+    );
+    let (submit_registry, session_id) = (registry.clone(), id.to_string());
+    let submit = move || {
+        submit_registry.submit(&session_id, frame, Transport::Http, received_at, query.wait)
+    };
+    if heavy {
+        Ok(tokio::task::spawn_blocking(submit).await.map_err(|e| {
+            ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string())
+        })??)
+    } else {
+        Ok(submit()?)
+    }
+}
+
+#[derive(Debug, Default, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+struct TracksQuery {
+    /// `json` (default) or `protobuf`; an `Accept: application/protobuf` header also works.
+    format: Option<String>,
+}
+
+/// The session's latest track update (sequence 0 and no tracks before the first frame).
+#[utoipa::path(get, path = "/v1/sessions/{id}/tracks", tag = "tracks",
+    params(("id" = String, Path, description = "session id"), TracksQuery),
+    responses((status = 200, body = TrackUpdate), (status = 404, body = ErrorBody)))]
+async fn get_tracks(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+    Query(q): Query<TracksQuery>,
+    headers: HeaderMap,
+) -> Result<Response, ApiError> {
+    let s = session(&app.registry, &id)?;
+    let update = s.latest().map_or_else(
+        || TrackUpdate {
+            session: s.id.clone(),
+            sequence: 0,
+            timestamp_ns: 0,
+            mode: s.mode,
+            tracks: Vec::new(),
+        },
+        |p| p.update.as_ref().clone(),
+    );
+    let wants_protobuf = q.format.as_deref() == Some("protobuf")
+        || headers
+            .get(header::ACCEPT)
+            .and_then(|v| v.to_str().ok())
+            .is_some_and(|a| a.contains(encoding::PROTOBUF));
+    if wants_protobuf {
+        return Ok((
+            [(header::CONTENT_TYPE, HeaderValue::from_static(encoding::PROTOBUF))],
+            pb::TrackUpdate::from(&update).encode_to_vec(),
+        )
+            .into_response());
+    }
+    Ok(Json(update).into_response())
+}
+
+/// Server-Sent Events of the session's track updates (`event: track_update`, `id` = sequence
+/// number, data = the TrackUpdate JSON). With `Last-Event-ID` the kept updates after it come
+/// first; without, the latest update (if any).
+#[utoipa::path(get, path = "/v1/sessions/{id}/events", tag = "tracks",
+    params(("id" = String, Path, description = "session id"),
+           ("Last-Event-ID" = Option<u64>, Header, description = "resume after this sequence number")),
+    responses((status = 200, content_type = "text/event-stream", description = "track updates"),
+              (status = 404, body = ErrorBody)))]
+async fn events(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+) -> Result<Sse<impl Stream<Item = Result<Event, Infallible>>>, ApiError> {
+    let s = session(&app.registry, &id)?;
+    let last: Option<u64> = headers
+        .get("last-event-id")
+        .and_then(|v| v.to_str().ok()?.trim().parse().ok());
+    // Subscribe before reading the history, then skip what the history already gave.
+    let live = s.subscribe();
+    let backlog: std::collections::VecDeque<Arc<TrackUpdate>> = match last {
+        Some(after) => s.history_after(Some(after)).into(),
+        None => s.latest().map(|p| p.update.clone()).into_iter().collect(),
+    };
+    struct State {
+        backlog: std::collections::VecDeque<Arc<TrackUpdate>>,
+        live: broadcast::Receiver<Arc<Published>>,
+        sent: Option<u64>,
+        shutdown: watch::Receiver<bool>,
+    }
+    let state = State {
+        backlog,
+        live,
+        sent: last,
+        shutdown: app.shutdown.clone(),
+    };
+    let events = stream::unfold(state, |mut st| async move {
+        loop {
+            let update = match st.backlog.pop_front() {
+                Some(u) => u,
+                None => {
+                    if *st.shutdown.borrow() {
+                        return None;
+                    }
+                    tokio::select! {
+                        _ = st.shutdown.changed() => return None,
+                        received = st.live.recv() => match received {
+                            Ok(p) => p.update.clone(),
+                            // A slow reader skips ahead; it can resume with Last-Event-ID.
+                            Err(broadcast::error::RecvError::Lagged(_)) => continue,
+                            Err(broadcast::error::RecvError::Closed) => return None,
+                        },
+                    }
+                }
+            };
+            if st.sent.is_some_and(|s| update.sequence <= s) {
+                continue;
+            }
+            st.sent = Some(update.sequence);
+            let event = Event::default()
+                .event("track_update")
+                .id(update.sequence.to_string())
+                .json_data(update.as_ref())
+                .expect("track updates serialise");
+            return Some((Ok(event), st));
+        }
+    });
+    Ok(Sse::new(events).keep_alive(KeepAlive::default()))
+}
+
+/// WebSocket of binary `tracker.v1.StreamMessage`s: every track update, and for occupancy
+/// sessions every uncertainty map (raw 8-bit pixels).
+#[utoipa::path(get, path = "/v1/sessions/{id}/stream", tag = "tracks",
+    params(("id" = String, Path, description = "session id")),
+    responses((status = 101, description = "WebSocket of protobuf StreamMessage"),
+              (status = 404, body = ErrorBody)))]
+async fn stream_ws(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+    upgrade: WebSocketUpgrade,
+) -> Result<Response, ApiError> {
+    let s = session(&app.registry, &id)?;
+    let live = s.subscribe();
+    let shutdown = app.shutdown.clone();
+    Ok(upgrade.on_upgrade(move |socket| ws_loop(socket, live, shutdown)))
+}
+
+async fn ws_loop(
+    mut socket: WebSocket,
+    mut live: broadcast::Receiver<Arc<Published>>,
+    mut shutdown: watch::Receiver<bool>,
+) {
+    use pb::stream_message::Message as M;
+    loop {
+        tokio::select! {
+            _ = shutdown.changed() => {
+                let _ = socket.send(WsMessage::Close(None)).await;
+                return;
+            }
+            incoming = socket.recv() => match incoming {
+                None | Some(Err(_)) | Some(Ok(WsMessage::Close(_))) => return,
+                Some(Ok(_)) => continue,
+            },
+            received = live.recv() => {
+                let p = match received {
+                    Ok(p) => p,
+                    Err(broadcast::error::RecvError::Lagged(_)) => continue,
+                    Err(broadcast::error::RecvError::Closed) => return,
+                };
+                let mut messages = vec![M::TrackUpdate(pb::TrackUpdate::from(p.update.as_ref()))];
+                if let Some(map) = &p.uncertainty {
+                    messages.push(M::Uncertainty(map.to_pb(false)));
+                }
+                for m in messages {
+                    let bytes = pb::StreamMessage { message: Some(m) }.encode_to_vec();
+                    if socket.send(WsMessage::Binary(bytes.into())).await.is_err() {
+                        return;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The latest uncertainty map of an occupancy session, 8-bit grayscale PNG.
+#[utoipa::path(get, path = "/v1/sessions/{id}/uncertainty.png", tag = "tracks",
+    params(("id" = String, Path, description = "session id")),
+    responses((status = 200, content_type = "image/png", description = "0 = certain, 255 = u of 1"),
+              (status = 404, body = ErrorBody, description = "unknown_session, no_uncertainty")))]
+async fn uncertainty_png(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let s = session(&app.registry, &id)?;
+    let map = s
+        .latest()
+        .and_then(|p| p.uncertainty.clone())
+        .ok_or_else(|| {
+            ApiError::new(
+                StatusCode::NOT_FOUND,
+                "no_uncertainty",
+                "no uncertainty map yet (occupancy sessions make one per frame)",
+            )
+        })?;
+    let png = tokio::task::spawn_blocking(move || map.png())
+        .await
+        .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string()))?;
+    Ok(([(header::CONTENT_TYPE, HeaderValue::from_static(encoding::PNG))], png).into_response())
+}
+
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+struct ExportQuery {
+    /// `mot`: MOTChallenge text, frame = sequence number.
+    format: String,
+}
+
+/// The session's kept track updates as MOTChallenge text (`frame,id,x,y,w,h,existence,-1,-1,-1`
+/// with frame = sequence number), what `tracker replay` writes for the same frames.
+#[utoipa::path(get, path = "/v1/sessions/{id}/export", tag = "tracks",
+    params(("id" = String, Path, description = "session id"), ExportQuery),
+    responses((status = 200, content_type = "text/plain", description = "MOT text"),
+              (status = 404, body = ErrorBody), (status = 400, body = ErrorBody)))]
+async fn export(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+    query: Result<Query<ExportQuery>, axum::extract::rejection::QueryRejection>,
+) -> Result<Response, ApiError> {
+    let Query(q) = query
+        .map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, "bad_query", e.body_text()))?;
+    if q.format != "mot" {
+        return Err(ApiError::new(
+            StatusCode::BAD_REQUEST,
+            "bad_query",
+            format!("format must be \"mot\", got \"{}\"", q.format),
+        ));
+    }
+    let s = session(&app.registry, &id)?;
+    let history = s.history_after(None);
+    let text = tokio::task::spawn_blocking(move || {
+        let mut boxes = Vec::new();
+        for u in &history {
+            for t in &u.tracks {
+                boxes.push(MotTrackBox {
+                    // MOT frames are u32; sequence numbers beyond that are cut (documented).
+                    frame: u32::try_from(u.sequence).unwrap_or(u32::MAX),
+                    id: t.id,
+                    bbox: convert::track_box(t),
+                    score: t.existence_probability,
+                });
+            }
+        }
+        let mut out = Vec::new();
+        mot::write_results(&mut out, &boxes).expect("writing to memory cannot fail");
+        out
+    })
+    .await
+    .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string()))?;
+    Ok((
+        [(header::CONTENT_TYPE, HeaderValue::from_static("text/plain; charset=utf-8"))],
+        text,
+    )
+        .into_response())
+}
+
+/// Alive.
+#[utoipa::path(get, path = "/healthz", tag = "health", responses((status = 200, description = "ok")))]
+async fn healthz() -> &'static str {
+    "ok\n"
+}
+
+/// Ready: Zenoh is up and the service is not draining.
+#[utoipa::path(get, path = "/readyz", tag = "health",
+    responses((status = 200, description = "ready"), (status = 503, body = ErrorBody, description = "draining")))]
+async fn readyz(State(app): State<AppState>) -> Result<&'static str, ApiError> {
+    if app.registry.draining() {
+        return Err(ServiceError::Draining.into());
+    }
+    Ok("ready\n")
+}
+
+/// Prometheus text.
+#[utoipa::path(get, path = "/metrics", tag = "health",
+    responses((status = 200, content_type = "text/plain", description = "Prometheus text exposition")))]
+async fn metrics(State(app): State<AppState>) -> Response {
+    let text = app.registry.metrics.render(app.registry.gauges());
+    (
+        [(header::CONTENT_TYPE, HeaderValue::from_static("text/plain; version=0.0.4"))],
+        text,
+    )
+        .into_response()
+}
+
+/// This document.
+#[utoipa::path(get, path = "/openapi.json", tag = "health",
+    responses((status = 200, content_type = "application/json", description = "OpenAPI 3.1")))]
+async fn openapi() -> Response {
+    (
+        [(header::CONTENT_TYPE, HeaderValue::from_static(encoding::JSON))],
+        openapi_json(),
+    )
+        .into_response()
+}
