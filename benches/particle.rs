@@ -15,6 +15,7 @@ use std::path::Path;
 
 use divan::counter::ItemsCount;
 use divan::{black_box, Bencher};
+use tracker::core::geometry::BoxCxcywh;
 use tracker::core::particle::tracker::{
     Detection, Frame, IdSource, ParticleConfig, ParticleTracker,
 };
@@ -51,7 +52,7 @@ fn kitti_car() -> Vec<Vec<Vec<Detection>>> {
                 let bbox = d.bbox.to_xywh();
                 if d.class == KittiClass::Car && bbox.w > 0.0 && bbox.h > 0.0 {
                     frames[d.frame as usize].push(Detection {
-                        bbox,
+                        bbox: BoxCxcywh::from_xywh(bbox),
                         score: d.score,
                         variance_px2: None,
                     });
@@ -123,12 +124,13 @@ fn trackforge_frames(sequences: &[Vec<Vec<Detection>>], threshold: f64) -> Track
                     f.iter()
                         .filter(|d| sigmoid(d.score) >= threshold)
                         .map(|d| {
+                            let b = d.bbox.to_xywh();
                             (
                                 [
-                                    d.bbox.x as f32,
-                                    d.bbox.y as f32,
-                                    d.bbox.w as f32,
-                                    d.bbox.h as f32,
+                                    b.x as f32,
+                                    b.y as f32,
+                                    b.w as f32,
+                                    b.h as f32,
                                 ],
                                 sigmoid(d.score) as f32,
                                 0,

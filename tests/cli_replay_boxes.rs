@@ -18,7 +18,7 @@ fn write_scene(dir: &Path, config: &BoxSceneConfig, seed: u64) {
     let mut det = String::new();
     for (k, frame) in scene.frames.iter().enumerate() {
         for d in frame {
-            let b = d.bbox;
+            let b = d.bbox.to_xywh();
             det.push_str(&format!(
                 "{},-1,{},{},{},{},{},-1,-1,-1\n",
                 k + 1,

@@ -14,6 +14,7 @@ use std::time::{Duration, Instant};
 use thiserror::Error;
 
 use super::replay::{figures, progress_bar, write_tracks, ReplayReport};
+use crate::core::geometry::BoxCxcywh;
 use crate::core::particle::tracker::{Detection, Frame, IdSource, InputError, ParticleTracker};
 use crate::core::rng::{sequence_seed, Rng};
 use crate::formats::kitti::{self, KittiClass};
@@ -130,7 +131,7 @@ fn read_frames(
             for d in kitti::read_detections(path)? {
                 if d.class == class {
                     by_frame.entry(d.frame + 1).or_default().push(Detection {
-                        bbox: d.bbox.to_xywh(),
+                        bbox: BoxCxcywh::from_xywh(d.bbox.to_xywh()),
                         score: d.score,
                         variance_px2: None,
                     });
@@ -140,7 +141,7 @@ fn read_frames(
         DataFormat::Mot => {
             for d in mot::read_detections(path)? {
                 by_frame.entry(d.frame).or_default().push(Detection {
-                    bbox: d.bbox,
+                    bbox: BoxCxcywh::from_xywh(d.bbox),
                     score: d.score,
                     variance_px2: None,
                 });
@@ -214,7 +215,7 @@ pub fn run(config: &BoxReplayConfig) -> Result<ReplayReport, BoxReplayError> {
                 boxes.push(MotTrackBox {
                     frame: *frame,
                     id: track.id,
-                    bbox: track.bbox,
+                    bbox: track.bbox.to_xywh(),
                     score: track.existence,
                 });
             }

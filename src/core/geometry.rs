@@ -18,6 +18,38 @@ pub struct BoxXywh {
     pub h: f64,
 }
 
+/// A box given by its centre and size, in pixels (the layout of vision_msgs/BoundingBox2D and
+/// of the trackers' states). Converting from [`BoxXywh`] and back is not exact in floating
+/// point, so every path that must agree bit for bit (replay and the service) converts at the
+/// same place with the same expression: [`BoxCxcywh::from_xywh`] and [`BoxCxcywh::to_xywh`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BoxCxcywh {
+    pub cx: f64,
+    pub cy: f64,
+    pub w: f64,
+    pub h: f64,
+}
+
+impl BoxCxcywh {
+    pub fn from_xywh(b: BoxXywh) -> Self {
+        BoxCxcywh {
+            cx: b.x + b.w / 2.0,
+            cy: b.y + b.h / 2.0,
+            w: b.w,
+            h: b.h,
+        }
+    }
+
+    pub fn to_xywh(self) -> BoxXywh {
+        BoxXywh {
+            x: self.cx - self.w / 2.0,
+            y: self.cy - self.h / 2.0,
+            w: self.w,
+            h: self.h,
+        }
+    }
+}
+
 /// A box given by its top-left and bottom-right corners, in pixels (the KITTI layout).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct BoxXyxy {

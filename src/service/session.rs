@@ -341,7 +341,7 @@ mod tests {
     use super::*;
     use std::collections::BTreeMap;
 
-    use crate::core::geometry::BoxXywh;
+    use crate::core::geometry::BoxCxcywh;
 
     fn particle_settings() -> TrackerSettings {
         settings_from_json(
@@ -357,9 +357,9 @@ mod tests {
         let mut map: BTreeMap<String, Vec<Detection>> = BTreeMap::new();
         for (class, x) in by_class {
             map.entry(class.to_string()).or_default().push(Detection {
-                bbox: BoxXywh {
-                    x: *x,
-                    y: 100.0,
+                bbox: BoxCxcywh {
+                    cx: *x,
+                    cy: 100.0,
                     w: 60.0,
                     h: 40.0,
                 },

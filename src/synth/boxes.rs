@@ -4,7 +4,7 @@
 //!
 //! Used by the particle tracker's tests and benches (the "dense generated scene": 30 objects).
 
-use crate::core::geometry::BoxXywh;
+use crate::core::geometry::{BoxCxcywh, BoxXywh};
 use crate::core::particle::tracker::Detection;
 use crate::core::rng::Rng;
 use crate::formats::mot::MotGroundTruth;
@@ -143,12 +143,12 @@ pub fn generate(config: &BoxSceneConfig, seed: u64) -> BoxScene {
             }
             let n = c.noise_fraction;
             detections.push(Detection {
-                bbox: BoxXywh {
+                bbox: BoxCxcywh::from_xywh(BoxXywh {
                     x: bbox.x + rng.normal() * n * o.w,
                     y: bbox.y + rng.normal() * n * o.h,
                     w: (o.w * (1.0 + rng.normal() * n)).max(2.0),
                     h: (o.h * (1.0 + rng.normal() * n)).max(2.0),
-                },
+                }),
                 score: c.true_score.0 + rng.normal() * c.true_score.1,
                 variance_px2: None,
             });
@@ -167,12 +167,12 @@ pub fn generate(config: &BoxSceneConfig, seed: u64) -> BoxScene {
             let h = rng.uniform_in(0.05, 0.3) * c.height_px;
             let w = h * rng.uniform_in(0.8, 2.5);
             detections.push(Detection {
-                bbox: BoxXywh {
+                bbox: BoxCxcywh::from_xywh(BoxXywh {
                     x: rng.uniform_in(0.0, c.width_px - w),
                     y: rng.uniform_in(0.2, 0.8) * c.height_px - h / 2.0,
                     w,
                     h,
-                },
+                }),
                 score: c.false_score.0 + rng.normal() * c.false_score.1,
                 variance_px2: None,
             });

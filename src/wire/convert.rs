@@ -14,7 +14,7 @@ use super::message::{
     RawImage, Track, TrackUpdate, UncertaintyMap,
 };
 use super::pb;
-use crate::core::geometry::BoxXywh;
+use crate::core::geometry::{BoxCxcywh, BoxXywh};
 use crate::core::occupancy::map::{MapError, OccupancyMap};
 use crate::core::occupancy::tracker::TrackReport as OccupancyTrack;
 use crate::core::particle::tracker::{Detection as CoreDetection, TrackReport as ParticleTrack};
@@ -282,9 +282,9 @@ fn detection_pass(
         out.push((
             class,
             CoreDetection {
-                bbox: BoxXywh {
-                    x: b.center_x - b.size_x / 2.0,
-                    y: b.center_y - b.size_y / 2.0,
+                bbox: BoxCxcywh {
+                    cx: b.center_x,
+                    cy: b.center_y,
                     w: b.size_x,
                     h: b.size_y,
                 },
@@ -428,8 +428,8 @@ pub fn particle_track(session: &str, class: &str, t: &ParticleTrack) -> Track {
         object_id: uuid_text(&object_id(session, t.id)),
         class_id: class.to_string(),
         bbox: BoundingBox2D {
-            center_x: t.bbox.x + t.bbox.w / 2.0,
-            center_y: t.bbox.y + t.bbox.h / 2.0,
+            center_x: t.bbox.cx,
+            center_y: t.bbox.cy,
             size_x: t.bbox.w,
             size_y: t.bbox.h,
         },
@@ -461,14 +461,16 @@ pub fn occupancy_track(session: &str, t: &OccupancyTrack) -> Track {
     }
 }
 
-/// A track's box in the MOTChallenge layout (top-left corner and size).
+/// A track's box in the MOTChallenge layout (top-left corner and size), converted exactly as
+/// `tracker replay` converts it.
 pub fn track_box(t: &Track) -> BoxXywh {
-    BoxXywh {
-        x: t.bbox.center_x - t.bbox.size_x / 2.0,
-        y: t.bbox.center_y - t.bbox.size_y / 2.0,
+    BoxCxcywh {
+        cx: t.bbox.center_x,
+        cy: t.bbox.center_y,
         w: t.bbox.size_x,
         h: t.bbox.size_y,
     }
+    .to_xywh()
 }
 
 // ---- protobuf ↔ JSON types ----
@@ -754,7 +756,7 @@ mod tests {
         };
         assert_eq!(by_class["car"].len(), 2);
         assert_eq!(by_class["pedestrian"].len(), 1);
-        assert_eq!(by_class["car"][0].bbox.x, 8.0);
+        assert_eq!(by_class["car"][0].bbox.cx, 10.0);
     }
 
     #[test]

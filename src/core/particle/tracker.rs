@@ -48,7 +48,7 @@ use super::clusters::{ClusterSolver, Mask, PairTable, MAX_MEMBERS, NONE};
 use super::motion::{BoxState, Measurement, Moments, CX, CY, H, W};
 use crate::core::association::log_add;
 use crate::core::calibration::Calibration;
-use crate::core::geometry::{iou, BoxXywh};
+use crate::core::geometry::{iou, BoxCxcywh, BoxXywh};
 use crate::core::rng::Rng;
 
 /// How each particle's detection set is drawn.
@@ -225,7 +225,7 @@ impl ParticleConfig {
 /// `[cx, cy, w, h]` in pixels².
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Detection {
-    pub bbox: BoxXywh,
+    pub bbox: BoxCxcywh,
     pub score: f64,
     pub variance_px2: Option<[f64; 4]>,
 }
@@ -258,7 +258,7 @@ pub enum InputError {
 pub struct TrackReport {
     /// Stable, never reused within the [`IdSource`] it came from.
     pub id: u64,
-    pub bbox: BoxXywh,
+    pub bbox: BoxCxcywh,
     /// Variance of `[cx, cy, w, h]`, pixels².
     pub variance_px2: [f64; 4],
     /// Rates of `[cx, cy, w, h]`, pixels per second.
@@ -438,12 +438,7 @@ impl ParticleTracker {
     fn measurement(&self, d: &Detection) -> Measurement {
         let (sw, sh) = (self.width_px, self.height_px);
         let b = d.bbox;
-        let z = [
-            (b.x + b.w / 2.0) / sw,
-            (b.y + b.h / 2.0) / sh,
-            b.w / sw,
-            b.h / sh,
-        ];
+        let z = [b.cx / sw, b.cy / sh, b.w / sw, b.h / sh];
         let c = &self.config;
         let floor = c.measurement_std_floor_px;
         let variance = match d.variance_px2 {
@@ -493,7 +488,7 @@ impl ParticleTracker {
         for p in 0..pass_count {
             for (index, d) in pass(p).iter().enumerate() {
                 let b = d.bbox;
-                let what = if ![b.x, b.y, b.w, b.h].iter().all(|v| v.is_finite()) {
+                let what = if ![b.cx, b.cy, b.w, b.h].iter().all(|v| v.is_finite()) {
                     Some("box is not finite")
                 } else if b.w <= 0.0 || b.h <= 0.0 {
                     Some("box width and height must be positive")
@@ -533,7 +528,7 @@ impl ParticleTracker {
                     measurement: self.measurement(d),
                     probability,
                     group: 0,
-                    pixels: d.bbox,
+                    pixels: d.bbox.to_xywh(),
                 });
             }
             if out.len() > MAX_MEMBERS {
@@ -1013,7 +1008,7 @@ impl ParticleTracker {
             }
         }
         // Labels for the other bins: an unreported component overlapping a reported track.
-        let labelled: Vec<(u64, BoxXywh)> = winner_bin
+        let labelled: Vec<(u64, BoxCxcywh)> = winner_bin
             .components
             .iter()
             .filter(|comp| {
@@ -1029,11 +1024,13 @@ impl ParticleTracker {
                 if self.meta.iter().any(|m| m.key == key && m.id.is_some()) {
                     continue;
                 }
-                let own = pixels(&bin.components[k].state, self.width_px, self.height_px).to_xyxy();
+                let own = pixels(&bin.components[k].state, self.width_px, self.height_px)
+                    .to_xywh()
+                    .to_xyxy();
                 let best = labelled
                     .iter()
                     .filter(|(lk, _)| !bin.components.iter().any(|o| o.key == *lk))
-                    .map(|(lk, b)| (iou(&own, &b.to_xyxy()), *lk))
+                    .map(|(lk, b)| (iou(&own, &b.to_xywh().to_xyxy()), *lk))
                     .filter(|(o, _)| *o >= c.label_iou)
                     .max_by(|a, b| a.0.total_cmp(&b.0).then(b.1.cmp(&a.1)));
                 if let Some((_, lk)) = best {
@@ -1060,15 +1057,12 @@ impl ParticleTracker {
 }
 
 /// A state's box in pixels, for an image of `sw × sh` pixels.
-fn pixels(state: &BoxState, sw: f64, sh: f64) -> BoxXywh {
-    {
-        let (w, h) = (state.axes[W].position * sw, state.axes[H].position * sh);
-        BoxXywh {
-            x: state.axes[CX].position * sw - w / 2.0,
-            y: state.axes[CY].position * sh - h / 2.0,
-            w,
-            h,
-        }
+fn pixels(state: &BoxState, sw: f64, sh: f64) -> BoxCxcywh {
+    BoxCxcywh {
+        cx: state.axes[CX].position * sw,
+        cy: state.axes[CY].position * sh,
+        w: state.axes[W].position * sw,
+        h: state.axes[H].position * sh,
     }
 }
 
@@ -1117,7 +1111,7 @@ mod tests {
 
     fn detection(x: f64, y: f64, w: f64, h: f64, score: f64) -> Detection {
         Detection {
-            bbox: BoxXywh { x, y, w, h },
+            bbox: BoxCxcywh::from_xywh(BoxXywh { x, y, w, h }),
             score,
             variance_px2: None,
         }
@@ -1207,7 +1201,7 @@ mod tests {
                         assert!((0.0..=1.0).contains(&r.existence), "{r:?}");
                         assert!(r.existence >= config.report_existence);
                         let b = r.bbox;
-                        let all = [b.x, b.y, b.w, b.h]
+                        let all = [b.cx, b.cy, b.w, b.h]
                             .into_iter()
                             .chain(r.variance_px2)
                             .chain(r.velocity_px_s);
@@ -1280,7 +1274,7 @@ mod tests {
                 "tracked before and after the gap"
             );
             assert!(
-                out.iter().flatten().all(|r| r.bbox.x < 800.0),
+                out.iter().flatten().all(|r| r.bbox.to_xywh().x < 800.0),
                 "the false box is never reported"
             );
         }
