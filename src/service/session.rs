@@ -253,10 +253,13 @@ impl SessionTrackers {
                     });
                 }
                 for class in new {
+                    // The first class draws as `replay` draws for a sequence named like the
+                    // session; later ones mix in their class name.
+                    let base = sequence_seed(self.seed, &self.id);
                     let seed = if filters.is_empty() {
-                        sequence_seed(self.seed, &self.id)
+                        base
                     } else {
-                        sequence_seed(self.seed, &format!("{}/{class}", self.id))
+                        sequence_seed(base, class)
                     };
                     filters.push(ClassFilter {
                         class: class.clone(),

@@ -1,0 +1,430 @@
+//! The service over real loopback sockets: HTTP with a real client, SSE and WebSocket clients,
+//! a Zenoh session of the test's own exchanging frames and tracks with the service, a table of
+//! bad inputs, and the replay-equality check. Every await has a timeout.
+
+mod common;
+
+use std::future::IntoFuture;
+use std::path::Path;
+use std::time::Duration;
+
+use prost::Message;
+use serde_json::{json, Value};
+use tracker::service::config::{self, Overrides};
+use tracker::service::{self, RunningService};
+use tracker::wire::message::{Frame, TrackUpdate};
+use tracker::wire::pb;
+
+const T: Duration = Duration::from_secs(30);
+
+async fn t<F: IntoFuture>(f: F) -> F::Output {
+    tokio::time::timeout(T, f).await.expect("timed out")
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// A service on loopback (HTTP on a free port, Zenoh peer listening on another), with `extra`
+/// appended to its config file.
+async fn start(extra: &str) -> (RunningService, String) {
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let text = format!(
+        "platform = \"test\"\n[http]\nlisten = \"127.0.0.1:0\"\n[zenoh]\nlisten = [\"{endpoint}\"]\n{extra}"
+    );
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/test-service.toml");
+    let settings = config::parse(&text, &path, Overrides::default()).unwrap();
+    (t(service::start(settings)).await.unwrap(), endpoint)
+}
+
+fn url(s: &RunningService, path: &str) -> String {
+    format!("http://{}{path}", s.http_addr)
+}
+
+fn boxes_frame(sequence: u64, x: f64) -> Value {
+    json!({
+        "sequence": sequence,
+        "timestamp_ns": sequence * 100_000_000,
+        "detections": [
+            {"bbox": {"center_x": x, "center_y": 200.0, "size_x": 80.0, "size_y": 50.0}, "score": 4.0},
+            {"bbox": {"center_x": 900.0, "center_y": 180.0, "size_x": 60.0, "size_y": 40.0}, "score": 3.0, "class_id": "pedestrian"}
+        ]
+    })
+}
+
+async fn post_json(client: &reqwest::Client, url: &str, body: &Value) -> (u16, Value) {
+    let r = t(client.post(url).json(body).send()).await.unwrap();
+    let status = r.status().as_u16();
+    let text = t(r.text()).await.unwrap();
+    (status, serde_json::from_str(&text).unwrap_or(Value::String(text)))
+}
+
+async fn post_raw(client: &reqwest::Client, url: &str, kind: &str, body: Vec<u8>) -> (u16, Value) {
+    let r = t(client
+        .post(url)
+        .header("content-type", kind)
+        .body(body)
+        .send())
+    .await
+    .unwrap();
+    let status = r.status().as_u16();
+    let text = t(r.text()).await.unwrap();
+    (status, serde_json::from_str(&text).unwrap_or(Value::String(text)))
+}
+
+async fn metric(client: &reqwest::Client, s: &RunningService, line_start: &str) -> u64 {
+    let text = t(t(client.get(url(s, "/metrics")).send()).await.unwrap().text())
+        .await
+        .unwrap();
+    text.lines()
+        .filter(|l| l.starts_with(line_start))
+        .filter_map(|l| l.rsplit(' ').next()?.parse::<u64>().ok())
+        .sum()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn http_sessions_frames_and_a_table_of_bad_inputs() {
+    let (s, _) = start("[limits]\nmax_frame_bytes = 65536\nmax_detections = 50").await;
+    let c = reqwest::Client::new();
+    let (status, info) = post_json(&c, &url(&s, "/v1/sessions"), &json!({"id": "cam", "seed": 7})).await;
+    assert_eq!(status, 201, "{info}");
+    assert_eq!(info["mode"], "particle");
+    // Sessions draw from seed ^ fnv1a(id) (as replay does per sequence): this twin draws as "cam".
+    let twin_seed = 7 ^ tracker::core::rng::fnv1a("cam") ^ tracker::core::rng::fnv1a("twin");
+    let (status, _) = post_json(&c, &url(&s, "/v1/sessions"), &json!({"id": "twin", "seed": twin_seed})).await;
+    assert_eq!(status, 201);
+    let (status, body) = post_json(&c, &url(&s, "/v1/sessions"), &json!({"id": "cam"})).await;
+    assert_eq!((status, body["error"]["code"].as_str()), (409, Some("session_exists")));
+    let frames = url(&s, "/v1/sessions/cam/frames?wait=true");
+    let twin = url(&s, "/v1/sessions/twin/frames?wait=true");
+    for k in 1..=3 {
+        for u in [&frames, &twin] {
+            let (status, body) = post_json(&c, u, &boxes_frame(k, 100.0 + 4.0 * k as f64)).await;
+            assert_eq!(status, 200, "{body}");
+        }
+    }
+
+    // Each bad input gets its status and code; none changes the session.
+    let mut nan_box = boxes_frame(4, 120.0);
+    nan_box["detections"][0]["bbox"]["size_x"] = json!(-3.0);
+    let mut bad_cov = boxes_frame(4, 120.0);
+    bad_cov["detections"][0]["covariance"] = json!([1.0, 2.0, 3.0]);
+    let too_many = json!({"sequence": 4, "timestamp_ns": 400_000_000u64,
+        "detections": vec![boxes_frame(4, 1.0)["detections"][0].clone(); 51]});
+    let map_for_particle = json!({"sequence": 4, "timestamp_ns": 400_000_000u64,
+        "occupancy": {"width": 2, "height": 1, "probability": [0.1, 0.2]}});
+    let mut nan_pb = pb::Frame::from(&serde_json::from_value::<Frame>(boxes_frame(4, 120.0)).unwrap());
+    if let Some(pb::frame::Payload::Detections(d)) = &mut nan_pb.payload {
+        d.detections[0].bbox.as_mut().unwrap().center_x = f64::NAN;
+    }
+    let cases: Vec<(&str, &str, Vec<u8>, u16, &str)> = vec![
+        ("malformed JSON", "application/json", b"{\"sequence\": 4,".to_vec(), 400, "malformed_frame"),
+        ("malformed protobuf", "application/protobuf", vec![0xff, 0xff, 0xff], 400, "malformed_frame"),
+        ("no payload", "application/json", br#"{"sequence": 4, "timestamp_ns": 1}"#.to_vec(), 400, "malformed_frame"),
+        ("protobuf without payload", "application/protobuf",
+            pb::Frame { sequence: 4, timestamp_ns: 400_000_000, ..Default::default() }.encode_to_vec(), 400, "missing_payload"),
+        ("wrong content type", "text/csv", b"1,2,3".to_vec(), 415, "unsupported_media_type"),
+        ("oversized body", "application/json", vec![b' '; 70_000], 413, "payload_too_large"),
+        ("negative box", "application/json", nan_box.to_string().into_bytes(), 422, "invalid_detection"),
+        ("NaN box (protobuf)", "application/protobuf", nan_pb.encode_to_vec(), 422, "invalid_detection"),
+        ("bad covariance", "application/json", bad_cov.to_string().into_bytes(), 422, "invalid_detection"),
+        ("too many detections", "application/json", too_many.to_string().into_bytes(), 422, "too_many_detections"),
+        ("map for a particle session", "application/json", map_for_particle.to_string().into_bytes(), 422, "wrong_payload"),
+        ("image without a detector", "image/png", vec![137, 80, 78, 71], 400, "missing_sequence"),
+        ("replayed sequence", "application/json", boxes_frame(3, 120.0).to_string().into_bytes(), 409, "sequence_conflict"),
+        ("late sequence", "application/json", boxes_frame(1, 120.0).to_string().into_bytes(), 409, "sequence_conflict"),
+        ("timestamp going back", "application/json",
+            json!({"sequence": 9, "timestamp_ns": 5, "detections": []}).to_string().into_bytes(), 422, "timestamp_not_increasing"),
+        ("session named otherwise in the body", "application/json",
+            json!({"session": "other", "sequence": 9, "timestamp_ns": 900_000_000u64, "detections": []}).to_string().into_bytes(), 400, "session_mismatch"),
+    ];
+    let dropped_before = metric(&c, &s, "tracker_frames_dropped_total").await;
+    for (what, kind, body, status, code) in &cases {
+        let (got, answer) = post_raw(&c, &frames, kind, body.clone()).await;
+        assert_eq!(got, *status, "{what}: {answer}");
+        assert_eq!(answer["error"]["code"], *code, "{what}: {answer}");
+        assert!(answer["error"]["message"].as_str().is_some_and(|m| !m.is_empty()), "{what}");
+    }
+    let (status, body) = post_raw(&c, &format!("{frames}&sequence=9&timestamp_ns=900000000"), "image/png", vec![137, 80]).await;
+    assert_eq!((status, body["error"]["code"].as_str()), (422, Some("no_detector")), "{body}");
+    let (status, body) = post_json(&c, &url(&s, "/v1/sessions/nobody/tracks"), &json!({})).await;
+    assert_eq!(status, 405, "{body}");
+    let r = t(c.get(url(&s, "/v1/sessions/nobody/tracks")).send()).await.unwrap();
+    assert_eq!(r.status().as_u16(), 404);
+    let body: Value = t(r.json()).await.unwrap();
+    assert_eq!(body["error"]["code"], "unknown_session");
+    assert_eq!(
+        metric(&c, &s, "tracker_frames_dropped_total").await - dropped_before,
+        cases.len() as u64 + 1
+    );
+
+    // The session goes on exactly as its twin, which never saw the bad inputs.
+    let (_, a) = post_json(&c, &frames, &boxes_frame(10, 140.0)).await;
+    let (_, b) = post_json(&c, &twin, &boxes_frame(10, 140.0)).await;
+    let strip = |v: &Value| {
+        let mut tracks = v["tracks"].clone();
+        for t in tracks.as_array_mut().unwrap() {
+            t.as_object_mut().unwrap().remove("object_id");
+        }
+        tracks
+    };
+    assert_eq!(strip(&a), strip(&b));
+    let classes: Vec<&str> = a["tracks"].as_array().unwrap().iter().map(|t| t["class_id"].as_str().unwrap()).collect();
+    assert!(classes.contains(&"car") && classes.contains(&"pedestrian"), "{a}");
+
+    // Protobuf in, protobuf out.
+    let frame: Frame = serde_json::from_value(boxes_frame(11, 144.0)).unwrap();
+    let (status, _) = post_raw(&c, &url(&s, "/v1/sessions/cam/frames"), "application/protobuf", pb::Frame::from(&frame).encode_to_vec()).await;
+    assert_eq!(status, 202);
+    let bytes = loop {
+        let r = t(c.get(url(&s, "/v1/sessions/cam/tracks")).header("accept", "application/protobuf").send()).await.unwrap();
+        let bytes = t(r.bytes()).await.unwrap();
+        let u = pb::TrackUpdate::decode(bytes.as_ref()).unwrap();
+        if u.sequence == 11 {
+            break u;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    };
+    assert_eq!(bytes.tracks.len(), 2);
+    assert_eq!(bytes.tracks[0].object_id.len(), 16);
+
+    // Sessions list, info, delete.
+    let list: Value = t(t(c.get(url(&s, "/v1/sessions")).send()).await.unwrap().json()).await.unwrap();
+    assert_eq!(list.as_array().unwrap().len(), 2);
+    let info: Value = t(t(c.get(url(&s, "/v1/sessions/cam")).send()).await.unwrap().json()).await.unwrap();
+    assert_eq!(info["frames_processed"], 5);
+    assert_eq!(info["last_sequence"], 11);
+    let r = t(c.delete(url(&s, "/v1/sessions/cam")).send()).await.unwrap();
+    assert_eq!(r.status().as_u16(), 204);
+    let r = t(c.get(url(&s, "/v1/sessions/cam")).send()).await.unwrap();
+    assert_eq!(r.status().as_u16(), 404);
+
+    // Accounting: received = processed + dropped + queued.
+    let received = metric(&c, &s, "tracker_frames_received_total").await;
+    let processed = metric(&c, &s, "tracker_frames_processed_total").await;
+    let dropped = metric(&c, &s, "tracker_frames_dropped_total").await;
+    let queued = metric(&c, &s, "tracker_queued_frames").await;
+    assert_eq!(received, processed + dropped + queued);
+    assert_eq!(processed, 9);
+
+    // Health, readiness, the OpenAPI document.
+    assert_eq!(t(c.get(url(&s, "/healthz")).send()).await.unwrap().status().as_u16(), 200);
+    assert_eq!(t(c.get(url(&s, "/readyz")).send()).await.unwrap().status().as_u16(), 200);
+    let doc: Value = t(t(c.get(url(&s, "/openapi.json")).send()).await.unwrap().json()).await.unwrap();
+    assert!(doc["paths"]["/v1/sessions/{id}/frames"]["post"].is_object());
+    assert!(t(s.shutdown()).await);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sessions_can_be_refused_and_full_queues_reject() {
+    let (s, _) = start("[sessions]\nauto_create = false\nmax_sessions = 1\nqueue_policy = \"reject\"\nqueue_frames = 1").await;
+    let c = reqwest::Client::new();
+    let (status, body) = post_json(&c, &url(&s, "/v1/sessions/ghost/frames"), &boxes_frame(1, 10.0)).await;
+    assert_eq!((status, body["error"]["code"].as_str()), (404, Some("unknown_session")));
+    let (status, _) = post_json(&c, &url(&s, "/v1/sessions"), &json!({"id": "one"})).await;
+    assert_eq!(status, 201);
+    let (status, body) = post_json(&c, &url(&s, "/v1/sessions"), &json!({"id": "two"})).await;
+    assert_eq!((status, body["error"]["code"].as_str()), (429, Some("session_limit")));
+    let (status, body) = post_json(&c, &url(&s, "/v1/sessions"), &json!({"mode": "particle", "config": {"survival": 3}})).await;
+    assert_eq!((status, body["error"]["code"].as_str()), (422, Some("invalid_config")), "{body}");
+    assert!(body["error"]["message"].as_str().unwrap().contains("survival"));
+    let (status, body) = post_json(&c, &url(&s, "/v1/sessions"), &json!({"id": "a/b"})).await;
+    assert_eq!((status, body["error"]["code"].as_str()), (400, Some("invalid_session_id")));
+    // A burst larger than the queue: every frame is either accepted or refused with 429.
+    let mut accepted = 0;
+    let mut refused = 0;
+    for k in 1..=200u64 {
+        let (status, body) = post_json(&c, &url(&s, "/v1/sessions/one/frames"), &boxes_frame(k, 10.0 + k as f64)).await;
+        match status {
+            202 => accepted += 1,
+            429 => {
+                assert_eq!(body["error"]["code"], "queue_full");
+                refused += 1
+            }
+            other => panic!("{other}: {body}"),
+        }
+    }
+    assert_eq!(accepted + refused, 200);
+    assert!(t(s.shutdown()).await);
+}
+
+/// A Zenoh peer of the test's own, connected to the service's endpoint.
+async fn zenoh_peer(endpoint: &str) -> zenoh::Session {
+    let mut c = zenoh::Config::default();
+    c.insert_json5("mode", "\"peer\"").unwrap();
+    c.insert_json5("listen/endpoints", "[]").unwrap();
+    c.insert_json5("connect/endpoints", &format!("[\"{endpoint}\"]")).unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false").unwrap();
+    let z = t(zenoh::open(c)).await.unwrap();
+    // Wait until the service is a connected peer, then for declarations to propagate.
+    t(async {
+        while t(z.info().peers_zid()).await.next().is_none() {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    })
+    .await;
+    z
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn zenoh_frames_in_tracks_out_queries_and_drops() {
+    // A queue long enough for the burst below (the overflow policy has its own test).
+    let (s, endpoint) = start("[sessions]\nqueue_frames = 64").await;
+    let z = zenoh_peer(&endpoint).await;
+    let tracks = t(z.declare_subscriber("tracker/@v1/test/sessions/*/out/tracks")).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let frames_key = "tracker/@v1/test/sessions/taxi_front/in/frames";
+    let publisher = t(z
+        .declare_publisher(frames_key)
+        .encoding(zenoh::bytes::Encoding::APPLICATION_PROTOBUF.with_schema("tracker.v1.Frame")))
+    .await
+    .unwrap();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    for k in 1..=20u64 {
+        let frame: Frame = serde_json::from_value(boxes_frame(k, 100.0 + 3.0 * k as f64)).unwrap();
+        t(publisher.put(pb::Frame::from(&frame).encode_to_vec())).await.unwrap();
+    }
+    let mut received = Vec::new();
+    while received.last().is_none_or(|u: &TrackUpdate| u.sequence < 20) {
+        let sample = t(tracks.recv_async()).await.unwrap();
+        assert!(sample.encoding().to_string().starts_with("application/protobuf"), "{}", sample.encoding());
+        assert!(sample.key_expr().as_str().ends_with("taxi_front/out/tracks"));
+        let u = pb::TrackUpdate::decode(sample.payload().to_bytes().as_ref()).unwrap();
+        received.push(TrackUpdate::try_from(u).unwrap());
+    }
+    assert_eq!(received.iter().map(|u| u.sequence).collect::<Vec<_>>(), (1..=20).collect::<Vec<_>>());
+    assert_eq!(received.last().unwrap().tracks.len(), 2, "{:?}", received.last());
+
+    // The queryable answers with the latest update.
+    let replies = t(z.get("tracker/@v1/test/sessions/taxi_front/out/tracks")).await.unwrap();
+    let reply = t(replies.recv_async()).await.unwrap();
+    let u = pb::TrackUpdate::decode(reply.result().unwrap().payload().to_bytes().as_ref()).unwrap();
+    assert_eq!(u.sequence, 20);
+
+    // The liveliness token of the service.
+    let tokens = t(z.liveliness().get("tracker/@v1/test/replicas/*")).await.unwrap();
+    let token = t(tokens.recv_async()).await.unwrap();
+    assert!(token.result().unwrap().key_expr().as_str().starts_with("tracker/@v1/test/replicas/"));
+
+    // Frames that came in over HTTP are published on Zenoh too.
+    let c = reqwest::Client::new();
+    let (status, _) = post_json(&c, &url(&s, "/v1/sessions/ground/frames"), &boxes_frame(1, 50.0)).await;
+    assert_eq!(status, 202);
+    let sample = t(tracks.recv_async()).await.unwrap();
+    assert!(sample.key_expr().as_str().ends_with("/ground/out/tracks"));
+
+    // JSON samples work; bad samples are dropped and counted by reason; the session goes on.
+    let json_frame = boxes_frame(21, 170.0).to_string();
+    t(z.put(frames_key, json_frame).encoding(zenoh::bytes::Encoding::APPLICATION_JSON)).await.unwrap();
+    t(z.put(frames_key, vec![0xffu8, 0x01]).encoding(zenoh::bytes::Encoding::APPLICATION_PROTOBUF)).await.unwrap();
+    t(z.put(frames_key, "hello").encoding(zenoh::bytes::Encoding::TEXT_PLAIN)).await.unwrap();
+    t(z.put(frames_key, boxes_frame(5, 1.0).to_string()).encoding(zenoh::bytes::Encoding::APPLICATION_JSON)).await.unwrap();
+    let good = boxes_frame(22, 173.0).to_string();
+    t(z.put(frames_key, good).encoding(zenoh::bytes::Encoding::APPLICATION_JSON)).await.unwrap();
+    let mut last = 0;
+    while last < 22 {
+        let sample = t(tracks.recv_async()).await.unwrap();
+        last = pb::TrackUpdate::decode(sample.payload().to_bytes().as_ref()).unwrap().sequence;
+    }
+    let zenoh_drops = |reason: &str| format!("tracker_frames_dropped_total{{transport=\"zenoh\",reason=\"{reason}\"}}");
+    assert_eq!(metric(&c, &s, &zenoh_drops("malformed_frame")).await, 2);
+    assert_eq!(metric(&c, &s, &zenoh_drops("sequence_conflict")).await, 1);
+    let received = metric(&c, &s, "tracker_frames_received_total{transport=\"zenoh\"}").await;
+    assert_eq!(received, 25);
+    assert!(t(s.shutdown()).await);
+    t(z.close()).await.unwrap();
+}
+
+fn occupancy_frame(sequence: u64, x0: usize) -> Value {
+    let (w, h) = (160usize, 90usize);
+    let mut p = vec![0.02f32; w * h];
+    for y in 30..60 {
+        for x in x0..x0 + 30 {
+            p[y * w + x] = 0.97;
+        }
+        // A region the network is unsure about.
+        for x in 120..150 {
+            p[y * w + x] = 0.5;
+        }
+    }
+    json!({"sequence": sequence, "timestamp_ns": sequence * 100_000_000,
+           "occupancy": {"width": w, "height": h, "probability": p}})
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn websocket_and_sse_clients_receive_updates_and_maps() {
+    use futures_util::StreamExt;
+    let (s, _) = start("").await;
+    let c = reqwest::Client::new();
+    let (status, body) = post_json(&c, &url(&s, "/v1/sessions"), &json!({"id": "occ", "mode": "occupancy"})).await;
+    assert_eq!(status, 201, "{body}");
+    let ws_url = format!("ws://{}/v1/sessions/occ/stream", s.http_addr);
+    let (mut ws, _) = t(tokio_tungstenite::connect_async(ws_url)).await.unwrap();
+    let sse = t(c.get(url(&s, "/v1/sessions/occ/events")).send()).await.unwrap();
+    assert_eq!(sse.headers()["content-type"], "text/event-stream");
+    for k in 1..=3u64 {
+        let (status, body) = post_json(&c, &url(&s, "/v1/sessions/occ/frames?wait=true"), &occupancy_frame(k, 20 + 2 * k as usize)).await;
+        assert_eq!(status, 200, "{body}");
+        assert_eq!(body["mode"], "occupancy");
+    }
+    // WebSocket: per frame, a track update then its uncertainty map.
+    let mut kinds = Vec::new();
+    while kinds.len() < 6 {
+        let m = t(ws.next()).await.unwrap().unwrap();
+        let tokio_tungstenite::tungstenite::Message::Binary(bytes) = m else {
+            continue;
+        };
+        let m = pb::StreamMessage::decode(bytes.as_ref()).unwrap();
+        match m.message.unwrap() {
+            pb::stream_message::Message::TrackUpdate(u) => kinds.push(("tracks", u.sequence)),
+            pb::stream_message::Message::Uncertainty(map) => {
+                assert_eq!((map.width, map.height, map.u8.len()), (160, 90, 160 * 90));
+                assert_eq!(map.u8[45 * 160 + 130], 255, "p = 0.5 is u = 1");
+                assert_eq!(map.u8[5], tracker::core::occupancy::map::uncertainty_u8(0.02));
+                kinds.push(("uncertainty", map.sequence));
+            }
+        }
+    }
+    assert_eq!(kinds, [("tracks", 1), ("uncertainty", 1), ("tracks", 2), ("uncertainty", 2), ("tracks", 3), ("uncertainty", 3)]);
+    // SSE: events with id = sequence number.
+    let ids = read_sse_ids(sse, 3).await;
+    assert_eq!(ids, [1, 2, 3]);
+    // Resuming after event 1 gives 2 and 3 first.
+    let resumed = t(c.get(url(&s, "/v1/sessions/occ/events")).header("last-event-id", "1").send()).await.unwrap();
+    assert_eq!(read_sse_ids(resumed, 2).await, [2, 3]);
+    // The uncertainty map as PNG.
+    let r = t(c.get(url(&s, "/v1/sessions/occ/uncertainty.png")).send()).await.unwrap();
+    assert_eq!(r.headers()["content-type"], "image/png");
+    let png = t(r.bytes()).await.unwrap();
+    let image = image::load_from_memory(&png).unwrap();
+    assert_eq!((image.width(), image.height()), (160, 90));
+    // Export as MOT text.
+    let r = t(c.get(url(&s, "/v1/sessions/occ/export?format=mot")).send()).await.unwrap();
+    let text = t(r.text()).await.unwrap();
+    assert!(text.lines().all(|l| l.split(',').count() == 10), "{text}");
+    assert!(t(s.shutdown()).await, "streams end at shutdown");
+}
+
+async fn read_sse_ids(mut r: reqwest::Response, n: usize) -> Vec<u64> {
+    let mut text = String::new();
+    let mut ids = Vec::new();
+    while ids.len() < n {
+        let chunk = t(r.chunk()).await.unwrap().expect("the stream stays open");
+        text.push_str(&String::from_utf8_lossy(&chunk));
+        while let Some(end) = text.find("\n\n") {
+            let event: String = text.drain(..end + 2).collect();
+            if event.contains("event: track_update") {
+                let id = event.lines().find_map(|l| l.strip_prefix("id: ")).unwrap();
+                let data = event.lines().find_map(|l| l.strip_prefix("data: ")).unwrap();
+                let u: TrackUpdate = serde_json::from_str(data).unwrap();
+                assert_eq!(u.sequence.to_string(), id);
+                ids.push(u.sequence);
+            }
+        }
+    }
+    ids
+}
