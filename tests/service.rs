@@ -428,3 +428,137 @@ async fn read_sse_ids(mut r: reqwest::Response, n: usize) -> Vec<u64> {
     }
     ids
 }
+
+/// Sends `frames` (output frame number → boxes, every frame from 1) to session `id` and
+/// returns its MOT export.
+async fn feed_and_export(
+    s: &RunningService,
+    id: &str,
+    seed: u64,
+    frames: &[(u32, Vec<tracker::core::particle::tracker::Detection>)],
+) -> String {
+    let c = reqwest::Client::new();
+    let (status, body) = post_json(&c, &url(s, "/v1/sessions"), &json!({"id": id, "seed": seed})).await;
+    assert_eq!(status, 201, "{body}");
+    let frames_url = url(s, &format!("/v1/sessions/{id}/frames?wait=true"));
+    for (frame, boxes) in frames {
+        let detections: Vec<pb::Detection> = boxes
+            .iter()
+            .map(|d| pb::Detection {
+                bbox: Some(pb::BoundingBox2D {
+                    center_x: d.bbox.cx,
+                    center_y: d.bbox.cy,
+                    size_x: d.bbox.w,
+                    size_y: d.bbox.h,
+                }),
+                class_id: String::new(),
+                score: d.score,
+                covariance: Vec::new(),
+            })
+            .collect();
+        let message = pb::Frame {
+            session: id.into(),
+            sequence: u64::from(*frame),
+            timestamp_ns: u64::from(*frame) * 100_000_000,
+            payload: Some(pb::frame::Payload::Detections(pb::DetectionSet { detections })),
+        };
+        let (status, body) = post_raw(&c, &frames_url, "application/protobuf", message.encode_to_vec()).await;
+        assert_eq!(status, 200, "frame {frame}: {body}");
+    }
+    let r = t(c.get(url(s, &format!("/v1/sessions/{id}/export?format=mot"))).send()).await.unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    t(r.text()).await.unwrap()
+}
+
+/// Frames 1..=last of a detection list, by output frame, as `replay` builds them (zero-area
+/// boxes included: the service skips them as replay does).
+fn by_frame(
+    boxes: impl Iterator<Item = (u32, tracker::core::geometry::BoxXywh, f64)>,
+) -> Vec<(u32, Vec<tracker::core::particle::tracker::Detection>)> {
+    use tracker::core::geometry::BoxCxcywh;
+    let mut map: std::collections::BTreeMap<u32, Vec<_>> = Default::default();
+    for (frame, b, score) in boxes {
+        map.entry(frame).or_default().push(tracker::core::particle::tracker::Detection {
+            bbox: BoxCxcywh::from_xywh(b),
+            score,
+            variance_px2: None,
+        });
+    }
+    let last = map.keys().next_back().copied().unwrap_or(0);
+    (1..=last).map(|f| (f, map.remove(&f).unwrap_or_default())).collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_session_publishes_what_replay_writes() {
+    use tracker::cli::replay_boxes::{self, BoxReplayConfig};
+    use tracker::formats::kitti::KittiClass;
+    use tracker::formats::layout::DataFormat;
+    use tracker::formats::particle::Variant;
+    use tracker::synth::boxes::{generate, BoxSceneConfig};
+
+    // A generated MOTChallenge sequence, built-in particle settings.
+    let dir = tempfile::tempdir().unwrap();
+    let scene = generate(&BoxSceneConfig { frames: 120, objects: 5, ..BoxSceneConfig::default() }, 11);
+    let det = dir.path().join("scene/det/det.txt");
+    std::fs::create_dir_all(det.parent().unwrap()).unwrap();
+    let mut text = String::new();
+    for (k, frame) in scene.frames.iter().enumerate() {
+        for d in frame {
+            let b = d.bbox.to_xywh();
+            text.push_str(&format!("{},-1,{},{},{},{},{},-1,-1,-1\n", k + 1, b.x, b.y, b.w, b.h, d.score));
+        }
+    }
+    std::fs::write(&det, text).unwrap();
+    let out = dir.path().join("replay");
+    replay_boxes::run(&BoxReplayConfig {
+        input: det.clone(),
+        format: DataFormat::Mot,
+        class: KittiClass::Pedestrian,
+        variant: Variant::Particle,
+        config: None,
+        seed: 3,
+        output: out.clone(),
+        progress: false,
+    })
+    .unwrap();
+    let replayed = std::fs::read_to_string(out.join("scene.txt")).unwrap();
+    assert!(replayed.lines().count() > 200);
+    let frames = by_frame(
+        tracker::formats::mot::read_detections(&det)
+            .unwrap()
+            .into_iter()
+            .map(|d| (d.frame, d.bbox, d.score)),
+    );
+    let (s, _) = start("").await;
+    assert_eq!(feed_and_export(&s, "scene", 3, &frames).await, replayed);
+    assert!(t(s.shutdown()).await);
+
+    // KITTI 0006 with the shipped tuned config (stochastic sets: the seeded draws must agree).
+    let Some(data) = common::shared_data("a_session_publishes_what_replay_writes (KITTI)") else {
+        return;
+    };
+    let csv = data.join("kitti/detections/pointrcnn_Car/0006.txt");
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/kitti_pointrcnn.toml");
+    replay_boxes::run(&BoxReplayConfig {
+        input: csv.clone(),
+        format: DataFormat::Kitti,
+        class: KittiClass::Car,
+        variant: Variant::Particle,
+        config: Some(config),
+        seed: 0,
+        output: out.clone(),
+        progress: false,
+    })
+    .unwrap();
+    let replayed = std::fs::read_to_string(out.join("0006.txt")).unwrap();
+    let frames = by_frame(
+        tracker::formats::kitti::read_detections(&csv)
+            .unwrap()
+            .into_iter()
+            .filter(|d| d.class == KittiClass::Car)
+            .map(|d| (d.frame + 1, d.bbox.to_xywh(), d.score)),
+    );
+    let (s, _) = start("[sessions]\ntracker_config = \"kitti_pointrcnn.toml\"").await;
+    assert_eq!(feed_and_export(&s, "0006", 0, &frames).await, replayed);
+    assert!(t(s.shutdown()).await);
+}

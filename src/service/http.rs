@@ -695,3 +695,41 @@ async fn openapi() -> Response {
     )
         .into_response()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The API's contract: `docs/openapi.json` is what the code generates. After a deliberate
+    /// change, `UPDATE_SNAPSHOTS=1 cargo test --lib openapi` rewrites it.
+    #[test]
+    fn openapi_document_matches_its_snapshot() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/openapi.json");
+        let generated = openapi_json() + "\n";
+        if std::env::var_os("UPDATE_SNAPSHOTS").is_some() {
+            std::fs::write(&path, &generated).unwrap();
+        }
+        let committed = std::fs::read_to_string(&path).unwrap_or_default();
+        assert!(
+            committed == generated,
+            "docs/openapi.json is stale: rerun with UPDATE_SNAPSHOTS=1 and review the diff"
+        );
+    }
+
+    #[test]
+    fn every_error_code_has_its_status() {
+        for (code, status) in [
+            ("unknown_session", 404),
+            ("sequence_conflict", 409),
+            ("session_exists", 409),
+            ("payload_too_large", 413),
+            ("unsupported_media_type", 415),
+            ("invalid_detection", 422),
+            ("queue_full", 429),
+            ("draining", 503),
+            ("malformed_frame", 400),
+        ] {
+            assert_eq!(status_of(code).as_u16(), status, "{code}");
+        }
+    }
+}
