@@ -5,6 +5,7 @@
 
 pub mod calibrate;
 pub mod eval;
+pub mod load;
 pub mod replay;
 pub mod replay_boxes;
 pub mod serve;
@@ -43,6 +44,8 @@ pub enum Command {
     Replay(ReplayArgs),
     /// Run the tracking service (Zenoh and HTTP) until SIGINT or SIGTERM.
     Serve(serve::ServeArgs),
+    /// Drive N sessions at R frames/s over Zenoh or HTTP; report rate, latency and accounting.
+    Load(load::LoadArgs),
     /// Exit 0 when the service at --url answers 200 (for container health checks: no curl needed).
     Healthcheck(serve::HealthcheckArgs),
     /// Generate test scenes with ground truth.
@@ -353,6 +356,10 @@ pub fn run(cli: Cli, stdout: &mut impl Write, stderr: &mut impl Write) -> Result
         Command::Synth { command } => synth::run(&command, stdout),
         Command::Serve(args) => serve::run(&args),
         Command::Healthcheck(args) => serve::healthcheck(&args, stdout),
+        Command::Load(args) => {
+            let report = load::run(&args)?;
+            emit(stdout, args.json, &report, report.table())
+        }
         Command::Calibrate(args) => {
             let config = args.validate()?;
             let report = calibrate::run(&config)?;

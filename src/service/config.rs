@@ -373,7 +373,7 @@ fn resolve(
         idle_timeout_s,
         queue_frames: positive("sessions.queue_frames", s.queue_frames.unwrap_or(8))?,
         queue_policy: s.queue_policy.unwrap_or(QueuePolicy::LatestWins),
-        history_frames: positive("sessions.history_frames", s.history_frames.unwrap_or(10_000))?,
+        history_frames: positive("sessions.history_frames", s.history_frames.unwrap_or(2_000))?,
         base_dir: base_dir.to_path_buf(),
     };
     let l = file.limits.unwrap_or_default();

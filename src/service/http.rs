@@ -26,7 +26,7 @@ use utoipa::OpenApi;
 use super::metrics::Transport;
 use super::registry::{Published, Registry, ServiceError};
 use crate::formats::mot::{self, MotTrackBox};
-use crate::wire::convert::{self, FrameError};
+use crate::wire::convert::FrameError;
 use crate::wire::message::{
     BoundingBox2D, CompressedImage, Detection, ErrorBody, ErrorDetail, Frame, FrameAccepted, Mode,
     OccupancyMap, Payload, RawImage, SessionInfo, SessionSpec, Track, TrackUpdate,
@@ -473,7 +473,7 @@ async fn events(
     // Subscribe before reading the history, then skip what the history already gave.
     let live = s.subscribe();
     let backlog: std::collections::VecDeque<Arc<TrackUpdate>> = match last {
-        Some(after) => s.history_after(Some(after)).into(),
+        Some(after) => s.recent_after(after).into(),
         None => s.latest().map(|p| p.update.clone()).into_iter().collect(),
     };
     struct State {
@@ -630,17 +630,17 @@ async fn export(
         ));
     }
     let s = session(&app.registry, &id)?;
-    let history = s.history_after(None);
+    let history = s.rows();
     let text = tokio::task::spawn_blocking(move || {
         let mut boxes = Vec::new();
-        for u in &history {
-            for t in &u.tracks {
+        for (sequence, rows) in &history {
+            for r in rows {
                 boxes.push(MotTrackBox {
                     // MOT frames are u32; sequence numbers beyond that are cut (documented).
-                    frame: u32::try_from(u.sequence).unwrap_or(u32::MAX),
-                    id: t.id,
-                    bbox: convert::track_box(t),
-                    score: t.existence_probability,
+                    frame: u32::try_from(*sequence).unwrap_or(u32::MAX),
+                    id: r.id,
+                    bbox: r.bbox,
+                    score: r.existence,
                 });
             }
         }

@@ -3,8 +3,8 @@
 //! Frames enter through [`Registry::submit`] (from HTTP and Zenoh alike), are checked in full,
 //! then queued per session. One worker per session at a time (on tokio's blocking pool, never on
 //! the async runtime) takes them in order, steps the trackers and publishes the update: to the
-//! [`Sink`] (Zenoh), to the session's broadcast (SSE, WebSocket) and to its history (export,
-//! SSE resumption).
+//! [`Sink`] (Zenoh), to the session's broadcast (SSE, WebSocket) and to its history (MOT rows
+//! for export, recent updates for SSE resumption).
 //!
 //! Queue policy: a session holds at most `queue_frames` waiting frames; with `latest_wins` a new
 //! frame pushes out the oldest waiting one (dropped, reason `queue_overflow`), with `reject` the
@@ -76,6 +76,17 @@ impl ServiceError {
     }
 }
 
+/// Updates kept for SSE resumption (about 4 s at 30 frames/s).
+pub const RESUME_FRAMES: usize = 128;
+
+/// One track of one frame, as the MOT export writes it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MotRow {
+    pub id: u64,
+    pub bbox: crate::core::geometry::BoxXywh,
+    pub existence: f64,
+}
+
 /// What one processed frame publishes.
 #[derive(Debug)]
 pub struct Published {
@@ -121,7 +132,10 @@ pub struct Session {
     trackers: Mutex<SessionTrackers>,
     updates: broadcast::Sender<Arc<Published>>,
     latest: Mutex<Option<Arc<Published>>>,
-    history: Mutex<VecDeque<Arc<TrackUpdate>>>,
+    /// The last [`RESUME_FRAMES`] updates, for SSE clients resuming with `Last-Event-ID`.
+    recent: Mutex<VecDeque<Arc<TrackUpdate>>>,
+    /// MOT rows of the last `history_frames` frames, for export (compact: 48 bytes a track).
+    rows: Mutex<VecDeque<(u64, Vec<MotRow>)>>,
     history_frames: usize,
     accepted: AtomicU64,
     processed: AtomicU64,
@@ -147,13 +161,18 @@ impl Session {
         lock(&self.latest).clone()
     }
 
-    /// Kept updates with a sequence number after `after` (all with `None`), oldest first.
-    pub fn history_after(&self, after: Option<u64>) -> Vec<Arc<TrackUpdate>> {
-        lock(&self.history)
+    /// Recent updates with a sequence number after `after`, oldest first.
+    pub fn recent_after(&self, after: u64) -> Vec<Arc<TrackUpdate>> {
+        lock(&self.recent)
             .iter()
-            .filter(|u| after.is_none_or(|a| u.sequence > a))
+            .filter(|u| u.sequence > after)
             .cloned()
             .collect()
+    }
+
+    /// The kept MOT rows, oldest frame first: (sequence, rows).
+    pub fn rows(&self) -> Vec<(u64, Vec<MotRow>)> {
+        lock(&self.rows).iter().cloned().collect()
     }
 
     pub fn queued(&self) -> usize {
@@ -328,7 +347,8 @@ impl Registry {
             trackers: Mutex::new(trackers),
             updates: broadcast::channel(64).0,
             latest: Mutex::new(None),
-            history: Mutex::new(VecDeque::new()),
+            recent: Mutex::new(VecDeque::new()),
+            rows: Mutex::new(VecDeque::new()),
             history_frames: defaults.history_frames,
             accepted: AtomicU64::new(0),
             processed: AtomicU64::new(0),
@@ -510,11 +530,28 @@ fn drain(session: &Session, metrics: &Metrics) {
                     received_at: pending.received_at,
                 });
                 {
-                    let mut h = lock(&session.history);
-                    if h.len() >= session.history_frames {
-                        h.pop_front();
+                    let mut recent = lock(&session.recent);
+                    if recent.len() >= RESUME_FRAMES {
+                        recent.pop_front();
                     }
-                    h.push_back(published.update.clone());
+                    recent.push_back(published.update.clone());
+                    let mut rows = lock(&session.rows);
+                    if rows.len() >= session.history_frames {
+                        rows.pop_front();
+                    }
+                    let update = &published.update;
+                    rows.push_back((
+                        update.sequence,
+                        update
+                            .tracks
+                            .iter()
+                            .map(|t| MotRow {
+                                id: t.id,
+                                bbox: convert::track_box(t),
+                                existence: t.existence_probability,
+                            })
+                            .collect(),
+                    ));
                 }
                 *lock(&session.latest) = Some(published.clone());
                 if !session.closed.load(Ordering::SeqCst) {

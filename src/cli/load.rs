@@ -1,0 +1,481 @@
+//! `tracker load`: drives N sessions at R frames/s over Zenoh or HTTP and reports the sustained
+//! rate, ingest → publish latency and the service's frame accounting.
+//!
+//! Frames are KITTI-like generated scenes (`synth::boxes`, 1242 × 375, about five objects with
+//! clutter), one per session. Latency is measured at the client: from just before a frame is
+//! sent to when its track update arrives on Zenoh (`.../out/tracks`), so it includes both
+//! transports and the tracker's own compute, which the report gives separately (from the
+//! service's `/metrics`). With `--spawn` the command starts `tracker serve` as a child process
+//! on the given ports and samples its resident memory.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, ValueEnum};
+use prost::Message;
+use serde::Serialize;
+use zenoh::qos::CongestionControl;
+
+use crate::synth::boxes::{generate, BoxSceneConfig};
+use crate::wire::pb;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum LoadTransport {
+    Zenoh,
+    Http,
+}
+
+#[derive(Debug, Args)]
+pub struct LoadArgs {
+    /// How frames go in (track updates always come back over Zenoh).
+    #[arg(long, value_enum, default_value = "zenoh")]
+    pub transport: LoadTransport,
+    #[arg(long, default_value_t = 64)]
+    pub sessions: usize,
+    /// Frames per second per session.
+    #[arg(long, default_value_t = 30.0)]
+    pub rate: f64,
+    #[arg(long = "duration-s", default_value_t = 60.0)]
+    pub duration_s: f64,
+    /// Zenoh endpoint of the service.
+    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+    pub zenoh: String,
+    /// HTTP address of the service (frames with --transport http; /metrics always).
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    pub http: String,
+    #[arg(long, default_value = "default")]
+    pub platform: String,
+    /// Start `tracker serve` on --http and --zenoh (with --config if given) and stop it after.
+    #[arg(long)]
+    pub spawn: bool,
+    /// Service config for --spawn.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, Default, Serialize)]
+pub struct LoadReport {
+    pub transport: String,
+    pub sessions: usize,
+    pub rate_per_session: f64,
+    pub duration_s: f64,
+    pub frames_sent: u64,
+    pub send_rate: f64,
+    pub updates_received: u64,
+    pub update_rate: f64,
+    pub latency_ms_p50: f64,
+    pub latency_ms_p99: f64,
+    pub latency_ms_max: f64,
+    /// Mean tracker compute per frame in the service, ms.
+    pub compute_ms_mean: f64,
+    /// The service's counters over the run (deltas).
+    pub received: u64,
+    pub processed: u64,
+    pub dropped: u64,
+    pub dropped_by_reason: Vec<(String, u64)>,
+    /// sent == processed + dropped once queues are empty.
+    pub accounting_exact: bool,
+    /// Resident memory of a spawned service, MiB: before the first frame, a quarter into the
+    /// run (sessions made, their rings full), at the end, and the peak.
+    pub rss_mib: Option<(f64, f64, f64, f64)>,
+}
+
+impl LoadReport {
+    pub fn table(&self) -> String {
+        let mut out = format!(
+            "{} sessions × {} frames/s over {} for {:.0} s\n\
+             sent      {} frames ({:.0}/s)\n\
+             updates   {} received ({:.0}/s)\n\
+             latency   p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms (send → update received; tracker compute mean {:.3} ms)\n\
+             service   received {}, processed {}, dropped {}{} — sent = processed + dropped: {}\n",
+            self.sessions,
+            self.rate_per_session,
+            self.transport,
+            self.duration_s,
+            self.frames_sent,
+            self.send_rate,
+            self.updates_received,
+            self.update_rate,
+            self.latency_ms_p50,
+            self.latency_ms_p99,
+            self.latency_ms_max,
+            self.compute_ms_mean,
+            self.received,
+            self.processed,
+            self.dropped,
+            if self.dropped_by_reason.is_empty() {
+                String::new()
+            } else {
+                format!(
+                    " ({})",
+                    self.dropped_by_reason
+                        .iter()
+                        .map(|(r, n)| format!("{r} {n}"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                )
+            },
+            if self.accounting_exact { "yes" } else { "NO" },
+        );
+        if let Some((start, quarter, end, peak)) = self.rss_mib {
+            out.push_str(&format!(
+                "memory    service RSS {start:.1} MiB before the first frame, {quarter:.1} MiB a quarter in, {end:.1} MiB at the end, peak {peak:.1} MiB\n"
+            ));
+        }
+        out
+    }
+}
+
+/// Counters scraped from `/metrics`.
+#[derive(Debug, Default, Clone)]
+struct Scrape {
+    received: u64,
+    processed: u64,
+    dropped: HashMap<String, u64>,
+    queued: u64,
+    step_sum_s: f64,
+    step_count: u64,
+}
+
+async fn scrape(client: &reqwest::Client, http: &str) -> Result<Scrape> {
+    let text = client
+        .get(format!("http://{http}/metrics"))
+        .send()
+        .await
+        .with_context(|| format!("GET http://{http}/metrics"))?
+        .text()
+        .await?;
+    let mut s = Scrape::default();
+    for line in text.lines().filter(|l| !l.starts_with('#')) {
+        let Some((name, value)) = line.rsplit_once(' ') else {
+            continue;
+        };
+        let v: f64 = value.parse().unwrap_or(0.0);
+        if name.starts_with("tracker_frames_received_total") {
+            s.received += v as u64;
+        } else if name == "tracker_frames_processed_total" {
+            s.processed = v as u64;
+        } else if let Some(labels) = name.strip_prefix("tracker_frames_dropped_total") {
+            let reason = labels
+                .split("reason=\"")
+                .nth(1)
+                .and_then(|r| r.split('"').next())
+                .unwrap_or("?");
+            *s.dropped.entry(reason.to_string()).or_default() += v as u64;
+        } else if name == "tracker_queued_frames" {
+            s.queued = v as u64;
+        } else if name == "tracker_frame_processing_seconds_sum" {
+            s.step_sum_s = v;
+        } else if name == "tracker_frame_processing_seconds_count" {
+            s.step_count = v as u64;
+        }
+    }
+    Ok(s)
+}
+
+fn rss_mib(pid: u32) -> Option<f64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    let kb: f64 = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))?
+        .split_whitespace()
+        .next()?
+        .parse()
+        .ok()?;
+    Some(kb / 1024.0)
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted[i]
+}
+
+pub fn run(args: &LoadArgs) -> Result<LoadReport> {
+    if args.sessions == 0 || !(args.rate > 0.0 && args.rate.is_finite()) {
+        bail!("--sessions and --rate must be positive");
+    }
+    if !(args.duration_s > 0.0 && args.duration_s.is_finite()) {
+        bail!("--duration-s must be positive");
+    }
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("starting the async runtime")?
+        .block_on(drive(args))
+}
+
+async fn drive(args: &LoadArgs) -> Result<LoadReport> {
+    let mut child = None;
+    if args.spawn {
+        let mut command = tokio::process::Command::new(std::env::current_exe()?);
+        command
+            .args(["serve", "--http", &args.http, "--zenoh-listen", &args.zenoh])
+            .args(["--platform", &args.platform])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .kill_on_drop(true);
+        if let Some(c) = &args.config {
+            command.arg("--config").arg(c);
+        }
+        child = Some(command.spawn().context("starting tracker serve")?);
+    }
+    let client = reqwest::Client::new();
+    let started = Instant::now();
+    loop {
+        if let Ok(r) = client
+            .get(format!("http://{}/readyz", args.http))
+            .send()
+            .await
+        {
+            if r.status().is_success() {
+                break;
+            }
+        }
+        if started.elapsed() > Duration::from_secs(20) {
+            bail!("the service at {} is not ready", args.http);
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+
+    let mut config = zenoh::Config::default();
+    let z = |e: zenoh::Error| anyhow::anyhow!("zenoh: {e}");
+    config.insert_json5("mode", "\"peer\"").map_err(z)?;
+    config.insert_json5("listen/endpoints", "[]").map_err(z)?;
+    config
+        .insert_json5("connect/endpoints", &serde_json::to_string(&[&args.zenoh])?)
+        .map_err(z)?;
+    config
+        .insert_json5("scouting/multicast/enabled", "false")
+        .map_err(z)?;
+    let session = zenoh::open(config).await.map_err(z)?;
+    let connect_started = Instant::now();
+    while session.info().peers_zid().await.next().is_none() {
+        if connect_started.elapsed() > Duration::from_secs(10) {
+            bail!("no Zenoh peer at {}", args.zenoh);
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+
+    let prefix = format!("tracker/@v1/{}/sessions", args.platform);
+    let sent_at: Arc<Mutex<HashMap<(usize, u64), Instant>>> = Arc::default();
+    let latencies: Arc<Mutex<Vec<f64>>> = Arc::default();
+    let updates = session
+        .declare_subscriber(format!("{prefix}/*/out/tracks"))
+        .await
+        .map_err(z)?;
+    let collector = {
+        let (sent_at, latencies) = (sent_at.clone(), latencies.clone());
+        tokio::spawn(async move {
+            while let Ok(sample) = updates.recv_async().await {
+                let now = Instant::now();
+                let Ok(u) = pb::TrackUpdate::decode(sample.payload().to_bytes().as_ref()) else {
+                    continue;
+                };
+                let Some(index) = u
+                    .session
+                    .strip_prefix("load_")
+                    .and_then(|i| i.parse::<usize>().ok())
+                else {
+                    continue;
+                };
+                let sent = sent_at
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .remove(&(index, u.sequence));
+                if let Some(sent) = sent {
+                    latencies
+                        .lock()
+                        .unwrap_or_else(|e| e.into_inner())
+                        .push(now.duration_since(sent).as_secs_f64() * 1e3);
+                }
+            }
+        })
+    };
+    // Declarations propagate before the first frame.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let before = scrape(&client, &args.http).await?;
+    let pid = child.as_ref().and_then(|c| c.id());
+    let rss_start = pid.and_then(rss_mib);
+
+    let frames_per_session = (args.rate * args.duration_s).ceil() as u64;
+    let interval = Duration::from_secs_f64(1.0 / args.rate);
+    let scene_frames = frames_per_session.min(3000) as u32;
+    let mut senders = Vec::new();
+    let run_started = Instant::now();
+    for index in 0..args.sessions {
+        let scene = generate(
+            &BoxSceneConfig {
+                frames: scene_frames,
+                objects: 5,
+                ..BoxSceneConfig::default()
+            },
+            index as u64,
+        );
+        let frames: Vec<pb::DetectionSet> = scene
+            .frames
+            .iter()
+            .map(|f| pb::DetectionSet {
+                detections: f
+                    .iter()
+                    .map(|d| pb::Detection {
+                        bbox: Some(pb::BoundingBox2D {
+                            center_x: d.bbox.cx,
+                            center_y: d.bbox.cy,
+                            size_x: d.bbox.w,
+                            size_y: d.bbox.h,
+                        }),
+                        class_id: "car".into(),
+                        score: d.score,
+                        covariance: Vec::new(),
+                    })
+                    .collect(),
+            })
+            .collect();
+        let key = format!("{prefix}/load_{index}/in/frames");
+        let publisher = session
+            .declare_publisher(key)
+            .congestion_control(CongestionControl::Block)
+            .encoding(zenoh::bytes::Encoding::APPLICATION_PROTOBUF.with_schema("tracker.v1.Frame"))
+            .await
+            .map_err(z)?;
+        let (client, http, transport, sent_at) = (
+            client.clone(),
+            args.http.clone(),
+            args.transport,
+            sent_at.clone(),
+        );
+        let step_ns = (1e9 / args.rate) as u64;
+        senders.push(tokio::spawn(async move {
+            let mut tick = tokio::time::interval(interval);
+            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Burst);
+            // Spread the sessions over one interval.
+            tokio::time::sleep(interval.mul_f64(index as f64 / 64.0 % 1.0)).await;
+            let mut sent = 0u64;
+            for k in 1..=frames_per_session {
+                tick.tick().await;
+                let message = pb::Frame {
+                    session: String::new(),
+                    sequence: k,
+                    timestamp_ns: k * step_ns,
+                    payload: Some(pb::frame::Payload::Detections(
+                        frames[((k - 1) % frames.len() as u64) as usize].clone(),
+                    )),
+                };
+                let bytes = message.encode_to_vec();
+                sent_at
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .insert((index, k), Instant::now());
+                let ok = match transport {
+                    LoadTransport::Zenoh => publisher.put(bytes).await.is_ok(),
+                    LoadTransport::Http => client
+                        .post(format!("http://{http}/v1/sessions/load_{index}/frames"))
+                        .header("content-type", "application/protobuf")
+                        .body(bytes)
+                        .send()
+                        .await
+                        .is_ok(),
+                };
+                sent += u64::from(ok);
+            }
+            sent
+        }));
+    }
+    let mut rss_peak = rss_start.unwrap_or(0.0);
+    let mut rss_quarter = None;
+    let mut frames_sent = 0;
+    let mut pending = senders;
+    while !pending.is_empty() {
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        if let Some(r) = pid.and_then(rss_mib) {
+            rss_peak = rss_peak.max(r);
+            if rss_quarter.is_none() && run_started.elapsed().as_secs_f64() >= args.duration_s / 4.0 {
+                rss_quarter = Some(r);
+            }
+        }
+        let mut still = Vec::new();
+        for h in pending {
+            if h.is_finished() {
+                frames_sent += h.await?;
+            } else {
+                still.push(h);
+            }
+        }
+        pending = still;
+    }
+    let send_elapsed = run_started.elapsed().as_secs_f64();
+    // Let the queues empty.
+    let mut after = scrape(&client, &args.http).await?;
+    let quiet_started = Instant::now();
+    loop {
+        let total_dropped: u64 = after.dropped.values().sum::<u64>() - before.dropped.values().sum::<u64>();
+        if after.queued == 0 && after.processed - before.processed + total_dropped >= frames_sent {
+            break;
+        }
+        if quiet_started.elapsed() > Duration::from_secs(10) {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        after = scrape(&client, &args.http).await?;
+    }
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let rss_end = pid.and_then(rss_mib);
+    collector.abort();
+    let mut lat = latencies.lock().unwrap_or_else(|e| e.into_inner()).clone();
+    lat.sort_by(f64::total_cmp);
+    let mut dropped_by_reason: Vec<(String, u64)> = after
+        .dropped
+        .iter()
+        .map(|(r, n)| (r.clone(), n - before.dropped.get(r).copied().unwrap_or(0)))
+        .filter(|(_, n)| *n > 0)
+        .collect();
+    dropped_by_reason.sort();
+    let dropped: u64 = dropped_by_reason.iter().map(|(_, n)| n).sum();
+    let processed = after.processed - before.processed;
+    let steps = after.step_count - before.step_count;
+    let report = LoadReport {
+        transport: format!("{:?}", args.transport).to_lowercase(),
+        sessions: args.sessions,
+        rate_per_session: args.rate,
+        duration_s: send_elapsed,
+        frames_sent,
+        send_rate: frames_sent as f64 / send_elapsed,
+        updates_received: lat.len() as u64,
+        update_rate: lat.len() as f64 / send_elapsed,
+        latency_ms_p50: percentile(&lat, 0.5),
+        latency_ms_p99: percentile(&lat, 0.99),
+        latency_ms_max: lat.last().copied().unwrap_or(f64::NAN),
+        compute_ms_mean: if steps > 0 {
+            (after.step_sum_s - before.step_sum_s) / steps as f64 * 1e3
+        } else {
+            f64::NAN
+        },
+        received: after.received - before.received,
+        processed,
+        dropped,
+        dropped_by_reason,
+        accounting_exact: frames_sent == processed + dropped,
+        rss_mib: rss_start.map(|s| {
+            let end = rss_end.unwrap_or(f64::NAN);
+            (s, rss_quarter.unwrap_or(end), end, rss_peak.max(end))
+        }),
+    };
+    let _ = session.close().await;
+    if let Some(mut c) = child {
+        if let Some(pid) = c.id() {
+            let _ = std::process::Command::new("kill")
+                .args(["-TERM", &pid.to_string()])
+                .status();
+        }
+        let _ = tokio::time::timeout(Duration::from_secs(15), c.wait()).await;
+    }
+    Ok(report)
+}
