@@ -126,12 +126,7 @@ fn trackforge_frames(sequences: &[Vec<Vec<Detection>>], threshold: f64) -> Track
                         .map(|d| {
                             let b = d.bbox.to_xywh();
                             (
-                                [
-                                    b.x as f32,
-                                    b.y as f32,
-                                    b.w as f32,
-                                    b.h as f32,
-                                ],
+                                [b.x as f32, b.y as f32, b.w as f32, b.h as f32],
                                 sigmoid(d.score) as f32,
                                 0,
                             )

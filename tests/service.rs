@@ -60,7 +60,10 @@ async fn post_json(client: &reqwest::Client, url: &str, body: &Value) -> (u16, V
     let r = t(client.post(url).json(body).send()).await.unwrap();
     let status = r.status().as_u16();
     let text = t(r.text()).await.unwrap();
-    (status, serde_json::from_str(&text).unwrap_or(Value::String(text)))
+    (
+        status,
+        serde_json::from_str(&text).unwrap_or(Value::String(text)),
+    )
 }
 
 async fn post_raw(client: &reqwest::Client, url: &str, kind: &str, body: Vec<u8>) -> (u16, Value) {
@@ -73,13 +76,19 @@ async fn post_raw(client: &reqwest::Client, url: &str, kind: &str, body: Vec<u8>
     .unwrap();
     let status = r.status().as_u16();
     let text = t(r.text()).await.unwrap();
-    (status, serde_json::from_str(&text).unwrap_or(Value::String(text)))
+    (
+        status,
+        serde_json::from_str(&text).unwrap_or(Value::String(text)),
+    )
 }
 
 async fn metric(client: &reqwest::Client, s: &RunningService, line_start: &str) -> u64 {
-    let text = t(t(client.get(url(s, "/metrics")).send()).await.unwrap().text())
+    let text = t(t(client.get(url(s, "/metrics")).send())
         .await
-        .unwrap();
+        .unwrap()
+        .text())
+    .await
+    .unwrap();
     text.lines()
         .filter(|l| l.starts_with(line_start))
         .filter_map(|l| l.rsplit(' ').next()?.parse::<u64>().ok())
@@ -90,15 +99,28 @@ async fn metric(client: &reqwest::Client, s: &RunningService, line_start: &str) 
 async fn http_sessions_frames_and_a_table_of_bad_inputs() {
     let (s, _) = start("[limits]\nmax_frame_bytes = 65536\nmax_detections = 50").await;
     let c = reqwest::Client::new();
-    let (status, info) = post_json(&c, &url(&s, "/v1/sessions"), &json!({"id": "cam", "seed": 7})).await;
+    let (status, info) = post_json(
+        &c,
+        &url(&s, "/v1/sessions"),
+        &json!({"id": "cam", "seed": 7}),
+    )
+    .await;
     assert_eq!(status, 201, "{info}");
     assert_eq!(info["mode"], "particle");
     // Sessions draw from seed ^ fnv1a(id) (as replay does per sequence): this twin draws as "cam".
     let twin_seed = 7 ^ tracker::core::rng::fnv1a("cam") ^ tracker::core::rng::fnv1a("twin");
-    let (status, _) = post_json(&c, &url(&s, "/v1/sessions"), &json!({"id": "twin", "seed": twin_seed})).await;
+    let (status, _) = post_json(
+        &c,
+        &url(&s, "/v1/sessions"),
+        &json!({"id": "twin", "seed": twin_seed}),
+    )
+    .await;
     assert_eq!(status, 201);
     let (status, body) = post_json(&c, &url(&s, "/v1/sessions"), &json!({"id": "cam"})).await;
-    assert_eq!((status, body["error"]["code"].as_str()), (409, Some("session_exists")));
+    assert_eq!(
+        (status, body["error"]["code"].as_str()),
+        (409, Some("session_exists"))
+    );
     let frames = url(&s, "/v1/sessions/cam/frames?wait=true");
     let twin = url(&s, "/v1/sessions/twin/frames?wait=true");
     for k in 1..=3 {
@@ -117,7 +139,8 @@ async fn http_sessions_frames_and_a_table_of_bad_inputs() {
         "detections": vec![boxes_frame(4, 1.0)["detections"][0].clone(); 51]});
     let map_for_particle = json!({"sequence": 4, "timestamp_ns": 400_000_000u64,
         "occupancy": {"width": 2, "height": 1, "probability": [0.1, 0.2]}});
-    let mut nan_pb = pb::Frame::from(&serde_json::from_value::<Frame>(boxes_frame(4, 120.0)).unwrap());
+    let mut nan_pb =
+        pb::Frame::from(&serde_json::from_value::<Frame>(boxes_frame(4, 120.0)).unwrap());
     if let Some(pb::frame::Payload::Detections(d)) = &mut nan_pb.payload {
         d.detections[0].bbox.as_mut().unwrap().center_x = f64::NAN;
     }
@@ -147,13 +170,30 @@ async fn http_sessions_frames_and_a_table_of_bad_inputs() {
         let (got, answer) = post_raw(&c, &frames, kind, body.clone()).await;
         assert_eq!(got, *status, "{what}: {answer}");
         assert_eq!(answer["error"]["code"], *code, "{what}: {answer}");
-        assert!(answer["error"]["message"].as_str().is_some_and(|m| !m.is_empty()), "{what}");
+        assert!(
+            answer["error"]["message"]
+                .as_str()
+                .is_some_and(|m| !m.is_empty()),
+            "{what}"
+        );
     }
-    let (status, body) = post_raw(&c, &format!("{frames}&sequence=9&timestamp_ns=900000000"), "image/png", vec![137, 80]).await;
-    assert_eq!((status, body["error"]["code"].as_str()), (422, Some("no_detector")), "{body}");
+    let (status, body) = post_raw(
+        &c,
+        &format!("{frames}&sequence=9&timestamp_ns=900000000"),
+        "image/png",
+        vec![137, 80],
+    )
+    .await;
+    assert_eq!(
+        (status, body["error"]["code"].as_str()),
+        (422, Some("no_detector")),
+        "{body}"
+    );
     let (status, body) = post_json(&c, &url(&s, "/v1/sessions/nobody/tracks"), &json!({})).await;
     assert_eq!(status, 405, "{body}");
-    let r = t(c.get(url(&s, "/v1/sessions/nobody/tracks")).send()).await.unwrap();
+    let r = t(c.get(url(&s, "/v1/sessions/nobody/tracks")).send())
+        .await
+        .unwrap();
     assert_eq!(r.status().as_u16(), 404);
     let body: Value = t(r.json()).await.unwrap();
     assert_eq!(body["error"]["code"], "unknown_session");
@@ -173,15 +213,34 @@ async fn http_sessions_frames_and_a_table_of_bad_inputs() {
         tracks
     };
     assert_eq!(strip(&a), strip(&b));
-    let classes: Vec<&str> = a["tracks"].as_array().unwrap().iter().map(|t| t["class_id"].as_str().unwrap()).collect();
-    assert!(classes.contains(&"car") && classes.contains(&"pedestrian"), "{a}");
+    let classes: Vec<&str> = a["tracks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t["class_id"].as_str().unwrap())
+        .collect();
+    assert!(
+        classes.contains(&"car") && classes.contains(&"pedestrian"),
+        "{a}"
+    );
 
     // Protobuf in, protobuf out.
     let frame: Frame = serde_json::from_value(boxes_frame(11, 144.0)).unwrap();
-    let (status, _) = post_raw(&c, &url(&s, "/v1/sessions/cam/frames"), "application/protobuf", pb::Frame::from(&frame).encode_to_vec()).await;
+    let (status, _) = post_raw(
+        &c,
+        &url(&s, "/v1/sessions/cam/frames"),
+        "application/protobuf",
+        pb::Frame::from(&frame).encode_to_vec(),
+    )
+    .await;
     assert_eq!(status, 202);
     let bytes = loop {
-        let r = t(c.get(url(&s, "/v1/sessions/cam/tracks")).header("accept", "application/protobuf").send()).await.unwrap();
+        let r = t(c
+            .get(url(&s, "/v1/sessions/cam/tracks"))
+            .header("accept", "application/protobuf")
+            .send())
+        .await
+        .unwrap();
         let bytes = t(r.bytes()).await.unwrap();
         let u = pb::TrackUpdate::decode(bytes.as_ref()).unwrap();
         if u.sequence == 11 {
@@ -193,12 +252,24 @@ async fn http_sessions_frames_and_a_table_of_bad_inputs() {
     assert_eq!(bytes.tracks[0].object_id.len(), 16);
 
     // Sessions list, info, delete.
-    let list: Value = t(t(c.get(url(&s, "/v1/sessions")).send()).await.unwrap().json()).await.unwrap();
+    let list: Value = t(t(c.get(url(&s, "/v1/sessions")).send())
+        .await
+        .unwrap()
+        .json())
+    .await
+    .unwrap();
     assert_eq!(list.as_array().unwrap().len(), 2);
-    let info: Value = t(t(c.get(url(&s, "/v1/sessions/cam")).send()).await.unwrap().json()).await.unwrap();
+    let info: Value = t(t(c.get(url(&s, "/v1/sessions/cam")).send())
+        .await
+        .unwrap()
+        .json())
+    .await
+    .unwrap();
     assert_eq!(info["frames_processed"], 5);
     assert_eq!(info["last_sequence"], 11);
-    let r = t(c.delete(url(&s, "/v1/sessions/cam")).send()).await.unwrap();
+    let r = t(c.delete(url(&s, "/v1/sessions/cam")).send())
+        .await
+        .unwrap();
     assert_eq!(r.status().as_u16(), 204);
     let r = t(c.get(url(&s, "/v1/sessions/cam")).send()).await.unwrap();
     assert_eq!(r.status().as_u16(), 404);
@@ -212,9 +283,28 @@ async fn http_sessions_frames_and_a_table_of_bad_inputs() {
     assert_eq!(processed, 9);
 
     // Health, readiness, the OpenAPI document.
-    assert_eq!(t(c.get(url(&s, "/healthz")).send()).await.unwrap().status().as_u16(), 200);
-    assert_eq!(t(c.get(url(&s, "/readyz")).send()).await.unwrap().status().as_u16(), 200);
-    let doc: Value = t(t(c.get(url(&s, "/openapi.json")).send()).await.unwrap().json()).await.unwrap();
+    assert_eq!(
+        t(c.get(url(&s, "/healthz")).send())
+            .await
+            .unwrap()
+            .status()
+            .as_u16(),
+        200
+    );
+    assert_eq!(
+        t(c.get(url(&s, "/readyz")).send())
+            .await
+            .unwrap()
+            .status()
+            .as_u16(),
+        200
+    );
+    let doc: Value = t(t(c.get(url(&s, "/openapi.json")).send())
+        .await
+        .unwrap()
+        .json())
+    .await
+    .unwrap();
     assert!(doc["paths"]["/v1/sessions/{id}/frames"]["post"].is_object());
     assert!(t(s.shutdown()).await);
 }
@@ -223,22 +313,53 @@ async fn http_sessions_frames_and_a_table_of_bad_inputs() {
 async fn sessions_can_be_refused_and_full_queues_reject() {
     let (s, _) = start("[sessions]\nauto_create = false\nmax_sessions = 1\nqueue_policy = \"reject\"\nqueue_frames = 1").await;
     let c = reqwest::Client::new();
-    let (status, body) = post_json(&c, &url(&s, "/v1/sessions/ghost/frames"), &boxes_frame(1, 10.0)).await;
-    assert_eq!((status, body["error"]["code"].as_str()), (404, Some("unknown_session")));
+    let (status, body) = post_json(
+        &c,
+        &url(&s, "/v1/sessions/ghost/frames"),
+        &boxes_frame(1, 10.0),
+    )
+    .await;
+    assert_eq!(
+        (status, body["error"]["code"].as_str()),
+        (404, Some("unknown_session"))
+    );
     let (status, _) = post_json(&c, &url(&s, "/v1/sessions"), &json!({"id": "one"})).await;
     assert_eq!(status, 201);
     let (status, body) = post_json(&c, &url(&s, "/v1/sessions"), &json!({"id": "two"})).await;
-    assert_eq!((status, body["error"]["code"].as_str()), (429, Some("session_limit")));
-    let (status, body) = post_json(&c, &url(&s, "/v1/sessions"), &json!({"mode": "particle", "config": {"survival": 3}})).await;
-    assert_eq!((status, body["error"]["code"].as_str()), (422, Some("invalid_config")), "{body}");
-    assert!(body["error"]["message"].as_str().unwrap().contains("survival"));
+    assert_eq!(
+        (status, body["error"]["code"].as_str()),
+        (429, Some("session_limit"))
+    );
+    let (status, body) = post_json(
+        &c,
+        &url(&s, "/v1/sessions"),
+        &json!({"mode": "particle", "config": {"survival": 3}}),
+    )
+    .await;
+    assert_eq!(
+        (status, body["error"]["code"].as_str()),
+        (422, Some("invalid_config")),
+        "{body}"
+    );
+    assert!(body["error"]["message"]
+        .as_str()
+        .unwrap()
+        .contains("survival"));
     let (status, body) = post_json(&c, &url(&s, "/v1/sessions"), &json!({"id": "a/b"})).await;
-    assert_eq!((status, body["error"]["code"].as_str()), (400, Some("invalid_session_id")));
+    assert_eq!(
+        (status, body["error"]["code"].as_str()),
+        (400, Some("invalid_session_id"))
+    );
     // A burst larger than the queue: every frame is either accepted or refused with 429.
     let mut accepted = 0;
     let mut refused = 0;
     for k in 1..=200u64 {
-        let (status, body) = post_json(&c, &url(&s, "/v1/sessions/one/frames"), &boxes_frame(k, 10.0 + k as f64)).await;
+        let (status, body) = post_json(
+            &c,
+            &url(&s, "/v1/sessions/one/frames"),
+            &boxes_frame(k, 10.0 + k as f64),
+        )
+        .await;
         match status {
             202 => accepted += 1,
             429 => {
@@ -257,8 +378,10 @@ async fn zenoh_peer(endpoint: &str) -> zenoh::Session {
     let mut c = zenoh::Config::default();
     c.insert_json5("mode", "\"peer\"").unwrap();
     c.insert_json5("listen/endpoints", "[]").unwrap();
-    c.insert_json5("connect/endpoints", &format!("[\"{endpoint}\"]")).unwrap();
-    c.insert_json5("scouting/multicast/enabled", "false").unwrap();
+    c.insert_json5("connect/endpoints", &format!("[\"{endpoint}\"]"))
+        .unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false")
+        .unwrap();
     let z = t(zenoh::open(c)).await.unwrap();
     // Wait until the service is a connected peer, then for declarations to propagate.
     t(async {
@@ -275,7 +398,9 @@ async fn zenoh_frames_in_tracks_out_queries_and_drops() {
     // A queue long enough for the burst below (the overflow policy has its own test).
     let (s, endpoint) = start("[sessions]\nqueue_frames = 64").await;
     let z = zenoh_peer(&endpoint).await;
-    let tracks = t(z.declare_subscriber("tracker/@v1/test/sessions/*/out/tracks")).await.unwrap();
+    let tracks = t(z.declare_subscriber("tracker/@v1/test/sessions/*/out/tracks"))
+        .await
+        .unwrap();
     tokio::time::sleep(Duration::from_millis(300)).await;
     let frames_key = "tracker/@v1/test/sessions/taxi_front/in/frames";
     let publisher = t(z
@@ -286,51 +411,107 @@ async fn zenoh_frames_in_tracks_out_queries_and_drops() {
     tokio::time::sleep(Duration::from_millis(300)).await;
     for k in 1..=20u64 {
         let frame: Frame = serde_json::from_value(boxes_frame(k, 100.0 + 3.0 * k as f64)).unwrap();
-        t(publisher.put(pb::Frame::from(&frame).encode_to_vec())).await.unwrap();
+        t(publisher.put(pb::Frame::from(&frame).encode_to_vec()))
+            .await
+            .unwrap();
     }
     let mut received = Vec::new();
-    while received.last().is_none_or(|u: &TrackUpdate| u.sequence < 20) {
+    while received
+        .last()
+        .is_none_or(|u: &TrackUpdate| u.sequence < 20)
+    {
         let sample = t(tracks.recv_async()).await.unwrap();
-        assert!(sample.encoding().to_string().starts_with("application/protobuf"), "{}", sample.encoding());
-        assert!(sample.key_expr().as_str().ends_with("taxi_front/out/tracks"));
+        assert!(
+            sample
+                .encoding()
+                .to_string()
+                .starts_with("application/protobuf"),
+            "{}",
+            sample.encoding()
+        );
+        assert!(sample
+            .key_expr()
+            .as_str()
+            .ends_with("taxi_front/out/tracks"));
         let u = pb::TrackUpdate::decode(sample.payload().to_bytes().as_ref()).unwrap();
         received.push(TrackUpdate::try_from(u).unwrap());
     }
-    assert_eq!(received.iter().map(|u| u.sequence).collect::<Vec<_>>(), (1..=20).collect::<Vec<_>>());
-    assert_eq!(received.last().unwrap().tracks.len(), 2, "{:?}", received.last());
+    assert_eq!(
+        received.iter().map(|u| u.sequence).collect::<Vec<_>>(),
+        (1..=20).collect::<Vec<_>>()
+    );
+    assert_eq!(
+        received.last().unwrap().tracks.len(),
+        2,
+        "{:?}",
+        received.last()
+    );
 
     // The queryable answers with the latest update.
-    let replies = t(z.get("tracker/@v1/test/sessions/taxi_front/out/tracks")).await.unwrap();
+    let replies = t(z.get("tracker/@v1/test/sessions/taxi_front/out/tracks"))
+        .await
+        .unwrap();
     let reply = t(replies.recv_async()).await.unwrap();
     let u = pb::TrackUpdate::decode(reply.result().unwrap().payload().to_bytes().as_ref()).unwrap();
     assert_eq!(u.sequence, 20);
 
     // The liveliness token of the service.
-    let tokens = t(z.liveliness().get("tracker/@v1/test/replicas/*")).await.unwrap();
+    let tokens = t(z.liveliness().get("tracker/@v1/test/replicas/*"))
+        .await
+        .unwrap();
     let token = t(tokens.recv_async()).await.unwrap();
-    assert!(token.result().unwrap().key_expr().as_str().starts_with("tracker/@v1/test/replicas/"));
+    assert!(token
+        .result()
+        .unwrap()
+        .key_expr()
+        .as_str()
+        .starts_with("tracker/@v1/test/replicas/"));
 
     // Frames that came in over HTTP are published on Zenoh too.
     let c = reqwest::Client::new();
-    let (status, _) = post_json(&c, &url(&s, "/v1/sessions/ground/frames"), &boxes_frame(1, 50.0)).await;
+    let (status, _) = post_json(
+        &c,
+        &url(&s, "/v1/sessions/ground/frames"),
+        &boxes_frame(1, 50.0),
+    )
+    .await;
     assert_eq!(status, 202);
     let sample = t(tracks.recv_async()).await.unwrap();
     assert!(sample.key_expr().as_str().ends_with("/ground/out/tracks"));
 
     // JSON samples work; bad samples are dropped and counted by reason; the session goes on.
     let json_frame = boxes_frame(21, 170.0).to_string();
-    t(z.put(frames_key, json_frame).encoding(zenoh::bytes::Encoding::APPLICATION_JSON)).await.unwrap();
-    t(z.put(frames_key, vec![0xffu8, 0x01]).encoding(zenoh::bytes::Encoding::APPLICATION_PROTOBUF)).await.unwrap();
-    t(z.put(frames_key, "hello").encoding(zenoh::bytes::Encoding::TEXT_PLAIN)).await.unwrap();
-    t(z.put(frames_key, boxes_frame(5, 1.0).to_string()).encoding(zenoh::bytes::Encoding::APPLICATION_JSON)).await.unwrap();
+    t(z.put(frames_key, json_frame)
+        .encoding(zenoh::bytes::Encoding::APPLICATION_JSON))
+    .await
+    .unwrap();
+    t(z.put(frames_key, vec![0xffu8, 0x01])
+        .encoding(zenoh::bytes::Encoding::APPLICATION_PROTOBUF))
+    .await
+    .unwrap();
+    t(z.put(frames_key, "hello")
+        .encoding(zenoh::bytes::Encoding::TEXT_PLAIN))
+    .await
+    .unwrap();
+    t(z.put(frames_key, boxes_frame(5, 1.0).to_string())
+        .encoding(zenoh::bytes::Encoding::APPLICATION_JSON))
+    .await
+    .unwrap();
     let good = boxes_frame(22, 173.0).to_string();
-    t(z.put(frames_key, good).encoding(zenoh::bytes::Encoding::APPLICATION_JSON)).await.unwrap();
+    t(z.put(frames_key, good)
+        .encoding(zenoh::bytes::Encoding::APPLICATION_JSON))
+    .await
+    .unwrap();
     let mut last = 0;
     while last < 22 {
         let sample = t(tracks.recv_async()).await.unwrap();
-        last = pb::TrackUpdate::decode(sample.payload().to_bytes().as_ref()).unwrap().sequence;
+        last = pb::TrackUpdate::decode(sample.payload().to_bytes().as_ref())
+            .unwrap()
+            .sequence;
     }
-    let zenoh_drops = |reason: &str| format!("tracker_frames_dropped_total{{transport=\"zenoh\",reason=\"{reason}\"}}");
+    let zenoh_drops = |reason: &str| {
+        format!("tracker_frames_dropped_total{{transport=\"zenoh\",reason=\"{reason}\"}}")
+    };
     assert_eq!(metric(&c, &s, &zenoh_drops("malformed_frame")).await, 2);
     assert_eq!(metric(&c, &s, &zenoh_drops("sequence_conflict")).await, 1);
     let received = metric(&c, &s, "tracker_frames_received_total{transport=\"zenoh\"}").await;
@@ -360,14 +541,26 @@ async fn websocket_and_sse_clients_receive_updates_and_maps() {
     use futures_util::StreamExt;
     let (s, _) = start("").await;
     let c = reqwest::Client::new();
-    let (status, body) = post_json(&c, &url(&s, "/v1/sessions"), &json!({"id": "occ", "mode": "occupancy"})).await;
+    let (status, body) = post_json(
+        &c,
+        &url(&s, "/v1/sessions"),
+        &json!({"id": "occ", "mode": "occupancy"}),
+    )
+    .await;
     assert_eq!(status, 201, "{body}");
     let ws_url = format!("ws://{}/v1/sessions/occ/stream", s.http_addr);
     let (mut ws, _) = t(tokio_tungstenite::connect_async(ws_url)).await.unwrap();
-    let sse = t(c.get(url(&s, "/v1/sessions/occ/events")).send()).await.unwrap();
+    let sse = t(c.get(url(&s, "/v1/sessions/occ/events")).send())
+        .await
+        .unwrap();
     assert_eq!(sse.headers()["content-type"], "text/event-stream");
     for k in 1..=3u64 {
-        let (status, body) = post_json(&c, &url(&s, "/v1/sessions/occ/frames?wait=true"), &occupancy_frame(k, 20 + 2 * k as usize)).await;
+        let (status, body) = post_json(
+            &c,
+            &url(&s, "/v1/sessions/occ/frames?wait=true"),
+            &occupancy_frame(k, 20 + 2 * k as usize),
+        )
+        .await;
         assert_eq!(status, 200, "{body}");
         assert_eq!(body["mode"], "occupancy");
     }
@@ -384,26 +577,48 @@ async fn websocket_and_sse_clients_receive_updates_and_maps() {
             pb::stream_message::Message::Uncertainty(map) => {
                 assert_eq!((map.width, map.height, map.u8.len()), (160, 90, 160 * 90));
                 assert_eq!(map.u8[45 * 160 + 130], 255, "p = 0.5 is u = 1");
-                assert_eq!(map.u8[5], tracker::core::occupancy::map::uncertainty_u8(0.02));
+                assert_eq!(
+                    map.u8[5],
+                    tracker::core::occupancy::map::uncertainty_u8(0.02)
+                );
                 kinds.push(("uncertainty", map.sequence));
             }
         }
     }
-    assert_eq!(kinds, [("tracks", 1), ("uncertainty", 1), ("tracks", 2), ("uncertainty", 2), ("tracks", 3), ("uncertainty", 3)]);
+    assert_eq!(
+        kinds,
+        [
+            ("tracks", 1),
+            ("uncertainty", 1),
+            ("tracks", 2),
+            ("uncertainty", 2),
+            ("tracks", 3),
+            ("uncertainty", 3)
+        ]
+    );
     // SSE: events with id = sequence number.
     let ids = read_sse_ids(sse, 3).await;
     assert_eq!(ids, [1, 2, 3]);
     // Resuming after event 1 gives 2 and 3 first.
-    let resumed = t(c.get(url(&s, "/v1/sessions/occ/events")).header("last-event-id", "1").send()).await.unwrap();
+    let resumed = t(c
+        .get(url(&s, "/v1/sessions/occ/events"))
+        .header("last-event-id", "1")
+        .send())
+    .await
+    .unwrap();
     assert_eq!(read_sse_ids(resumed, 2).await, [2, 3]);
     // The uncertainty map as PNG.
-    let r = t(c.get(url(&s, "/v1/sessions/occ/uncertainty.png")).send()).await.unwrap();
+    let r = t(c.get(url(&s, "/v1/sessions/occ/uncertainty.png")).send())
+        .await
+        .unwrap();
     assert_eq!(r.headers()["content-type"], "image/png");
     let png = t(r.bytes()).await.unwrap();
     let image = image::load_from_memory(&png).unwrap();
     assert_eq!((image.width(), image.height()), (160, 90));
     // Export as MOT text.
-    let r = t(c.get(url(&s, "/v1/sessions/occ/export?format=mot")).send()).await.unwrap();
+    let r = t(c.get(url(&s, "/v1/sessions/occ/export?format=mot")).send())
+        .await
+        .unwrap();
     let text = t(r.text()).await.unwrap();
     assert!(text.lines().all(|l| l.split(',').count() == 10), "{text}");
     assert!(t(s.shutdown()).await, "streams end at shutdown");
@@ -419,7 +634,10 @@ async fn read_sse_ids(mut r: reqwest::Response, n: usize) -> Vec<u64> {
             let event: String = text.drain(..end + 2).collect();
             if event.contains("event: track_update") {
                 let id = event.lines().find_map(|l| l.strip_prefix("id: ")).unwrap();
-                let data = event.lines().find_map(|l| l.strip_prefix("data: ")).unwrap();
+                let data = event
+                    .lines()
+                    .find_map(|l| l.strip_prefix("data: "))
+                    .unwrap();
                 let u: TrackUpdate = serde_json::from_str(data).unwrap();
                 assert_eq!(u.sequence.to_string(), id);
                 ids.push(u.sequence);
@@ -438,7 +656,12 @@ async fn feed_and_export(
     frames: &[(u32, Vec<tracker::core::particle::tracker::Detection>)],
 ) -> String {
     let c = reqwest::Client::new();
-    let (status, body) = post_json(&c, &url(s, "/v1/sessions"), &json!({"id": id, "seed": seed})).await;
+    let (status, body) = post_json(
+        &c,
+        &url(s, "/v1/sessions"),
+        &json!({"id": id, "seed": seed}),
+    )
+    .await;
     assert_eq!(status, 201, "{body}");
     let frames_url = url(s, &format!("/v1/sessions/{id}/frames?wait=true"));
     for (frame, boxes) in frames {
@@ -460,12 +683,24 @@ async fn feed_and_export(
             session: id.into(),
             sequence: u64::from(*frame),
             timestamp_ns: u64::from(*frame) * 100_000_000,
-            payload: Some(pb::frame::Payload::Detections(pb::DetectionSet { detections })),
+            payload: Some(pb::frame::Payload::Detections(pb::DetectionSet {
+                detections,
+            })),
         };
-        let (status, body) = post_raw(&c, &frames_url, "application/protobuf", message.encode_to_vec()).await;
+        let (status, body) = post_raw(
+            &c,
+            &frames_url,
+            "application/protobuf",
+            message.encode_to_vec(),
+        )
+        .await;
         assert_eq!(status, 200, "frame {frame}: {body}");
     }
-    let r = t(c.get(url(s, &format!("/v1/sessions/{id}/export?format=mot"))).send()).await.unwrap();
+    let r = t(c
+        .get(url(s, &format!("/v1/sessions/{id}/export?format=mot")))
+        .send())
+    .await
+    .unwrap();
     assert_eq!(r.status().as_u16(), 200);
     t(r.text()).await.unwrap()
 }
@@ -478,14 +713,18 @@ fn by_frame(
     use tracker::core::geometry::BoxCxcywh;
     let mut map: std::collections::BTreeMap<u32, Vec<_>> = Default::default();
     for (frame, b, score) in boxes {
-        map.entry(frame).or_default().push(tracker::core::particle::tracker::Detection {
-            bbox: BoxCxcywh::from_xywh(b),
-            score,
-            variance_px2: None,
-        });
+        map.entry(frame)
+            .or_default()
+            .push(tracker::core::particle::tracker::Detection {
+                bbox: BoxCxcywh::from_xywh(b),
+                score,
+                variance_px2: None,
+            });
     }
     let last = map.keys().next_back().copied().unwrap_or(0);
-    (1..=last).map(|f| (f, map.remove(&f).unwrap_or_default())).collect()
+    (1..=last)
+        .map(|f| (f, map.remove(&f).unwrap_or_default()))
+        .collect()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -498,14 +737,29 @@ async fn a_session_publishes_what_replay_writes() {
 
     // A generated MOTChallenge sequence, built-in particle settings.
     let dir = tempfile::tempdir().unwrap();
-    let scene = generate(&BoxSceneConfig { frames: 120, objects: 5, ..BoxSceneConfig::default() }, 11);
+    let scene = generate(
+        &BoxSceneConfig {
+            frames: 120,
+            objects: 5,
+            ..BoxSceneConfig::default()
+        },
+        11,
+    );
     let det = dir.path().join("scene/det/det.txt");
     std::fs::create_dir_all(det.parent().unwrap()).unwrap();
     let mut text = String::new();
     for (k, frame) in scene.frames.iter().enumerate() {
         for d in frame {
             let b = d.bbox.to_xywh();
-            text.push_str(&format!("{},-1,{},{},{},{},{},-1,-1,-1\n", k + 1, b.x, b.y, b.w, b.h, d.score));
+            text.push_str(&format!(
+                "{},-1,{},{},{},{},{},-1,-1,-1\n",
+                k + 1,
+                b.x,
+                b.y,
+                b.w,
+                b.h,
+                d.score
+            ));
         }
     }
     std::fs::write(&det, text).unwrap();

@@ -80,8 +80,10 @@ async fn a_service_process_serves_zenoh_and_stops_on_sigterm() {
     let mut c = zenoh::Config::default();
     c.insert_json5("mode", "\"peer\"").unwrap();
     c.insert_json5("listen/endpoints", "[]").unwrap();
-    c.insert_json5("connect/endpoints", &format!("[\"{endpoint}\"]")).unwrap();
-    c.insert_json5("scouting/multicast/enabled", "false").unwrap();
+    c.insert_json5("connect/endpoints", &format!("[\"{endpoint}\"]"))
+        .unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false")
+        .unwrap();
     let z = t(zenoh::open(c)).await.unwrap();
     t(async {
         while t(z.info().peers_zid()).await.next().is_none() {
@@ -92,12 +94,20 @@ async fn a_service_process_serves_zenoh_and_stops_on_sigterm() {
     let tracks = t(z.declare_subscriber("tracker/@v1/taxi_1/sessions/lead/out/tracks"))
         .await
         .unwrap();
-    let token = t(z.liveliness().get("tracker/@v1/taxi_1/replicas/*")).await.unwrap();
-    assert!(t(token.recv_async()).await.is_ok(), "the service's liveliness token");
+    let token = t(z.liveliness().get("tracker/@v1/taxi_1/replicas/*"))
+        .await
+        .unwrap();
+    assert!(
+        t(token.recv_async()).await.is_ok(),
+        "the service's liveliness token"
+    );
     tokio::time::sleep(Duration::from_millis(300)).await;
     for k in 1..=10 {
-        t(z.put("tracker/@v1/taxi_1/sessions/lead/in/frames", frame(k).encode_to_vec())
-            .encoding(zenoh::bytes::Encoding::APPLICATION_PROTOBUF))
+        t(z.put(
+            "tracker/@v1/taxi_1/sessions/lead/in/frames",
+            frame(k).encode_to_vec(),
+        )
+        .encoding(zenoh::bytes::Encoding::APPLICATION_PROTOBUF))
         .await
         .unwrap();
     }
@@ -112,7 +122,10 @@ async fn a_service_process_serves_zenoh_and_stops_on_sigterm() {
 
     // SIGTERM: a clean exit, and the token goes.
     let pid = child.id().unwrap().to_string();
-    let kill = std::process::Command::new("kill").args(["-TERM", &pid]).status().unwrap();
+    let kill = std::process::Command::new("kill")
+        .args(["-TERM", &pid])
+        .status()
+        .unwrap();
     assert!(kill.success());
     let status = t(child.wait()).await.unwrap();
     assert!(status.success(), "exit status {status}");
@@ -121,10 +134,15 @@ async fn a_service_process_serves_zenoh_and_stops_on_sigterm() {
         use tokio::io::AsyncReadExt;
         t(e.read_to_string(&mut log)).await.unwrap();
     }
-    assert!(log.contains("shutting down") && log.contains("stopped"), "{log}");
+    assert!(
+        log.contains("shutting down") && log.contains("stopped"),
+        "{log}"
+    );
     let gone = t(async {
         loop {
-            let replies = t(z.liveliness().get("tracker/@v1/taxi_1/replicas/*")).await.unwrap();
+            let replies = t(z.liveliness().get("tracker/@v1/taxi_1/replicas/*"))
+                .await
+                .unwrap();
             if t(replies.recv_async()).await.is_err() {
                 break;
             }

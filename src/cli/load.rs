@@ -397,7 +397,8 @@ async fn drive(args: &LoadArgs) -> Result<LoadReport> {
         tokio::time::sleep(Duration::from_millis(500)).await;
         if let Some(r) = pid.and_then(rss_mib) {
             rss_peak = rss_peak.max(r);
-            if rss_quarter.is_none() && run_started.elapsed().as_secs_f64() >= args.duration_s / 4.0 {
+            if rss_quarter.is_none() && run_started.elapsed().as_secs_f64() >= args.duration_s / 4.0
+            {
                 rss_quarter = Some(r);
             }
         }
@@ -416,7 +417,8 @@ async fn drive(args: &LoadArgs) -> Result<LoadReport> {
     let mut after = scrape(&client, &args.http).await?;
     let quiet_started = Instant::now();
     loop {
-        let total_dropped: u64 = after.dropped.values().sum::<u64>() - before.dropped.values().sum::<u64>();
+        let total_dropped: u64 =
+            after.dropped.values().sum::<u64>() - before.dropped.values().sum::<u64>();
         if after.queued == 0 && after.processed - before.processed + total_dropped >= frames_sent {
             break;
         }

@@ -100,7 +100,11 @@ pub fn healthcheck(args: &HealthcheckArgs, stdout: &mut impl Write) -> Result<()
     let line = String::from_utf8_lossy(&head[..n]);
     let status = line.split_whitespace().nth(1).unwrap_or("");
     if status != "200" {
-        bail!("{} answered {}", args.url, line.lines().next().unwrap_or("nothing"));
+        bail!(
+            "{} answered {}",
+            args.url,
+            line.lines().next().unwrap_or("nothing")
+        );
     }
     writeln!(stdout, "ok")?;
     Ok(())

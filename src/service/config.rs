@@ -29,7 +29,7 @@ pub enum ServiceConfigError {
     TrackerConfig {
         path: PathBuf,
         #[source]
-        source: TrackerConfigError,
+        source: Box<TrackerConfigError>,
     },
 }
 
@@ -185,7 +185,10 @@ fn parse_file(text: &str, path: &Path) -> Result<File, ServiceConfigError> {
         path: path.to_path_buf(),
         message,
     };
-    if path.extension().is_some_and(|e| e == "json5" || e == "json") {
+    if path
+        .extension()
+        .is_some_and(|e| e == "json5" || e == "json")
+    {
         json5::from_str(text).map_err(|e| syntax(e.to_string()))
     } else {
         toml::from_str(text).map_err(|e| syntax(e.to_string()))
@@ -193,7 +196,10 @@ fn parse_file(text: &str, path: &Path) -> Result<File, ServiceConfigError> {
 }
 
 /// Reads `path` (or takes the built-in defaults) and applies the flags.
-pub fn load(path: Option<&Path>, overrides: Overrides) -> Result<ServiceSettings, ServiceConfigError> {
+pub fn load(
+    path: Option<&Path>,
+    overrides: Overrides,
+) -> Result<ServiceSettings, ServiceConfigError> {
     let (file, label, base_dir) = match path {
         Some(path) => {
             let text = std::fs::read_to_string(path).map_err(|source| ServiceConfigError::Io {
@@ -203,13 +209,21 @@ pub fn load(path: Option<&Path>, overrides: Overrides) -> Result<ServiceSettings
             let base = path.parent().unwrap_or(Path::new(".")).to_path_buf();
             (parse_file(&text, path)?, path.to_path_buf(), base)
         }
-        None => (File::default(), PathBuf::from("<built-in defaults>"), PathBuf::from(".")),
+        None => (
+            File::default(),
+            PathBuf::from("<built-in defaults>"),
+            PathBuf::from("."),
+        ),
     };
     resolve(file, &label, &base_dir, overrides)
 }
 
 /// Parses a config file's text (TOML, or JSON5 when `path` ends in `.json5`).
-pub fn parse(text: &str, path: &Path, overrides: Overrides) -> Result<ServiceSettings, ServiceConfigError> {
+pub fn parse(
+    text: &str,
+    path: &Path,
+    overrides: Overrides,
+) -> Result<ServiceSettings, ServiceConfigError> {
     let base = path.parent().unwrap_or(Path::new(".")).to_path_buf();
     resolve(parse_file(text, path)?, path, &base, overrides)
 }
@@ -319,15 +333,14 @@ fn resolve(
     };
     let tracker_error = |source: TrackerConfigError| ServiceConfigError::TrackerConfig {
         path: path.to_path_buf(),
-        source,
+        source: Box::new(source),
     };
     let (particle, occupancy) = match s.tracker_config.filter(|p| !p.as_os_str().is_empty()) {
         Some(file) => {
             let file = base_dir.join(file);
-            let particle = particle::read(&file, variant)
-                .map_err(|e| tracker_error(e.into()))?;
-            let occupancy = occupancy_config::read_occupancy(&file)
-                .map_err(|e| tracker_error(e.into()))?;
+            let particle = particle::read(&file, variant).map_err(|e| tracker_error(e.into()))?;
+            let occupancy =
+                occupancy_config::read_occupancy(&file).map_err(|e| tracker_error(e.into()))?;
             (
                 TrackerSettings::Particle {
                     settings: particle,
@@ -389,7 +402,10 @@ fn resolve(
         http,
         zenoh,
         sessions,
-        max_frame_bytes: positive("limits.max_frame_bytes", l.max_frame_bytes.unwrap_or(16 << 20))?,
+        max_frame_bytes: positive(
+            "limits.max_frame_bytes",
+            l.max_frame_bytes.unwrap_or(16 << 20),
+        )?,
         limits,
     })
 }

@@ -107,10 +107,7 @@ impl IntoResponse for ApiError {
 pub fn router(state: AppState) -> Router {
     Router::new()
         .route("/v1/sessions", get(list_sessions).post(create_session))
-        .route(
-            "/v1/sessions/{id}",
-            get(get_session).delete(delete_session),
-        )
+        .route("/v1/sessions/{id}", get(get_session).delete(delete_session))
         .route("/v1/sessions/{id}/frames", axum::routing::post(post_frame))
         .route("/v1/sessions/{id}/tracks", get(get_tracks))
         .route("/v1/sessions/{id}/events", get(events))
@@ -121,9 +118,7 @@ pub fn router(state: AppState) -> Router {
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
         .route("/openapi.json", get(openapi))
-        .fallback(|| async {
-            ApiError::new(StatusCode::NOT_FOUND, "not_found", "no such route")
-        })
+        .fallback(|| async { ApiError::new(StatusCode::NOT_FOUND, "not_found", "no such route") })
         .method_not_allowed_fallback(|| async {
             ApiError::new(
                 StatusCode::METHOD_NOT_ALLOWED,
@@ -141,12 +136,37 @@ pub fn router(state: AppState) -> Router {
         description = "Multi-object tracking that uses the detector's own uncertainty: sessions, frames in, tracks and uncertainty maps out. Every error is {\"error\": {\"code\", \"message\"}}."
     ),
     paths(
-        list_sessions, create_session, get_session, delete_session, post_frame, get_tracks,
-        events, stream_ws, uncertainty_png, export, healthz, readyz, metrics, openapi
+        list_sessions,
+        create_session,
+        get_session,
+        delete_session,
+        post_frame,
+        get_tracks,
+        events,
+        stream_ws,
+        uncertainty_png,
+        export,
+        healthz,
+        readyz,
+        metrics,
+        openapi
     ),
     components(schemas(
-        SessionSpec, SessionInfo, Frame, Payload, Detection, BoundingBox2D, CompressedImage,
-        RawImage, OccupancyMap, TrackUpdate, Track, Mode, ErrorBody, ErrorDetail, FrameAccepted
+        SessionSpec,
+        SessionInfo,
+        Frame,
+        Payload,
+        Detection,
+        BoundingBox2D,
+        CompressedImage,
+        RawImage,
+        OccupancyMap,
+        TrackUpdate,
+        Track,
+        Mode,
+        ErrorBody,
+        ErrorDetail,
+        FrameAccepted
     ))
 )]
 pub struct ApiDoc;
@@ -169,7 +189,11 @@ async fn read_body(body: Body, limit: usize) -> Result<Bytes, ApiError> {
                 format!("the body is larger than the limit of {limit} bytes"),
             )
         } else {
-            ApiError::new(StatusCode::BAD_REQUEST, "malformed_body", format!("reading the body: {e}"))
+            ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "malformed_body",
+                format!("reading the body: {e}"),
+            )
         }
     })
 }
@@ -178,7 +202,13 @@ fn content_type(headers: &HeaderMap) -> String {
     headers
         .get(header::CONTENT_TYPE)
         .and_then(|v| v.to_str().ok())
-        .map(|v| v.split(';').next().unwrap_or("").trim().to_ascii_lowercase())
+        .map(|v| {
+            v.split(';')
+                .next()
+                .unwrap_or("")
+                .trim()
+                .to_ascii_lowercase()
+        })
         .unwrap_or_default()
 }
 
@@ -205,7 +235,10 @@ async fn list_sessions(State(app): State<AppState>) -> Json<Vec<SessionInfo>> {
         (status = 429, body = ErrorBody, description = "session_limit"),
         (status = 503, body = ErrorBody, description = "draining"),
     ))]
-async fn create_session(State(app): State<AppState>, request: Request) -> Result<Response, ApiError> {
+async fn create_session(
+    State(app): State<AppState>,
+    request: Request,
+) -> Result<Response, ApiError> {
     let (parts, body) = request.into_parts();
     let bytes = read_body(body, CONTROL_BODY_BYTES).await?;
     let spec: SessionSpec = if bytes.iter().all(u8::is_ascii_whitespace) {
@@ -220,14 +253,20 @@ async fn create_session(State(app): State<AppState>, request: Request) -> Result
             ));
         }
         serde_json::from_slice(&bytes).map_err(|e| {
-            ApiError::new(StatusCode::BAD_REQUEST, "malformed_body", format!("session spec: {e}"))
+            ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "malformed_body",
+                format!("session spec: {e}"),
+            )
         })?
     };
     let registry = app.registry.clone();
     // Reading a calibration file is I/O: off the async runtime.
     let session = tokio::task::spawn_blocking(move || registry.create(spec))
         .await
-        .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string()))??;
+        .map_err(|e| {
+            ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string())
+        })??;
     tracing::info!(session = %session.id, mode = session.mode.as_str(), "session created");
     Ok((StatusCode::CREATED, Json(session.info())).into_response())
 }
@@ -337,8 +376,8 @@ async fn take_frame(
     request: Request,
     received_at: Instant,
 ) -> Result<super::registry::Submitted, ApiError> {
-    let Query(query) = query
-        .map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, "bad_query", e.body_text()))?;
+    let Query(query) =
+        query.map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, "bad_query", e.body_text()))?;
     if registry.draining() {
         return Err(ServiceError::Draining.into());
     }
@@ -445,7 +484,10 @@ async fn get_tracks(
             .is_some_and(|a| a.contains(encoding::PROTOBUF));
     if wants_protobuf {
         return Ok((
-            [(header::CONTENT_TYPE, HeaderValue::from_static(encoding::PROTOBUF))],
+            [(
+                header::CONTENT_TYPE,
+                HeaderValue::from_static(encoding::PROTOBUF),
+            )],
             pb::TrackUpdate::from(&update).encode_to_vec(),
         )
             .into_response());
@@ -599,7 +641,14 @@ async fn uncertainty_png(
     let png = tokio::task::spawn_blocking(move || map.png())
         .await
         .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string()))?;
-    Ok(([(header::CONTENT_TYPE, HeaderValue::from_static(encoding::PNG))], png).into_response())
+    Ok((
+        [(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static(encoding::PNG),
+        )],
+        png,
+    )
+        .into_response())
 }
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
@@ -620,8 +669,8 @@ async fn export(
     Path(id): Path<String>,
     query: Result<Query<ExportQuery>, axum::extract::rejection::QueryRejection>,
 ) -> Result<Response, ApiError> {
-    let Query(q) = query
-        .map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, "bad_query", e.body_text()))?;
+    let Query(q) =
+        query.map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, "bad_query", e.body_text()))?;
     if q.format != "mot" {
         return Err(ApiError::new(
             StatusCode::BAD_REQUEST,
@@ -651,7 +700,10 @@ async fn export(
     .await
     .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string()))?;
     Ok((
-        [(header::CONTENT_TYPE, HeaderValue::from_static("text/plain; charset=utf-8"))],
+        [(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static("text/plain; charset=utf-8"),
+        )],
         text,
     )
         .into_response())
@@ -679,7 +731,10 @@ async fn readyz(State(app): State<AppState>) -> Result<&'static str, ApiError> {
 async fn metrics(State(app): State<AppState>) -> Response {
     let text = app.registry.metrics.render(app.registry.gauges());
     (
-        [(header::CONTENT_TYPE, HeaderValue::from_static("text/plain; version=0.0.4"))],
+        [(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static("text/plain; version=0.0.4"),
+        )],
         text,
     )
         .into_response()
@@ -690,7 +745,10 @@ async fn metrics(State(app): State<AppState>) -> Response {
     responses((status = 200, content_type = "application/json", description = "OpenAPI 3.1")))]
 async fn openapi() -> Response {
     (
-        [(header::CONTENT_TYPE, HeaderValue::from_static(encoding::JSON))],
+        [(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static(encoding::JSON),
+        )],
         openapi_json(),
     )
         .into_response()

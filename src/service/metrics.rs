@@ -103,7 +103,11 @@ impl Metrics {
 
     /// Total frames received, processed and dropped (all transports).
     pub fn totals(&self) -> (u64, u64, u64) {
-        let received = self.received.iter().map(|c| c.load(Ordering::Relaxed)).sum();
+        let received = self
+            .received
+            .iter()
+            .map(|c| c.load(Ordering::Relaxed))
+            .sum();
         let dropped = self
             .dropped
             .lock()
@@ -130,7 +134,12 @@ impl Metrics {
         let block = |text: &mut String, name: &str, kind: &str, help: &str| {
             let _ = writeln!(text, "# HELP {name} {help}\n# TYPE {name} {kind}");
         };
-        block(&mut text, "tracker_frames_received_total", "counter", "Frames that reached the service.");
+        block(
+            &mut text,
+            "tracker_frames_received_total",
+            "counter",
+            "Frames that reached the service.",
+        );
         for t in [Transport::Http, Transport::Zenoh] {
             let _ = writeln!(
                 text,
@@ -139,33 +148,73 @@ impl Metrics {
                 self.received[t as usize].load(Ordering::Relaxed)
             );
         }
-        block(&mut text, "tracker_frames_processed_total", "counter", "Frames the trackers processed.");
+        block(
+            &mut text,
+            "tracker_frames_processed_total",
+            "counter",
+            "Frames the trackers processed.",
+        );
         let _ = writeln!(
             text,
             "tracker_frames_processed_total {}",
             self.processed.load(Ordering::Relaxed)
         );
-        block(&mut text, "tracker_frames_dropped_total", "counter", "Frames dropped, by transport and reason (the error code).");
-        for ((t, reason), n) in self.dropped.lock().unwrap_or_else(|e| e.into_inner()).iter() {
+        block(
+            &mut text,
+            "tracker_frames_dropped_total",
+            "counter",
+            "Frames dropped, by transport and reason (the error code).",
+        );
+        for ((t, reason), n) in self
+            .dropped
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .iter()
+        {
             let _ = writeln!(
                 text,
                 "tracker_frames_dropped_total{{transport=\"{}\",reason=\"{reason}\"}} {n}",
                 t.as_str()
             );
         }
-        block(&mut text, "tracker_queued_frames", "gauge", "Frames waiting in session queues.");
+        block(
+            &mut text,
+            "tracker_queued_frames",
+            "gauge",
+            "Frames waiting in session queues.",
+        );
         let _ = writeln!(text, "tracker_queued_frames {}", gauges.queued_frames);
-        block(&mut text, "tracker_boxes_skipped_total", "counter", "Detections left out for having zero width or height.");
+        block(
+            &mut text,
+            "tracker_boxes_skipped_total",
+            "counter",
+            "Detections left out for having zero width or height.",
+        );
         let _ = writeln!(
             text,
             "tracker_boxes_skipped_total{{reason=\"zero_area\"}} {}",
             self.skipped_boxes.load(Ordering::Relaxed)
         );
-        block(&mut text, "tracker_published_total", "counter", "Messages published, by channel.");
-        for (channel, n) in self.published.lock().unwrap_or_else(|e| e.into_inner()).iter() {
+        block(
+            &mut text,
+            "tracker_published_total",
+            "counter",
+            "Messages published, by channel.",
+        );
+        for (channel, n) in self
+            .published
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .iter()
+        {
             let _ = writeln!(text, "tracker_published_total{{channel=\"{channel}\"}} {n}");
         }
-        block(&mut text, "tracker_publish_errors_total", "counter", "Zenoh puts that failed.");
+        block(
+            &mut text,
+            "tracker_publish_errors_total",
+            "counter",
+            "Zenoh puts that failed.",
+        );
         let _ = writeln!(
             text,
             "tracker_publish_errors_total {}",
@@ -173,22 +222,40 @@ impl Metrics {
         );
         block(&mut text, "tracker_sessions", "gauge", "Open sessions.");
         let _ = writeln!(text, "tracker_sessions {}", gauges.sessions);
-        block(&mut text, "tracker_sessions_created_total", "counter", "Sessions created.");
+        block(
+            &mut text,
+            "tracker_sessions_created_total",
+            "counter",
+            "Sessions created.",
+        );
         let _ = writeln!(
             text,
             "tracker_sessions_created_total {}",
             self.sessions_created.load(Ordering::Relaxed)
         );
-        block(&mut text, "tracker_sessions_closed_total", "counter", "Sessions closed, by reason.");
+        block(
+            &mut text,
+            "tracker_sessions_closed_total",
+            "counter",
+            "Sessions closed, by reason.",
+        );
         for (reason, n) in self
             .sessions_closed
             .lock()
             .unwrap_or_else(|e| e.into_inner())
             .iter()
         {
-            let _ = writeln!(text, "tracker_sessions_closed_total{{reason=\"{reason}\"}} {n}");
+            let _ = writeln!(
+                text,
+                "tracker_sessions_closed_total{{reason=\"{reason}\"}} {n}"
+            );
         }
-        block(&mut text, "tracker_frame_processing_seconds", "histogram", "Tracker time per frame.");
+        block(
+            &mut text,
+            "tracker_frame_processing_seconds",
+            "histogram",
+            "Tracker time per frame.",
+        );
         for (bound, count) in BUCKETS_S.iter().zip(&self.step_buckets) {
             let _ = writeln!(
                 text,
@@ -204,7 +271,12 @@ impl Metrics {
              tracker_frame_processing_seconds_count {count}",
             self.step_sum_ns.load(Ordering::Relaxed) as f64 / 1e9
         );
-        block(&mut text, "tracker_ready", "gauge", "1 when the service takes frames.");
+        block(
+            &mut text,
+            "tracker_ready",
+            "gauge",
+            "1 when the service takes frames.",
+        );
         let _ = writeln!(text, "tracker_ready {}", u8::from(gauges.ready));
         text
     }

@@ -40,7 +40,9 @@ pub enum ServiceError {
     Settings(#[from] SettingsError),
     #[error(transparent)]
     Frame(#[from] FrameError),
-    #[error("sequence {got} is not after {last}, the session's last accepted frame (late or repeated)")]
+    #[error(
+        "sequence {got} is not after {last}, the session's last accepted frame (late or repeated)"
+    )]
     SequenceConflict { got: u64, last: u64 },
     #[error("timestamp {got} ns is not after {last} ns, the session's last accepted frame")]
     Timestamp { got: u64, last: u64 },
@@ -197,9 +199,7 @@ impl Session {
             frames_dropped: self.dropped.load(Ordering::Relaxed),
             queued: q.pending.len() as u64,
             last_sequence: q.last_sequence,
-            tracks: self
-                .latest()
-                .map_or(0, |p| p.update.tracks.len() as u64),
+            tracks: self.latest().map_or(0, |p| p.update.tracks.len() as u64),
             idle_s: lock(&self.last_activity).elapsed().as_secs_f64(),
         }
     }

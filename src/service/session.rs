@@ -104,9 +104,9 @@ pub fn settings_from_json(
         }
         Mode::Occupancy => {
             let text = toml_section("occupancy", section)?;
-            Ok(TrackerSettings::Occupancy(occupancy_config::parse_occupancy(
-                &text, &label,
-            )?))
+            Ok(TrackerSettings::Occupancy(
+                occupancy_config::parse_occupancy(&text, &label)?,
+            ))
         }
     }
 }
@@ -127,7 +127,9 @@ fn toml_section(
 pub enum StepError {
     #[error("this frame brings class \"{class}\", but a session holds at most {limit} classes")]
     TooManyClasses { class: String, limit: usize },
-    #[error("map is {width} × {height}, but this session's maps are {first_width} × {first_height}")]
+    #[error(
+        "map is {width} × {height}, but this session's maps are {first_width} × {first_height}"
+    )]
     MapSize {
         width: usize,
         height: usize,
@@ -169,7 +171,7 @@ enum Trackers {
         max_classes: usize,
     },
     Occupancy {
-        tracker: OccupancyTracker,
+        tracker: Box<OccupancyTracker>,
         rng: Rng,
         size: Option<(usize, usize)>,
     },
@@ -200,7 +202,7 @@ impl SessionTrackers {
                 max_classes,
             },
             TrackerSettings::Occupancy(o) => Trackers::Occupancy {
-                tracker: OccupancyTracker::new(o.tracker.clone())?,
+                tracker: Box::new(OccupancyTracker::new(o.tracker.clone())?),
                 rng: Rng::seed_from_u64(sequence_seed(seed, id)),
                 size: None,
             },
@@ -295,14 +297,7 @@ impl SessionTrackers {
                     }
                 }
             }
-            (
-                Trackers::Occupancy {
-                    tracker,
-                    rng,
-                    size,
-                },
-                FrameContent::Occupancy(map),
-            ) => {
+            (Trackers::Occupancy { tracker, rng, size }, FrameContent::Occupancy(map)) => {
                 let (w, h) = (map.width(), map.height());
                 let (first_width, first_height) = *size.get_or_insert((w, h));
                 if (w, h) != (first_width, first_height) {
@@ -415,7 +410,10 @@ mod tests {
         let mut last = None;
         for k in 1..=6 {
             let out = s
-                .step(&boxes(k, &[("car", 100.0 + 5.0 * k as f64), ("pedestrian", 600.0)]))
+                .step(&boxes(
+                    k,
+                    &[("car", 100.0 + 5.0 * k as f64), ("pedestrian", 600.0)],
+                ))
                 .unwrap();
             last = Some(out.update);
         }

@@ -20,11 +20,11 @@ use std::time::Instant;
 use prost::Message;
 use thiserror::Error;
 use zenoh::bytes::Encoding;
-use zenoh::key_expr::KeyExpr;
 use zenoh::handlers::FifoChannelHandler;
+use zenoh::key_expr::KeyExpr;
 use zenoh::pubsub::{Publisher, Subscriber};
-use zenoh::sample::Sample;
 use zenoh::query::Queryable;
+use zenoh::sample::Sample;
 use zenoh::{Session, Wait};
 
 use super::config::{ServiceSettings, ZenohMode};
@@ -72,7 +72,11 @@ pub fn zenoh_config(settings: &ServiceSettings) -> Result<zenoh::Config, ZenohEr
     config
         .insert_json5(
             "scouting/multicast/enabled",
-            if z.multicast_scouting { "true" } else { "false" },
+            if z.multicast_scouting {
+                "true"
+            } else {
+                "false"
+            },
         )
         .map_err(config_error)?;
     Ok(config)
@@ -149,17 +153,21 @@ impl ZenohSessionSink {
 
 impl SessionSink for ZenohSessionSink {
     fn publish(&self, published: &Published, metrics: &Metrics) {
-        let put = |publisher: Option<&Publisher<'static>>, bytes: Vec<u8>, channel| {
-            match publisher.map(|p| p.put(bytes).wait()) {
-                Some(Ok(())) => metrics.published(channel),
-                Some(Err(e)) => {
-                    tracing::warn!("Zenoh put failed: {e}");
-                    metrics.publish_error();
-                }
-                None => metrics.publish_error(),
+        let put = |publisher: Option<&Publisher<'static>>, bytes: Vec<u8>, channel| match publisher
+            .map(|p| p.put(bytes).wait())
+        {
+            Some(Ok(())) => metrics.published(channel),
+            Some(Err(e)) => {
+                tracing::warn!("Zenoh put failed: {e}");
+                metrics.publish_error();
             }
+            None => metrics.publish_error(),
         };
-        let tracks = self.publisher(&self.tracks, &self.tracks_key, encoding::TRACK_UPDATE_SCHEMA);
+        let tracks = self.publisher(
+            &self.tracks,
+            &self.tracks_key,
+            encoding::TRACK_UPDATE_SCHEMA,
+        );
         put(
             tracks,
             pb::TrackUpdate::from(published.update.as_ref()).encode_to_vec(),
@@ -204,7 +212,10 @@ fn session_of(key: &str) -> Option<&str> {
 /// The declarations that make the service reachable on Zenoh.
 pub struct ZenohBridge {
     session: Session,
-    intake: Option<(tokio::sync::oneshot::Sender<()>, tokio::task::JoinHandle<()>)>,
+    intake: Option<(
+        tokio::sync::oneshot::Sender<()>,
+        tokio::task::JoinHandle<()>,
+    )>,
     queryable: Option<Queryable<()>>,
     token: Option<zenoh::liveliness::LivelinessToken>,
 }

@@ -187,9 +187,15 @@ pub fn frame_input(
                 payload: "occupancy",
             })
         }
-        (Mode::Occupancy, Payload::Occupancy(map)) => FrameContent::Occupancy(occupancy_map(map, limits)?),
-        (Mode::Occupancy, Payload::Image(image)) => FrameContent::Occupancy(png_map(&image, limits)?),
-        (Mode::Occupancy, Payload::RawImage(raw)) => FrameContent::Occupancy(raw_map(&raw, limits)?),
+        (Mode::Occupancy, Payload::Occupancy(map)) => {
+            FrameContent::Occupancy(occupancy_map(map, limits)?)
+        }
+        (Mode::Occupancy, Payload::Image(image)) => {
+            FrameContent::Occupancy(png_map(&image, limits)?)
+        }
+        (Mode::Occupancy, Payload::RawImage(raw)) => {
+            FrameContent::Occupancy(raw_map(&raw, limits)?)
+        }
         (Mode::Occupancy, p @ (Payload::Detections(_) | Payload::Samples(_))) => {
             return Err(FrameError::WrongPayload {
                 mode: "occupancy",
@@ -252,8 +258,18 @@ fn detection_pass(
         }
         let variance_px2 = match d.covariance.len() {
             0 => None,
-            4 => Some([d.covariance[0], d.covariance[1], d.covariance[2], d.covariance[3]]),
-            16 => Some([d.covariance[0], d.covariance[5], d.covariance[10], d.covariance[15]]),
+            4 => Some([
+                d.covariance[0],
+                d.covariance[1],
+                d.covariance[2],
+                d.covariance[3],
+            ]),
+            16 => Some([
+                d.covariance[0],
+                d.covariance[5],
+                d.covariance[10],
+                d.covariance[15],
+            ]),
             n => {
                 return Err(invalid(&format!(
                     "covariance needs 16 values (4×4) or 4 (its diagonal), got {n}"
@@ -346,7 +362,11 @@ fn raw_map(raw: &RawImage, limits: &FrameLimits) -> Result<OccupancyMap, FrameEr
         }
     };
     let row = width * bytes_per_pixel;
-    let step = if raw.step == 0 { row } else { raw.step as usize };
+    let step = if raw.step == 0 {
+        row
+    } else {
+        raw.step as usize
+    };
     if step < row {
         return Err(FrameError::InvalidRawImage(format!(
             "step {step} is shorter than a row of {row} bytes"
@@ -765,13 +785,23 @@ mod tests {
             vec![detection(10.0, 4.0, "car")],
             vec![detection(40.0, 4.0, "pedestrian")],
         ]));
-        let FrameContent::Samples(by_class) =
-            frame_input(f, Mode::Particle, "car", &LIMITS).unwrap().content
+        let FrameContent::Samples(by_class) = frame_input(f, Mode::Particle, "car", &LIMITS)
+            .unwrap()
+            .content
         else {
             panic!()
         };
-        assert_eq!(by_class["car"].iter().map(Vec::len).collect::<Vec<_>>(), [1, 0]);
-        assert_eq!(by_class["pedestrian"].iter().map(Vec::len).collect::<Vec<_>>(), [0, 1]);
+        assert_eq!(
+            by_class["car"].iter().map(Vec::len).collect::<Vec<_>>(),
+            [1, 0]
+        );
+        assert_eq!(
+            by_class["pedestrian"]
+                .iter()
+                .map(Vec::len)
+                .collect::<Vec<_>>(),
+            [0, 1]
+        );
     }
 
     #[test]
@@ -783,12 +813,21 @@ mod tests {
         };
         let mut nan = detection(10.0, 4.0, "");
         nan.bbox.center_y = f64::NAN;
-        assert_eq!(code(Payload::Detections(vec![nan]), Mode::Particle), "invalid_detection");
+        assert_eq!(
+            code(Payload::Detections(vec![nan]), Mode::Particle),
+            "invalid_detection"
+        );
         let mut cov = detection(10.0, 4.0, "");
         cov.covariance = vec![1.0; 5];
-        assert_eq!(code(Payload::Detections(vec![cov]), Mode::Particle), "invalid_detection");
         assert_eq!(
-            code(Payload::Detections(vec![detection(1.0, 1.0, ""); 9]), Mode::Particle),
+            code(Payload::Detections(vec![cov]), Mode::Particle),
+            "invalid_detection"
+        );
+        assert_eq!(
+            code(
+                Payload::Detections(vec![detection(1.0, 1.0, ""); 9]),
+                Mode::Particle
+            ),
             "too_many_detections"
         );
         assert_eq!(
@@ -807,13 +846,22 @@ mod tests {
             height: 2,
             probability: vec![0.5; 7],
         };
-        assert_eq!(code(Payload::Occupancy(map.clone()), Mode::Occupancy), "invalid_map");
-        assert_eq!(code(Payload::Occupancy(map), Mode::Particle), "wrong_payload");
+        assert_eq!(
+            code(Payload::Occupancy(map.clone()), Mode::Occupancy),
+            "invalid_map"
+        );
+        assert_eq!(
+            code(Payload::Occupancy(map), Mode::Particle),
+            "wrong_payload"
+        );
         let png = CompressedImage {
             format: "png".into(),
             data: vec![1, 2, 3],
         };
-        assert_eq!(code(Payload::Image(png.clone()), Mode::Particle), "no_detector");
+        assert_eq!(
+            code(Payload::Image(png.clone()), Mode::Particle),
+            "no_detector"
+        );
         assert_eq!(code(Payload::Image(png), Mode::Occupancy), "invalid_image");
         let huge = RawImage {
             width: 1 << 16,
@@ -822,7 +870,10 @@ mod tests {
             step: 0,
             data: Vec::new(),
         };
-        assert_eq!(code(Payload::RawImage(huge), Mode::Occupancy), "image_too_large");
+        assert_eq!(
+            code(Payload::RawImage(huge), Mode::Occupancy),
+            "image_too_large"
+        );
     }
 
     #[test]
