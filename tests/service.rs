@@ -345,6 +345,24 @@ async fn sessions_can_be_refused_and_full_queues_reject() {
         .as_str()
         .unwrap()
         .contains("survival"));
+    let config = pb::SessionConfig {
+        id: "pb".into(),
+        mode: pb::Mode::Occupancy as i32,
+        config_json: r#"{"gap_px": -1}"#.into(),
+        seed: 1,
+    };
+    let (status, body) = post_raw(
+        &c,
+        &url(&s, "/v1/sessions"),
+        "application/protobuf",
+        config.encode_to_vec(),
+    )
+    .await;
+    assert_eq!(
+        (status, body["error"]["code"].as_str()),
+        (422, Some("invalid_config")),
+        "{body}"
+    );
     let (status, body) = post_json(&c, &url(&s, "/v1/sessions"), &json!({"id": "a/b"})).await;
     assert_eq!(
         (status, body["error"]["code"].as_str()),

@@ -225,7 +225,7 @@ async fn list_sessions(State(app): State<AppState>) -> Json<Vec<SessionInfo>> {
     Json(app.registry.list().iter().map(|s| s.info()).collect())
 }
 
-/// Create a session.
+/// Create a session (JSON, or a protobuf `tracker.v1.SessionConfig`).
 #[utoipa::path(post, path = "/v1/sessions", tag = "sessions", request_body = SessionSpec,
     responses(
         (status = 201, body = SessionInfo),
@@ -244,21 +244,32 @@ async fn create_session(
     let spec: SessionSpec = if bytes.iter().all(u8::is_ascii_whitespace) {
         SessionSpec::default()
     } else {
-        let kind = content_type(&parts.headers);
-        if !(kind.is_empty() || kind == encoding::JSON) {
-            return Err(ApiError::new(
-                StatusCode::UNSUPPORTED_MEDIA_TYPE,
-                "unsupported_media_type",
-                format!("sessions are created from application/json, got {kind}"),
-            ));
-        }
-        serde_json::from_slice(&bytes).map_err(|e| {
+        let malformed = |e: String| {
             ApiError::new(
                 StatusCode::BAD_REQUEST,
                 "malformed_body",
                 format!("session spec: {e}"),
             )
-        })?
+        };
+        match content_type(&parts.headers).as_str() {
+            "" | encoding::JSON => {
+                serde_json::from_slice(&bytes).map_err(|e| malformed(e.to_string()))?
+            }
+            encoding::PROTOBUF | "application/x-protobuf" => {
+                let config = pb::SessionConfig::decode(bytes.as_ref())
+                    .map_err(|e| malformed(e.to_string()))?;
+                SessionSpec::try_from(config).map_err(malformed)?
+            }
+            kind => {
+                return Err(ApiError::new(
+                    StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                    "unsupported_media_type",
+                    format!(
+                        "sessions are created from application/json or a protobuf SessionConfig, got {kind}"
+                    ),
+                ))
+            }
+        }
     };
     let registry = app.registry.clone();
     // Reading a calibration file is I/O: off the async runtime.

@@ -11,7 +11,7 @@ use thiserror::Error;
 
 use super::message::{
     BoundingBox2D, CompressedImage, Detection, Frame, Mode, OccupancyMap as MapMsg, Payload,
-    RawImage, Track, TrackUpdate, UncertaintyMap,
+    RawImage, SessionSpec, Track, TrackUpdate, UncertaintyMap,
 };
 use super::pb;
 use crate::core::geometry::{BoxCxcywh, BoxXywh};
@@ -605,6 +605,34 @@ impl From<&Frame> for pb::Frame {
             timestamp_ns: f.timestamp_ns,
             payload: Some(payload),
         }
+    }
+}
+
+impl TryFrom<pb::SessionConfig> for SessionSpec {
+    type Error = String;
+
+    /// `config_json` must be empty or a JSON object; mode 0 means the service's default.
+    fn try_from(c: pb::SessionConfig) -> Result<Self, String> {
+        let mode = match pb::Mode::try_from(c.mode) {
+            Ok(pb::Mode::Unspecified) => None,
+            Ok(pb::Mode::Particle) => Some(Mode::Particle),
+            Ok(pb::Mode::Occupancy) => Some(Mode::Occupancy),
+            Err(_) => return Err(format!("mode {} is not a Mode", c.mode)),
+        };
+        let config = if c.config_json.trim().is_empty() {
+            None
+        } else {
+            Some(
+                serde_json::from_str(&c.config_json)
+                    .map_err(|e| format!("config_json is not a JSON object: {e}"))?,
+            )
+        };
+        Ok(SessionSpec {
+            id: (!c.id.is_empty()).then_some(c.id),
+            mode,
+            seed: (c.seed != 0).then_some(c.seed),
+            config,
+        })
     }
 }
 
