@@ -84,7 +84,11 @@ COPY configs/ /etc/tracker/
 COPY deploy/config/service-container.toml /etc/tracker/service.toml
 COPY deploy/zenoh/client.json5 deploy/zenoh/tls-client.json5 deploy/zenoh/peer.json5 /etc/tracker/zenoh/
 
+# MALLOC_ARENA_MAX=2: with glibc's default (8 arenas a core) the blocking pool's threads
+# fragment the heap; measured with `tracker load` (64 sessions × 30 fps, 180 s) the resident
+# memory then creeps (+17 MiB from 45 s to 180 s) where with 2 arenas it stays flat (+2 MiB).
 ENV ORT_DYLIB_PATH=/opt/onnxruntime/lib/libonnxruntime.so.${ORT_VERSION} \
+    MALLOC_ARENA_MAX=2 \
     RUST_LOG=info
 
 # Numeric, so that orchestrators can check "not root" without reading /etc/passwd.

@@ -48,6 +48,10 @@ pub struct LoadArgs {
     pub http: String,
     #[arg(long, default_value = "default")]
     pub platform: String,
+    /// A Zenoh JSON5 config for the load client's own session (TLS certificates, ...), read
+    /// first; mode peer, --zenoh as the connect endpoint and multicast off go on top.
+    #[arg(long = "zenoh-config")]
+    pub zenoh_config: Option<PathBuf>,
     /// Start `tracker serve` on --http and --zenoh (with --config if given) and stop it after.
     #[arg(long)]
     pub spawn: bool,
@@ -245,8 +249,12 @@ async fn drive(args: &LoadArgs) -> Result<LoadReport> {
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
 
-    let mut config = zenoh::Config::default();
     let z = |e: zenoh::Error| anyhow::anyhow!("zenoh: {e}");
+    let mut config = match &args.zenoh_config {
+        Some(path) => zenoh::Config::from_file(path)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?,
+        None => zenoh::Config::default(),
+    };
     config.insert_json5("mode", "\"peer\"").map_err(z)?;
     config.insert_json5("listen/endpoints", "[]").map_err(z)?;
     config
