@@ -2,7 +2,8 @@
 # The test suite, as the README gives it and as CI runs it.
 #
 # 1. Sets up what the tests need that cargo does not bring: the reference metric tools
-#    (TrackEval, py-motmetrics) in their own venv, from PyPI (tools/setup_reference.sh).
+#    (TrackEval, py-motmetrics) in their own venv, from PyPI (tools/setup_reference.sh), and
+#    the ONNX Runtime library from the PyPI onnxruntime wheel (scripts/setup_onnxruntime.sh).
 # 2. Runs every test: unit, integration and doc tests, in debug.
 #
 # Tests that read the shared public datasets (../shared/data, or $TRACKER_SHARED_DATA) skip
@@ -12,6 +13,9 @@ cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
 TRACKER_REF_PYTHON=$(tools/setup_reference.sh | tail -n 1)
 export TRACKER_REF_PYTHON
+# ONNX Runtime for the detector tests: the library from the PyPI wheel, into .ort/.
+ORT_DYLIB_PATH=$(scripts/setup_onnxruntime.sh | tail -n 1)
+export ORT_DYLIB_PATH
 
 # cargo test hides a passing test's output, so say here, once, what will be skipped.
 shared_data=${TRACKER_SHARED_DATA:-../shared/data}

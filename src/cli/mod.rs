@@ -4,6 +4,7 @@
 //! here does the work itself.
 
 pub mod calibrate;
+pub mod detect;
 pub mod eval;
 pub mod load;
 pub mod replay;
@@ -42,6 +43,8 @@ pub enum Command {
     Calibrate(CalibrateArgs),
     /// Run a tracker over recorded sequences and write its tracks as MOT text.
     Replay(ReplayArgs),
+    /// Run one image through a detector (today: the occupancy network) and report or write its maps.
+    Detect(detect::DetectArgs),
     /// Run the tracking service (Zenoh and HTTP) until SIGINT or SIGTERM.
     Serve(serve::ServeArgs),
     /// Drive N sessions at R frames/s over Zenoh or HTTP; report rate, latency and accounting.
@@ -356,6 +359,10 @@ pub fn run(cli: Cli, stdout: &mut impl Write, stderr: &mut impl Write) -> Result
         Command::Synth { command } => synth::run(&command, stdout),
         Command::Serve(args) => serve::run(&args),
         Command::Healthcheck(args) => serve::healthcheck(&args, stdout),
+        Command::Detect(args) => {
+            let report = detect::run(&args)?;
+            emit(stdout, args.json, &report, report.table())
+        }
         Command::Load(args) => {
             let report = load::run(&args)?;
             emit(stdout, args.json, &report, report.table())

@@ -1,0 +1,94 @@
+//! Camera images → the networks' input: RGB, float 0..1, channels first, padded to a multiple
+//! of 8 pixels (the U-Net pools three times) by repeating the last row and column.
+
+use image::{DynamicImage, ImageReader, Limits};
+use std::io::Cursor;
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum ImageError {
+    #[error("image: {0}")]
+    Decode(String),
+    #[error("image of {width} × {height} pixels is larger than the limit of {limit}")]
+    TooLarge { width: u32, height: u32, limit: u64 },
+}
+
+/// An image ready for a network: `[3, padded_height, padded_width]`, row-major.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ImageTensor {
+    pub width: usize,
+    pub height: usize,
+    pub padded_width: usize,
+    pub padded_height: usize,
+    pub data: Vec<f32>,
+}
+
+/// Decodes PNG or JPEG bytes.
+pub fn decode(bytes: &[u8], max_pixels: u64) -> Result<ImageTensor, ImageError> {
+    let mut reader = ImageReader::new(Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| ImageError::Decode(e.to_string()))?;
+    let (width, height) = reader
+        .into_dimensions()
+        .map_err(|e| ImageError::Decode(e.to_string()))?;
+    if u64::from(width) * u64::from(height) > max_pixels {
+        return Err(ImageError::TooLarge {
+            width,
+            height,
+            limit: max_pixels,
+        });
+    }
+    reader = ImageReader::new(Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| ImageError::Decode(e.to_string()))?;
+    let mut limits = Limits::default();
+    limits.max_alloc = Some(max_pixels.saturating_mul(16));
+    reader.limits(limits);
+    let image = reader
+        .decode()
+        .map_err(|e| ImageError::Decode(e.to_string()))?;
+    Ok(from_image(&image))
+}
+
+/// From a decoded image.
+pub fn from_image(image: &DynamicImage) -> ImageTensor {
+    let rgb = image.to_rgb8();
+    let (width, height) = (rgb.width() as usize, rgb.height() as usize);
+    from_rgb8(width, height, rgb.as_raw())
+}
+
+/// From `width × height` interleaved RGB bytes.
+pub fn from_rgb8(width: usize, height: usize, rgb: &[u8]) -> ImageTensor {
+    let pad = |n: usize| n.div_ceil(8).max(1) * 8;
+    let (pw, ph) = (pad(width), pad(height));
+    let mut data = vec![0.0f32; 3 * pw * ph];
+    for y in 0..ph {
+        let sy = y.min(height.saturating_sub(1));
+        for x in 0..pw {
+            let sx = x.min(width.saturating_sub(1));
+            let i = 3 * (sy * width + sx);
+            for c in 0..3 {
+                data[c * pw * ph + y * pw + x] = f32::from(rgb[i + c]) / 255.0;
+            }
+        }
+    }
+    ImageTensor {
+        width,
+        height,
+        padded_width: pw,
+        padded_height: ph,
+        data,
+    }
+}
+
+impl ImageTensor {
+    /// The `width × height` top-left part of a padded single-channel output.
+    pub fn crop(&self, padded: &[f32]) -> Vec<f32> {
+        let mut out = Vec::with_capacity(self.width * self.height);
+        for y in 0..self.height {
+            let row = y * self.padded_width;
+            out.extend_from_slice(&padded[row..row + self.width]);
+        }
+        out
+    }
+}
