@@ -81,6 +81,8 @@ COPY --from=build /out/tracker /usr/local/bin/tracker
 # JSON5 files go to /etc/tracker/zenoh/ (the service config names them relative to itself).
 # /etc/tracker/tls/ is the mount point for certificates (deploy/README.md, "TLS").
 COPY configs/ /etc/tracker/
+# The shipped ONNX models (small, committed; see models/*/MODEL_CARD.md).
+COPY models/occupancy/ /usr/share/tracker/models/occupancy/
 COPY deploy/config/service-container.toml /etc/tracker/service.toml
 COPY deploy/zenoh/client.json5 deploy/zenoh/tls-client.json5 deploy/zenoh/peer.json5 /etc/tracker/zenoh/
 
@@ -89,6 +91,7 @@ COPY deploy/zenoh/client.json5 deploy/zenoh/tls-client.json5 deploy/zenoh/peer.j
 # memory then creeps (+17 MiB from 45 s to 180 s) where with 2 arenas it stays flat (+2 MiB).
 ENV ORT_DYLIB_PATH=/opt/onnxruntime/lib/libonnxruntime.so.${ORT_VERSION} \
     MALLOC_ARENA_MAX=2 \
+    TRACKER_MODELS=/usr/share/tracker/models \
     RUST_LOG=info
 
 # Numeric, so that orchestrators can check "not root" without reading /etc/passwd.

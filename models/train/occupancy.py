@@ -3,20 +3,23 @@
     python models/train/occupancy.py --out models/occupancy [--steps 600] [--seed 0]
 
 Network: a three-level U-Net (about 60k parameters) from an RGB image (0..1, any size that is a
-multiple of 8) to one occupancy logit per pixel. The one dropout layer sits after the last
+multiple of 16) to one occupancy logit per pixel, computed at half resolution and upsampled
+(nearest). The one dropout layer sits after the last
 upsampling stage, right before the 1 × 1 output convolution, as FINDINGS.md advises.
 
 Exports:
-- `occupancy_mc.onnx`: image [N, 3, H, W], mc_dropout (bool scalar) -> logit [N, 1, H, W].
-  Dropout is written as explicit random ops (RandomUniformLike, compare, Where on mc_dropout),
-  which ONNX Runtime's optimiser cannot delete; with mc_dropout false the graph is
-  deterministic. Monte-Carlo samples: a batch of N copies of the image.
+- `occupancy_mc.onnx`: image [1, 3, H, W], mc_dropout (bool scalar), samples (int64 [K], only
+  its length counts) -> logit [K, 1, H, W]. The backbone runs once; K dropout masks are drawn
+  over its features. Dropout is written as explicit random ops (RandomUniformLike, compare,
+  Where on mc_dropout), which ONNX Runtime's optimiser cannot delete; with mc_dropout false
+  the graph is deterministic.
 - `occupancy_vp.onnx`: image [1, 3, H, W] -> logit_mean, logit_var [1, 1, H, W]: sample-free
   variance propagation. Before the dropout everything is deterministic, so with features f,
   keep probability q and output weights w: mean = w·f + b and var = Σ_c w_c² f_c² (1 − q)/q,
   exact for independent Bernoulli masks (no approximation in this placement).
 
-Trained on `scenes.py` scenes with vehicles and pedestrians only (aircraft held out), BCE + Dice.
+Trained on `scenes.py` scenes with vehicles and pedestrians only (aircraft held out), BCE with
+label smoothing 0.05 (targets 0.05 / 0.95) + Dice.
 """
 
 import argparse
@@ -33,6 +36,7 @@ import torch.nn.functional as F
 import scenes
 
 P_DROP = 0.2
+LABEL_SMOOTHING = 0.05
 
 
 def block(cin, cout):
@@ -50,6 +54,10 @@ class UNet(nn.Module):
         self.head = nn.Conv2d(16, 1, 1)
 
     def features(self, x):
+        # The network works at half the image's resolution (a quarter of the cost); its
+        # logits are brought back to full size by nearest upsampling, which keeps variance
+        # propagation exact (each output pixel is one logit).
+        x = F.avg_pool2d(x, 2)
         a = self.e1(x)
         b = self.e2(F.max_pool2d(a, 2))
         c = self.e3(F.max_pool2d(b, 2))
@@ -59,21 +67,27 @@ class UNet(nn.Module):
         return self.d1(torch.cat([u, a], 1))
 
     def forward(self, x):
-        return self.head(F.dropout(self.features(x), P_DROP, self.training))
+        return up(self.head(F.dropout(self.features(x), P_DROP, self.training)))
+
+
+def up(t):
+    return F.interpolate(t, scale_factor=2.0, mode="nearest")
 
 
 class McGraph(nn.Module):
-    """Dropout as explicit random ops, switched by a bool input."""
+    """Dropout as explicit random ops, switched by a bool input; the backbone runs once and K
+    dropout masks (K = the length of the `samples` input) go over its features."""
 
     def __init__(self, net):
         super().__init__()
         self.net = net
 
-    def forward(self, image, mc_dropout):
+    def forward(self, image, mc_dropout, samples):
         f = self.net.features(image)
+        f = f.expand(samples.shape[0], -1, -1, -1)
         keep = (torch.rand_like(f) >= P_DROP).to(f.dtype) / (1.0 - P_DROP)
         f = torch.where(mc_dropout, f * keep, f)
-        return self.net.head(f)
+        return up(self.net.head(f))
 
 
 class VpGraph(nn.Module):
@@ -86,7 +100,7 @@ class VpGraph(nn.Module):
         w = self.net.head.weight  # [1, C, 1, 1]
         mean = self.net.head(f)
         var = F.conv2d(f * f, w * w) * (P_DROP / (1.0 - P_DROP))
-        return mean, var
+        return up(mean), up(var)
 
 
 def batch(rng, n, w, h):
@@ -119,7 +133,11 @@ def main():
         logits = net(x)
         p = torch.sigmoid(logits)
         dice = 1 - (2 * (p * y).sum() + 1) / (p.sum() + y.sum() + 1)
-        loss = F.binary_cross_entropy_with_logits(logits, y) + dice
+        # Smoothed targets keep the logits near ±3 instead of saturating at ±20 and beyond:
+        # p stays a usable probability, so u and probability-space variance carry information
+        # everywhere (with saturated logits they vanish to 0 away from object edges).
+        soft = y * (1 - 2 * LABEL_SMOOTHING) + LABEL_SMOOTHING
+        loss = F.binary_cross_entropy_with_logits(logits, soft) + dice
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -137,10 +155,12 @@ def main():
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     dummy = torch.zeros(1, 3, 240, 320)
-    axes = {"image": {0: "n", 2: "height", 3: "width"}, "logit": {0: "n", 2: "height", 3: "width"}}
+    axes = {"image": {2: "height", 3: "width"}, "samples": {0: "k"},
+            "logit": {0: "k", 2: "height", 3: "width"}}
     torch.onnx.export(
-        McGraph(net), (dummy, torch.tensor(False)), out / "occupancy_mc.onnx",
-        input_names=["image", "mc_dropout"], output_names=["logit"],
+        McGraph(net), (dummy, torch.tensor(False), torch.zeros(4, dtype=torch.int64)),
+        out / "occupancy_mc.onnx",
+        input_names=["image", "mc_dropout", "samples"], output_names=["logit"],
         dynamic_axes=axes, opset_version=17, dynamo=False,
     )
     torch.onnx.export(
@@ -160,6 +180,7 @@ def main():
         "train_seconds": round(time.time() - started, 1),
         "validation_iou_320x240": round(val_iou, 4),
         "p_drop": P_DROP,
+        "label_smoothing": LABEL_SMOOTHING,
         "torch": torch.__version__,
         "sha256": {
             name: hashlib.sha256((out / name).read_bytes()).hexdigest()

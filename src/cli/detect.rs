@@ -36,6 +36,7 @@ pub struct DetectArgs {
 #[derive(Debug, Serialize)]
 pub struct McReport {
     pub samples: usize,
+    /// One run of min(samples, 100) draws, ms.
     pub ms: f64,
     /// Correlation of log probability-space variance, MC vs propagation, over pixels.
     pub agreement: f64,
@@ -70,7 +71,7 @@ impl DetectReport {
         );
         if let Some(mc) = &self.monte_carlo {
             out.push_str(&format!(
-                "Monte-Carlo: {} samples in {:.1} ms; agreement with propagation r = {:.3}\n",
+                "Monte-Carlo: {} draws ({:.1} ms per run of up to 100); agreement with propagation r = {:.3}\n",
                 mc.samples, mc.ms, mc.agreement
             ));
         }
@@ -110,11 +111,13 @@ pub fn run(args: &DetectArgs) -> Result<DetectReport> {
     let monte_carlo = match args.samples {
         Some(k) => {
             let started = Instant::now();
-            let samples = net.monte_carlo(&tensor, k, true)?;
+            net.monte_carlo(&tensor, k.min(100), true)?;
+            let ms = started.elapsed().as_secs_f64() * 1e3;
+            let moments = net.monte_carlo_moments(&tensor, k, 100)?;
             Some(McReport {
                 samples: k,
-                ms: started.elapsed().as_secs_f64() * 1e3,
-                agreement: occupancy::agreement(&propagated, &samples),
+                ms,
+                agreement: occupancy::agreement(&propagated, &moments),
             })
         }
         None => None,

@@ -1,5 +1,6 @@
 //! Camera images → the networks' input: RGB, float 0..1, channels first, padded to a multiple
-//! of 8 pixels (the U-Net pools three times) by repeating the last row and column.
+//! of 16 pixels (the U-Net halves the image, then pools three times) by repeating the last row
+//! and column.
 
 use image::{DynamicImage, ImageReader, Limits};
 use std::io::Cursor;
@@ -12,6 +13,9 @@ pub enum ImageError {
     #[error("image of {width} × {height} pixels is larger than the limit of {limit}")]
     TooLarge { width: u32, height: u32, limit: u64 },
 }
+
+/// Padded sides are multiples of this.
+pub const MULTIPLE: usize = 16;
 
 /// An image ready for a network: `[3, padded_height, padded_width]`, row-major.
 #[derive(Clone, Debug, PartialEq)]
@@ -59,7 +63,7 @@ pub fn from_image(image: &DynamicImage) -> ImageTensor {
 
 /// From `width × height` interleaved RGB bytes.
 pub fn from_rgb8(width: usize, height: usize, rgb: &[u8]) -> ImageTensor {
-    let pad = |n: usize| n.div_ceil(8).max(1) * 8;
+    let pad = |n: usize| n.div_ceil(MULTIPLE).max(1) * MULTIPLE;
     let (pw, ph) = (pad(width), pad(height));
     let mut data = vec![0.0f32; 3 * pw * ph];
     for y in 0..ph {

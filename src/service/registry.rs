@@ -13,7 +13,7 @@
 
 use std::collections::{BTreeMap, VecDeque};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex, MutexGuard, RwLock};
+use std::sync::{Arc, Mutex, MutexGuard, OnceLock, RwLock};
 use std::time::{Duration, Instant};
 
 use thiserror::Error;
@@ -22,7 +22,8 @@ use tokio::sync::{broadcast, oneshot};
 use super::config::{valid_name, QueuePolicy, ServiceSettings};
 use super::metrics::{Gauges, Metrics, Transport};
 use super::session::{settings_from_json, SessionTrackers, SettingsError, TrackerSettings};
-use crate::wire::convert::{self, FrameError};
+use crate::inference::occupancy::OccupancyNet;
+use crate::wire::convert::{self, FrameContent, FrameError};
 use crate::wire::message::{Frame, Mode, SessionInfo, SessionSpec, TrackUpdate, UncertaintyMap};
 
 /// Why a session cannot be created or a frame cannot be taken. Each has a stable code.
@@ -223,6 +224,7 @@ pub struct Registry {
     runtime: tokio::runtime::Handle,
     draining: AtomicBool,
     next_id: AtomicU64,
+    detectors: Arc<Detectors>,
 }
 
 impl Registry {
@@ -236,6 +238,7 @@ impl Registry {
             runtime: tokio::runtime::Handle::current(),
             draining: AtomicBool::new(false),
             next_id: AtomicU64::new(1),
+            detectors: Arc::default(),
         }
     }
 
@@ -491,9 +494,10 @@ impl Registry {
         let sequence = q.last_sequence.unwrap_or_default();
         if !q.worker_running {
             q.worker_running = true;
-            let (worker_session, metrics) = (session.clone(), self.metrics.clone());
+            let (worker_session, metrics, detectors) =
+                (session.clone(), self.metrics.clone(), self.detectors.clone());
             self.runtime
-                .spawn_blocking(move || drain(&worker_session, &metrics));
+                .spawn_blocking(move || drain(&worker_session, &metrics, &detectors));
         }
         drop(q);
         Ok(Submitted {
@@ -505,8 +509,45 @@ impl Registry {
     }
 }
 
+/// The detectors sessions share, loaded on first use (a service without camera input never
+/// loads ONNX Runtime).
+#[derive(Default)]
+pub struct Detectors {
+    occupancy: OnceLock<Result<Arc<OccupancyNet>, String>>,
+}
+
+impl Detectors {
+    /// A camera frame → the occupancy network's probability map.
+    fn occupancy_map(
+        &self,
+        width: usize,
+        height: usize,
+        rgb: &[u8],
+    ) -> Result<crate::core::occupancy::map::OccupancyMap, String> {
+        let net = self
+            .occupancy
+            .get_or_init(|| OccupancyNet::shipped().map(Arc::new).map_err(|e| e.to_string()))
+            .clone()?;
+        let tensor = crate::inference::image::from_rgb8(width, height, rgb);
+        net.propagate(&tensor)
+            .and_then(|p| Ok(p.probability_map()?))
+            .map_err(|e| e.to_string())
+    }
+}
+
+/// Camera frames go through the detector: the frame as the trackers take it.
+fn prepare(input: convert::FrameInput, detectors: &Detectors) -> Result<convert::FrameInput, String> {
+    match input.content {
+        FrameContent::Camera { width, height, rgb } => Ok(convert::FrameInput {
+            content: FrameContent::Occupancy(detectors.occupancy_map(width, height, &rgb)?),
+            ..input
+        }),
+        _ => Ok(input),
+    }
+}
+
 /// A session's worker: processes its queue in order until it is empty.
-fn drain(session: &Session, metrics: &Metrics) {
+fn drain(session: &Session, metrics: &Metrics, detectors: &Detectors) {
     loop {
         let pending = {
             let mut q = lock(&session.queue);
@@ -519,6 +560,30 @@ fn drain(session: &Session, metrics: &Metrics) {
             }
         };
         let started = Instant::now();
+        let Pending {
+            input,
+            transport,
+            received_at,
+            reply,
+        } = pending;
+        let input = match prepare(input, detectors) {
+            Ok(input) => input,
+            Err(message) => {
+                tracing::warn!(session = %session.id, "camera frame dropped: {message}");
+                metrics.dropped(transport, "no_detector");
+                session.dropped.fetch_add(1, Ordering::Relaxed);
+                if let Some(reply) = reply {
+                    let _ = reply.send(Err(ServiceError::Step(message, "no_detector")));
+                }
+                continue;
+            }
+        };
+        let pending = Pending {
+            input,
+            transport,
+            received_at,
+            reply,
+        };
         let result = lock(&session.trackers).step(&pending.input);
         let outcome = match result {
             Ok(out) => {

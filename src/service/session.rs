@@ -138,6 +138,8 @@ pub enum StepError {
     },
     #[error("tracker refused the frame: {0}")]
     Input(#[from] InputError),
+    #[error("a camera frame reached the tracker without going through a detector")]
+    Unprepared,
 }
 
 impl StepError {
@@ -146,6 +148,7 @@ impl StepError {
             StepError::TooManyClasses { .. } => "too_many_classes",
             StepError::MapSize { .. } => "map_size_changed",
             StepError::Input(_) => "invalid_detection",
+            StepError::Unprepared => "no_detector",
         }
     }
 }
@@ -242,7 +245,7 @@ impl SessionTrackers {
                 let classes: Vec<&String> = match &frame.content {
                     FrameContent::Boxes(b) => b.keys().collect(),
                     FrameContent::Samples(s) => s.keys().collect(),
-                    FrameContent::Occupancy(_) => Vec::new(),
+                    FrameContent::Occupancy(_) | FrameContent::Camera { .. } => Vec::new(),
                 };
                 let new: Vec<&String> = classes
                     .into_iter()
@@ -288,7 +291,9 @@ impl SessionTrackers {
                         FrameContent::Samples(s) => {
                             Frame::Samples(s.get(&f.class).unwrap_or(&no_passes))
                         }
-                        FrameContent::Occupancy(_) => unreachable!("matched above"),
+                        FrameContent::Occupancy(_) | FrameContent::Camera { .. } => {
+                            unreachable!("matched above")
+                        }
                     };
                     for t in f.tracker.step(dt_s, input, &mut f.rng, ids)? {
                         update
@@ -324,7 +329,9 @@ impl SessionTrackers {
                     u8: map.uncertainty_u8(),
                 });
             }
-            _ => unreachable!("frames are converted for the session's own mode"),
+            // Frames are converted for the session's own mode, and camera frames become maps
+            // (the worker runs the network) before they get here.
+            _ => return Err(StepError::Unprepared),
         }
         self.last_timestamp_ns = Some(frame.timestamp_ns);
         Ok(StepOutput {

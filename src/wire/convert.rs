@@ -73,6 +73,8 @@ pub enum FrameError {
     InvalidRawImage(String),
     #[error("image: {0}")]
     InvalidImage(#[from] DecodeError),
+    #[error("camera image: {0}")]
+    InvalidCamera(String),
     #[error("occupancy map: {0}")]
     InvalidMap(#[from] MapError),
 }
@@ -93,7 +95,7 @@ impl FrameError {
             FrameError::ImageTooLarge { .. } => "image_too_large",
             FrameError::UnsupportedImage(_) => "unsupported_image",
             FrameError::InvalidRawImage(_) => "invalid_image",
-            FrameError::InvalidImage(_) => "invalid_image",
+            FrameError::InvalidImage(_) | FrameError::InvalidCamera(_) => "invalid_image",
             FrameError::InvalidMap(_) => "invalid_map",
         }
     }
@@ -107,6 +109,13 @@ pub enum FrameContent {
     /// K passes, by class: every class gets all K passes (empty where it had no box).
     Samples(BTreeMap<String, Vec<Vec<CoreDetection>>>),
     Occupancy(OccupancyMap),
+    /// A camera frame, decoded to `width × height` interleaved RGB: an occupancy session runs
+    /// its occupancy network on it.
+    Camera {
+        width: usize,
+        height: usize,
+        rgb: Vec<u8>,
+    },
 }
 
 /// A validated frame.
@@ -191,7 +200,14 @@ pub fn frame_input(
             FrameContent::Occupancy(occupancy_map(map, limits)?)
         }
         (Mode::Occupancy, Payload::Image(image)) => {
-            FrameContent::Occupancy(png_map(&image, limits)?)
+            image_content(&image, limits)?
+        }
+        (Mode::Occupancy, Payload::RawImage(raw)) if raw.encoding == "rgb8" => {
+            FrameContent::Camera {
+                width: raw.width as usize,
+                height: raw.height as usize,
+                rgb: raw_rgb(&raw, limits)?,
+            }
         }
         (Mode::Occupancy, Payload::RawImage(raw)) => {
             FrameContent::Occupancy(raw_map(&raw, limits)?)
@@ -334,18 +350,62 @@ fn occupancy_map(map: MapMsg, limits: &FrameLimits) -> Result<OccupancyMap, Fram
     )?)
 }
 
-fn png_map(image: &CompressedImage, limits: &FrameLimits) -> Result<OccupancyMap, FrameError> {
-    if !image.format.eq_ignore_ascii_case("png") {
+/// An encoded image for an occupancy session: a grayscale PNG is a probability map (value /
+/// max); a colour PNG or a JPEG is a camera frame for the occupancy network.
+fn image_content(image: &CompressedImage, limits: &FrameLimits) -> Result<FrameContent, FrameError> {
+    let png = image.format.eq_ignore_ascii_case("png");
+    if !png && !image.format.eq_ignore_ascii_case("jpeg") && !image.format.eq_ignore_ascii_case("jpg") {
         return Err(FrameError::UnsupportedImage(image.format.clone()));
     }
-    // The PNG header (signature, IHDR length and type, then width and height, big-endian):
-    // refuse a hostile size before the decoder allocates anything.
-    if let Some(size) = image.data.get(16..24) {
-        let width = u32::from_be_bytes([size[0], size[1], size[2], size[3]]);
-        let height = u32::from_be_bytes([size[4], size[5], size[6], size[7]]);
-        check_pixels(u64::from(width), u64::from(height), limits)?;
+    if png {
+        // The PNG header (signature, IHDR length and type, then width and height, big-endian,
+        // bit depth, colour type): refuse a hostile size before the decoder allocates anything.
+        if let Some(size) = image.data.get(16..24) {
+            let width = u32::from_be_bytes([size[0], size[1], size[2], size[3]]);
+            let height = u32::from_be_bytes([size[4], size[5], size[6], size[7]]);
+            check_pixels(u64::from(width), u64::from(height), limits)?;
+        }
+        // Colour type 0: grayscale, no alpha.
+        if image.data.get(25) == Some(&0) || image.data.len() < 26 {
+            return Ok(FrameContent::Occupancy(occupancy::decode_png(&image.data)?));
+        }
     }
-    Ok(occupancy::decode_png(&image.data)?)
+    let reader = ::image::ImageReader::new(std::io::Cursor::new(&image.data))
+        .with_guessed_format()
+        .map_err(|e| FrameError::InvalidCamera(e.to_string()))?;
+    let (width, height) = reader
+        .into_dimensions()
+        .map_err(|e| FrameError::InvalidCamera(e.to_string()))?;
+    check_pixels(u64::from(width), u64::from(height), limits)?;
+    let decoded = ::image::load_from_memory(&image.data)
+        .map_err(|e| FrameError::InvalidCamera(e.to_string()))?
+        .to_rgb8();
+    Ok(FrameContent::Camera {
+        width: width as usize,
+        height: height as usize,
+        rgb: decoded.into_raw(),
+    })
+}
+
+/// An `rgb8` raw image's pixels, rows packed.
+fn raw_rgb(raw: &RawImage, limits: &FrameLimits) -> Result<Vec<u8>, FrameError> {
+    check_pixels(u64::from(raw.width), u64::from(raw.height), limits)?;
+    let (width, height) = (raw.width as usize, raw.height as usize);
+    if width == 0 || height == 0 {
+        return Err(FrameError::InvalidRawImage("an image needs at least one pixel".into()));
+    }
+    let row = width * 3;
+    let step = if raw.step == 0 { row } else { raw.step as usize };
+    let needed = step * (height - 1) + row;
+    if step < row || raw.data.len() < needed {
+        return Err(FrameError::InvalidRawImage(format!(
+            "{width} × {height} rgb8 with step {step} needs {needed} bytes, got {}",
+            raw.data.len()
+        )));
+    }
+    Ok((0..height)
+        .flat_map(|y| raw.data[y * step..y * step + row].iter().copied())
+        .collect())
 }
 
 fn raw_map(raw: &RawImage, limits: &FrameLimits) -> Result<OccupancyMap, FrameError> {
@@ -357,7 +417,7 @@ fn raw_map(raw: &RawImage, limits: &FrameLimits) -> Result<OccupancyMap, FrameEr
         "32FC1" => 4,
         other => {
             return Err(FrameError::InvalidRawImage(format!(
-                "encoding must be mono8, mono16 or 32FC1, got \"{other}\""
+                "encoding must be mono8, mono16, 32FC1 (maps) or rgb8 (a camera frame), got \"{other}\""
             )))
         }
     };
