@@ -42,7 +42,10 @@ fn shapes_and_monte_carlo_on_and_off() {
         .zip(&p.logit_mean)
         .map(|(a, b)| (a - b).abs())
         .fold(0.0f32, f32::max);
-    assert!(max_gap < 1e-3, "MC-off logits vs propagated mean: {max_gap}");
+    assert!(
+        max_gap < 1e-3,
+        "MC-off logits vs propagated mean: {max_gap}"
+    );
     // MC on: every sample differs (dropout is not optimised away).
     let on = net.monte_carlo(&image, 3, true).unwrap();
     assert_ne!(on[0], on[1]);
@@ -58,9 +61,12 @@ fn variance_propagation_agrees_with_monte_carlo() {
     let mc = net.monte_carlo_moments(&image, 1500, 100).unwrap();
     // Logit variance is exact by construction (dropout sits right before the linear head):
     // MC matches it on average and pixel by pixel.
-    let ratio = mc.logit_var.iter().sum::<f64>()
-        / p.logit_var.iter().map(|&v| f64::from(v)).sum::<f64>();
-    assert!((ratio - 1.0).abs() < 0.02, "MC / propagated logit variance {ratio}");
+    let ratio =
+        mc.logit_var.iter().sum::<f64>() / p.logit_var.iter().map(|&v| f64::from(v)).sum::<f64>();
+    assert!(
+        (ratio - 1.0).abs() < 0.02,
+        "MC / propagated logit variance {ratio}"
+    );
     let log = |v: f64| (v + 1e-12).ln();
     let a: Vec<f64> = mc.logit_var.iter().map(|&v| log(v)).collect();
     let b: Vec<f64> = p.logit_var.iter().map(|&v| log(f64::from(v))).collect();
@@ -91,7 +97,10 @@ fn a_missing_runtime_or_model_is_a_clear_error() {
         .unwrap();
     assert!(!out.status.success());
     let err = common::stderr(&out);
-    assert!(err.contains("setup_onnxruntime.sh") && err.contains("/nonexistent"), "{err}");
+    assert!(
+        err.contains("setup_onnxruntime.sh") && err.contains("/nonexistent"),
+        "{err}"
+    );
     let dir = tempfile::tempdir().unwrap();
     let out = common::run(&[
         "detect",
@@ -101,7 +110,11 @@ fn a_missing_runtime_or_model_is_a_clear_error() {
         testdata("scene_1.png").to_str().unwrap(),
     ]);
     assert!(!out.status.success());
-    assert!(common::stderr(&out).contains("occupancy_vp.onnx"), "{}", common::stderr(&out));
+    assert!(
+        common::stderr(&out).contains("occupancy_vp.onnx"),
+        "{}",
+        common::stderr(&out)
+    );
 }
 
 #[test]
@@ -125,7 +138,10 @@ fn detect_writes_maps_and_reports_agreement() {
     assert_eq!(report["width"], 320);
     let occupied = report["occupied_fraction"].as_f64().unwrap();
     assert!(occupied > 0.005 && occupied < 0.5, "{report}");
-    assert!(report["monte_carlo"]["agreement"].as_f64().unwrap() > 0.7, "{report}");
+    assert!(
+        report["monte_carlo"]["agreement"].as_f64().unwrap() > 0.7,
+        "{report}"
+    );
     let map = tracker::formats::occupancy::read_png(&u).unwrap();
     assert_eq!((map.width(), map.height()), (320, 240));
 }

@@ -839,24 +839,51 @@ async fn a_session_publishes_what_replay_writes() {
 async fn camera_frames_run_through_the_occupancy_network() {
     let (s, _) = start("").await;
     let c = reqwest::Client::new();
-    let (status, body) = post_json(&c, &url(&s, "/v1/sessions"), &json!({"id": "cam", "mode": "occupancy"})).await;
+    let (status, body) = post_json(
+        &c,
+        &url(&s, "/v1/sessions"),
+        &json!({"id": "cam", "mode": "occupancy"}),
+    )
+    .await;
     assert_eq!(status, 201, "{body}");
-    let png = std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("models/testdata/scene_1.png")).unwrap();
+    let png =
+        std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("models/testdata/scene_1.png"))
+            .unwrap();
     for k in 1..=3u64 {
-        let u = url(&s, &format!("/v1/sessions/cam/frames?wait=true&sequence={k}&timestamp_ns={}", k * 100_000_000));
+        let u = url(
+            &s,
+            &format!(
+                "/v1/sessions/cam/frames?wait=true&sequence={k}&timestamp_ns={}",
+                k * 100_000_000
+            ),
+        );
         let (status, body) = post_raw(&c, &u, "image/png", png.clone()).await;
         assert_eq!(status, 200, "{body}");
         assert_eq!(body["mode"], "occupancy");
     }
-    let r = t(c.get(url(&s, "/v1/sessions/cam/uncertainty.png")).send()).await.unwrap();
+    let r = t(c.get(url(&s, "/v1/sessions/cam/uncertainty.png")).send())
+        .await
+        .unwrap();
     let map = image::load_from_memory(&t(r.bytes()).await.unwrap()).unwrap();
     assert_eq!((map.width(), map.height()), (320, 240));
     // The scene's vehicles become tracks.
-    let tracks: Value = t(t(c.get(url(&s, "/v1/sessions/cam/tracks")).send()).await.unwrap().json()).await.unwrap();
+    let tracks: Value = t(t(c.get(url(&s, "/v1/sessions/cam/tracks")).send())
+        .await
+        .unwrap()
+        .json())
+    .await
+    .unwrap();
     assert!(!tracks["tracks"].as_array().unwrap().is_empty(), "{tracks}");
     // A broken JPEG is refused on arrival.
-    let u = url(&s, "/v1/sessions/cam/frames?sequence=9&timestamp_ns=900000000");
+    let u = url(
+        &s,
+        "/v1/sessions/cam/frames?sequence=9&timestamp_ns=900000000",
+    );
     let (status, body) = post_raw(&c, &u, "image/jpeg", vec![0xff, 0xd8, 0xff, 0x00]).await;
-    assert_eq!((status, body["error"]["code"].as_str()), (422, Some("invalid_image")), "{body}");
+    assert_eq!(
+        (status, body["error"]["code"].as_str()),
+        (422, Some("invalid_image")),
+        "{body}"
+    );
     assert!(t(s.shutdown()).await);
 }

@@ -75,7 +75,10 @@ impl DetectReport {
                 mc.samples, mc.ms, mc.agreement
             ));
         }
-        for (what, path) in [("uncertainty", &self.uncertainty), ("probability", &self.probability)] {
+        for (what, path) in [
+            ("uncertainty", &self.uncertainty),
+            ("probability", &self.probability),
+        ] {
             if let Some(p) = path {
                 out.push_str(&format!("{what} map: {}\n", p.display()));
             }
@@ -88,7 +91,10 @@ pub fn run(args: &DetectArgs) -> Result<DetectReport> {
     let dir = match args.model.as_str() {
         "occupancy" => occupancy::models_dir().join("occupancy"),
         "synthetic" | "centernet-coco" => {
-            bail!("--model {}: the box detectors are not built yet (issue #5)", args.model)
+            bail!(
+                "--model {}: the box detectors are not built yet (issue #5)",
+                args.model
+            )
         }
         other => PathBuf::from(other),
     };
@@ -96,10 +102,10 @@ pub fn run(args: &DetectArgs) -> Result<DetectReport> {
         bail!("--samples must be at least 1");
     }
     let net = OccupancyNet::load(&dir)?;
-    let bytes = std::fs::read(&args.image)
-        .with_context(|| format!("reading {}", args.image.display()))?;
-    let tensor = image::decode(&bytes, 1 << 26)
-        .with_context(|| format!("{}", args.image.display()))?;
+    let bytes =
+        std::fs::read(&args.image).with_context(|| format!("reading {}", args.image.display()))?;
+    let tensor =
+        image::decode(&bytes, 1 << 26).with_context(|| format!("{}", args.image.display()))?;
     // The first run pays for allocation and planning; time the second.
     net.propagate(&tensor)?;
     let started = Instant::now();
@@ -126,7 +132,10 @@ pub fn run(args: &DetectArgs) -> Result<DetectReport> {
         std::fs::write(path, png).with_context(|| format!("writing {}", path.display()))
     };
     if let Some(p) = &args.uncertainty {
-        write(p, map_files::encode_uncertainty_png(map.width(), map.height(), &u))?;
+        write(
+            p,
+            map_files::encode_uncertainty_png(map.width(), map.height(), &u),
+        )?;
     }
     if let Some(p) = &args.probability {
         write(p, map_files::encode_probability_png(&map))?;

@@ -173,7 +173,11 @@ impl OccupancyNet {
         check_contract(
             &mc,
             &mc_path,
-            &[("image", Float32, 4), ("mc_dropout", Bool, 0), ("samples", Int64, 1)],
+            &[
+                ("image", Float32, 4),
+                ("mc_dropout", Bool, 0),
+                ("samples", Int64, 1),
+            ],
             &[("logit", Float32, 4)],
         )?;
         Ok(OccupancyNet {

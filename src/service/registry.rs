@@ -494,8 +494,11 @@ impl Registry {
         let sequence = q.last_sequence.unwrap_or_default();
         if !q.worker_running {
             q.worker_running = true;
-            let (worker_session, metrics, detectors) =
-                (session.clone(), self.metrics.clone(), self.detectors.clone());
+            let (worker_session, metrics, detectors) = (
+                session.clone(),
+                self.metrics.clone(),
+                self.detectors.clone(),
+            );
             self.runtime
                 .spawn_blocking(move || drain(&worker_session, &metrics, &detectors));
         }
@@ -526,7 +529,11 @@ impl Detectors {
     ) -> Result<crate::core::occupancy::map::OccupancyMap, String> {
         let net = self
             .occupancy
-            .get_or_init(|| OccupancyNet::shipped().map(Arc::new).map_err(|e| e.to_string()))
+            .get_or_init(|| {
+                OccupancyNet::shipped()
+                    .map(Arc::new)
+                    .map_err(|e| e.to_string())
+            })
             .clone()?;
         let tensor = crate::inference::image::from_rgb8(width, height, rgb);
         net.propagate(&tensor)
@@ -536,7 +543,10 @@ impl Detectors {
 }
 
 /// Camera frames go through the detector: the frame as the trackers take it.
-fn prepare(input: convert::FrameInput, detectors: &Detectors) -> Result<convert::FrameInput, String> {
+fn prepare(
+    input: convert::FrameInput,
+    detectors: &Detectors,
+) -> Result<convert::FrameInput, String> {
     match input.content {
         FrameContent::Camera { width, height, rgb } => Ok(convert::FrameInput {
             content: FrameContent::Occupancy(detectors.occupancy_map(width, height, &rgb)?),

@@ -199,9 +199,7 @@ pub fn frame_input(
         (Mode::Occupancy, Payload::Occupancy(map)) => {
             FrameContent::Occupancy(occupancy_map(map, limits)?)
         }
-        (Mode::Occupancy, Payload::Image(image)) => {
-            image_content(&image, limits)?
-        }
+        (Mode::Occupancy, Payload::Image(image)) => image_content(&image, limits)?,
         (Mode::Occupancy, Payload::RawImage(raw)) if raw.encoding == "rgb8" => {
             FrameContent::Camera {
                 width: raw.width as usize,
@@ -352,9 +350,15 @@ fn occupancy_map(map: MapMsg, limits: &FrameLimits) -> Result<OccupancyMap, Fram
 
 /// An encoded image for an occupancy session: a grayscale PNG is a probability map (value /
 /// max); a colour PNG or a JPEG is a camera frame for the occupancy network.
-fn image_content(image: &CompressedImage, limits: &FrameLimits) -> Result<FrameContent, FrameError> {
+fn image_content(
+    image: &CompressedImage,
+    limits: &FrameLimits,
+) -> Result<FrameContent, FrameError> {
     let png = image.format.eq_ignore_ascii_case("png");
-    if !png && !image.format.eq_ignore_ascii_case("jpeg") && !image.format.eq_ignore_ascii_case("jpg") {
+    if !png
+        && !image.format.eq_ignore_ascii_case("jpeg")
+        && !image.format.eq_ignore_ascii_case("jpg")
+    {
         return Err(FrameError::UnsupportedImage(image.format.clone()));
     }
     if png {
@@ -392,10 +396,16 @@ fn raw_rgb(raw: &RawImage, limits: &FrameLimits) -> Result<Vec<u8>, FrameError> 
     check_pixels(u64::from(raw.width), u64::from(raw.height), limits)?;
     let (width, height) = (raw.width as usize, raw.height as usize);
     if width == 0 || height == 0 {
-        return Err(FrameError::InvalidRawImage("an image needs at least one pixel".into()));
+        return Err(FrameError::InvalidRawImage(
+            "an image needs at least one pixel".into(),
+        ));
     }
     let row = width * 3;
-    let step = if raw.step == 0 { row } else { raw.step as usize };
+    let step = if raw.step == 0 {
+        row
+    } else {
+        raw.step as usize
+    };
     let needed = step * (height - 1) + row;
     if step < row || raw.data.len() < needed {
         return Err(FrameError::InvalidRawImage(format!(
