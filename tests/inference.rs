@@ -145,3 +145,50 @@ fn detect_writes_maps_and_reports_agreement() {
     let map = tracker::formats::occupancy::read_png(&u).unwrap();
     assert_eq!((map.width(), map.height()), (320, 240));
 }
+
+#[test]
+fn replay_runs_camera_sequences_through_the_network_deterministically() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = dir.path().join("cams/road");
+    std::fs::create_dir_all(&seq).unwrap();
+    for k in 0..4 {
+        std::fs::copy(testdata("scene_1.png"), seq.join(format!("{k:06}.png"))).unwrap();
+    }
+    let run = |out: &str| {
+        let out = dir.path().join(out);
+        let o = common::run(&[
+            "replay",
+            "--input",
+            dir.path().join("cams").to_str().unwrap(),
+            "--format",
+            "images",
+            "--tracker",
+            "occupancy",
+            "--output",
+            out.to_str().unwrap(),
+            "--json",
+        ]);
+        assert!(o.status.success(), "{}", common::stderr(&o));
+        std::fs::read_to_string(out.join("road.txt")).unwrap()
+    };
+    let first = run("a");
+    assert!(!first.is_empty(), "the scene's objects become tracks");
+    assert_eq!(first, run("b"));
+    let o = common::run(&[
+        "replay",
+        "--input",
+        dir.path().join("cams").to_str().unwrap(),
+        "--format",
+        "images",
+        "--tracker",
+        "particle",
+        "--output",
+        dir.path().join("c").to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        common::stderr(&o).contains("box detector"),
+        "{}",
+        common::stderr(&o)
+    );
+}

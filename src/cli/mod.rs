@@ -62,6 +62,8 @@ pub enum Command {
 pub enum ReplayFormatArg {
     /// Folders of occupancy maps (8/16-bit grayscale PNG named by frame index).
     Occupancy,
+    /// Folders of camera images (PNG named by frame index), through the occupancy network.
+    Images,
     /// MOTChallenge detections (`det.txt`, or a folder of `<seq>/det/det.txt` or `<seq>.txt`).
     Mot,
     /// KITTI PointRCNN detection CSVs (a file or a folder of `<seq>.txt`).
@@ -307,12 +309,13 @@ pub fn run(cli: Cli, stdout: &mut impl Write, stderr: &mut impl Write) -> Result
             use std::io::IsTerminal;
             let progress = std::io::stderr().is_terminal();
             let report = match (args.format, args.tracker) {
-                (ReplayFormatArg::Occupancy, TrackerArg::Occupancy) => {
+                (ReplayFormatArg::Occupancy | ReplayFormatArg::Images, TrackerArg::Occupancy) => {
                     if args.class.is_some() {
                         bail!("--class applies to --format kitti");
                     }
                     replay::run(&replay::ReplayConfig {
                         input: args.input.clone(),
+                        images: args.format == ReplayFormatArg::Images,
                         output: args.output.clone(),
                         uncertainty: args.uncertainty.clone(),
                         config: args.config.clone(),
@@ -349,7 +352,7 @@ pub fn run(cli: Cli, stdout: &mut impl Write, stderr: &mut impl Write) -> Result
                     })?
                 }
                 (format, tracker) => bail!(
-                    "--tracker {} does not read --format {}: occupancy maps go to the occupancy tracker, detections to particle or baseline",
+                    "--tracker {} does not read --format {}: occupancy maps and camera images go to the occupancy tracker (images for particle mode need the box detector, issue #5), detections to particle or baseline",
                     tracker.to_possible_value().map(|v| v.get_name().to_owned()).unwrap_or_default(),
                     format.to_possible_value().map(|v| v.get_name().to_owned()).unwrap_or_default()
                 ),

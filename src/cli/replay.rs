@@ -1,9 +1,11 @@
 //! `tracker replay`: run a tracker over recorded sequences and write its tracks as MOT text.
 //!
-//! Today: occupancy maps through the occupancy tracker. A sequence is a folder of maps named by
-//! frame index (`000000.png`, …); `--input` is such a folder or a folder of them. Frame 1 of the
-//! output is the sequence's first map; later frames keep their index offset, and the motion
-//! model's time step is the index difference times `frame_interval_s`.
+//! Here: occupancy maps, or camera images through the occupancy network (`--format images`),
+//! into the occupancy tracker. A sequence is a folder of frames named by index (`000000.png`, …);
+//! `--input` is such a folder or a folder of them. Frame 1 of the output is the sequence's first
+//! frame; later frames keep their index offset, and the motion model's time step is the index
+//! difference times `frame_interval_s`. With `--format images` each PNG is a camera frame
+//! (colour or gray), run through the same network and probit as the service's camera frames.
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -13,16 +15,21 @@ use serde::Serialize;
 use thiserror::Error;
 
 use crate::core::geometry::BoxXywh;
+use crate::core::occupancy::map::OccupancyMap;
 use crate::core::occupancy::tracker::{ConfigError, OccupancyTracker};
 use crate::core::rng::{sequence_seed, Rng};
 use crate::formats::config::{self, ConfigFileError, OccupancySettings};
 use crate::formats::mot::{self, MotTrackBox};
 use crate::formats::occupancy::{self, OccupancyFileError};
+use crate::inference::image;
+use crate::inference::occupancy::OccupancyNet;
 
 /// A validated `tracker replay` invocation (occupancy mode).
 #[derive(Clone, Debug, PartialEq)]
 pub struct ReplayConfig {
     pub input: PathBuf,
+    /// Frames are camera images for the occupancy network, not maps.
+    pub images: bool,
     pub output: PathBuf,
     pub uncertainty: Option<PathBuf>,
     pub config: Option<PathBuf>,
@@ -38,6 +45,20 @@ pub enum ReplayError {
     Tracker(#[from] ConfigError),
     #[error(transparent)]
     Map(#[from] OccupancyFileError),
+    #[error(transparent)]
+    Model(#[from] crate::inference::occupancy::ModelError),
+    #[error("cannot read {}: {source}", path.display())]
+    Read {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{}: {source}", path.display())]
+    Image {
+        path: PathBuf,
+        #[source]
+        source: crate::inference::image::ImageError,
+    },
     #[error("{} holds no sequence: neither map frames (000000.png, …) nor folders of them", .0.display())]
     NoSequences(PathBuf),
     #[error("cannot list {}: {source}", path.display())]
@@ -191,6 +212,31 @@ pub fn run(config: &ReplayConfig) -> Result<ReplayReport, ReplayError> {
         move |source| ReplayError::Write { path, source }
     };
     std::fs::create_dir_all(&config.output).map_err(write_error(&config.output))?;
+    let net = if config.images {
+        Some(OccupancyNet::shipped()?)
+    } else {
+        None
+    };
+    let read_map = |path: &Path| -> Result<OccupancyMap, ReplayError> {
+        match &net {
+            None => Ok(occupancy::read_png(path)?),
+            Some(net) => {
+                let bytes = std::fs::read(path).map_err(|source| ReplayError::Read {
+                    path: path.to_path_buf(),
+                    source,
+                })?;
+                let tensor =
+                    image::decode(&bytes, 1 << 26).map_err(|source| ReplayError::Image {
+                        path: path.to_path_buf(),
+                        source,
+                    })?;
+                let propagated = net.propagate(&tensor)?;
+                Ok(propagated
+                    .probability_map()
+                    .map_err(crate::inference::occupancy::ModelError::from)?)
+            }
+        }
+    };
     let mut report = Vec::new();
     let (mut all_frames, mut all_total, mut all_tracker, mut all_boxes) =
         (0, Duration::ZERO, Duration::ZERO, 0);
@@ -210,7 +256,7 @@ pub fn run(config: &ReplayConfig) -> Result<ReplayReport, ReplayError> {
         let mut previous_index = first_index;
         let mut size = None;
         for (index, path) in &frames {
-            let map = occupancy::read_png(path)?;
+            let map = read_map(path)?;
             let (w, h) = (map.width(), map.height());
             let (first_width, first_height) = *size.get_or_insert((w, h));
             if (w, h) != (first_width, first_height) {
