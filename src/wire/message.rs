@@ -47,7 +47,8 @@ pub struct CompressedImage {
     pub data: Vec<u8>,
 }
 
-/// Raw pixels (foxglove.RawImage): `mono8`, `mono16` or `32FC1`, little-endian.
+/// Raw pixels (foxglove.RawImage): maps in `mono8`, `mono16` or `32FC1` (little-endian), or a
+/// camera frame in `rgb8`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RawImage {
@@ -75,7 +76,8 @@ pub struct OccupancyMap {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Payload {
-    /// Occupancy sessions read a grayscale PNG as a probability map (value / max).
+    /// A camera frame (colour PNG or JPEG: occupancy sessions run their network on it), or a
+    /// grayscale PNG, which occupancy sessions read as a probability map (value / max).
     Image(CompressedImage),
     RawImage(RawImage),
     /// One pass of the detector.
