@@ -22,7 +22,7 @@ fn scene(n: u32) -> image::ImageTensor {
 
 #[test]
 fn shapes_and_monte_carlo_on_and_off() {
-    let net = OccupancyNet::shipped().expect("the shipped occupancy network loads");
+    let net = OccupancyNet::shipped(2).expect("the shipped occupancy network loads");
     let image = scene(1);
     assert_eq!((image.width, image.height), (320, 240));
     let p = net.propagate(&image).unwrap();
@@ -55,7 +55,7 @@ fn shapes_and_monte_carlo_on_and_off() {
 
 #[test]
 fn variance_propagation_agrees_with_monte_carlo() {
-    let net = OccupancyNet::shipped().unwrap();
+    let net = OccupancyNet::shipped(2).unwrap();
     let image = scene(2);
     let p = net.propagate(&image).unwrap();
     let mc = net.monte_carlo_moments(&image, 1500, 100).unwrap();
@@ -79,7 +79,7 @@ fn variance_propagation_agrees_with_monte_carlo() {
 
 #[test]
 fn odd_sizes_are_padded_and_cropped() {
-    let net = OccupancyNet::shipped().unwrap();
+    let net = OccupancyNet::shipped(2).unwrap();
     let rgb: Vec<u8> = (0..101 * 37 * 3).map(|i| (i % 251) as u8).collect();
     let image = image::from_rgb8(101, 37, &rgb);
     assert_eq!((image.padded_width, image.padded_height), (112, 48));

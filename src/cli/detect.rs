@@ -101,7 +101,7 @@ pub fn run(args: &DetectArgs) -> Result<DetectReport> {
     if let Some(0) = args.samples {
         bail!("--samples must be at least 1");
     }
-    let net = OccupancyNet::load(&dir)?;
+    let net = OccupancyNet::load(&dir, OccupancyNet::stream_threads())?;
     let bytes =
         std::fs::read(&args.image).with_context(|| format!("reading {}", args.image.display()))?;
     let tensor =

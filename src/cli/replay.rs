@@ -213,7 +213,7 @@ pub fn run(config: &ReplayConfig) -> Result<ReplayReport, ReplayError> {
     };
     std::fs::create_dir_all(&config.output).map_err(write_error(&config.output))?;
     let net = if config.images {
-        Some(OccupancyNet::shipped()?)
+        Some(OccupancyNet::shipped(OccupancyNet::stream_threads())?)
     } else {
         None
     };

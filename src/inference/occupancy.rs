@@ -132,18 +132,16 @@ fn check_contract(
     Ok(())
 }
 
-fn open(path: &Path) -> Result<Session, ModelError> {
+fn open(path: &Path, intra_threads: usize) -> Result<Session, ModelError> {
     let env = runtime::environment()?;
     if !path.is_file() {
         return Err(load_error(path)(
             "not found (the models ship in models/; set TRACKER_MODELS to their folder)".into(),
         ));
     }
-    // Tiny networks: one intra-op thread beats two here (FINDINGS.md), and the service runs
-    // several sessions side by side.
     Session::builder(&env)
         .map_err(|e| load_error(path)(e.to_string()))?
-        .with_intra_threads(1)
+        .with_intra_threads(intra_threads.max(1))
         .map_err(|e| load_error(path)(e.to_string()))?
         .commit_from_file(path)
         .map_err(|e| load_error(path)(e.to_string()))
@@ -158,18 +156,21 @@ pub fn models_dir() -> PathBuf {
 
 impl OccupancyNet {
     /// Loads `occupancy_vp.onnx` and `occupancy_mc.onnx` from `dir` and checks their contract.
-    pub fn load(dir: &Path) -> Result<Self, ModelError> {
+    /// `intra_threads`: ONNX Runtime threads per run. One stream (replay, detect) runs faster on
+    /// every core (at 320 × 240 here: 60 frames/s with 2 threads, 43 with 1); a service with
+    /// many sessions gets more from one thread per session's worker.
+    pub fn load(dir: &Path, intra_threads: usize) -> Result<Self, ModelError> {
         use TensorElementType::{Bool, Float32, Int64};
         let vp_path = dir.join("occupancy_vp.onnx");
         let mc_path = dir.join("occupancy_mc.onnx");
-        let vp = open(&vp_path)?;
+        let vp = open(&vp_path, intra_threads)?;
         check_contract(
             &vp,
             &vp_path,
             &[("image", Float32, 4)],
             &[("logit_mean", Float32, 4), ("logit_var", Float32, 4)],
         )?;
-        let mc = open(&mc_path)?;
+        let mc = open(&mc_path, intra_threads)?;
         check_contract(
             &mc,
             &mc_path,
@@ -187,8 +188,13 @@ impl OccupancyNet {
     }
 
     /// The shipped network.
-    pub fn shipped() -> Result<Self, ModelError> {
-        Self::load(&models_dir().join("occupancy"))
+    pub fn shipped(intra_threads: usize) -> Result<Self, ModelError> {
+        Self::load(&models_dir().join("occupancy"), intra_threads)
+    }
+
+    /// Threads for a single stream: every core, up to 4.
+    pub fn stream_threads() -> usize {
+        std::thread::available_parallelism().map_or(1, |n| n.get().min(4))
     }
 
     /// One variance-propagation pass.

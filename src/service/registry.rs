@@ -530,7 +530,7 @@ impl Detectors {
         let net = self
             .occupancy
             .get_or_init(|| {
-                OccupancyNet::shipped()
+                OccupancyNet::shipped(1)
                     .map(Arc::new)
                     .map_err(|e| e.to_string())
             })
