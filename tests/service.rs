@@ -4,30 +4,16 @@
 
 mod common;
 
-use std::future::IntoFuture;
 use std::path::Path;
 use std::time::Duration;
 
+use common::net::{free_port, t, zenoh_peer};
 use prost::Message;
 use serde_json::{json, Value};
 use tracker::service::config::{self, Overrides};
 use tracker::service::{self, RunningService};
 use tracker::wire::message::{Frame, TrackUpdate};
 use tracker::wire::pb;
-
-const T: Duration = Duration::from_secs(30);
-
-async fn t<F: IntoFuture>(f: F) -> F::Output {
-    tokio::time::timeout(T, f).await.expect("timed out")
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
 
 /// A service on loopback (HTTP on a free port, Zenoh peer listening on another), with `extra`
 /// appended to its config file.
@@ -389,26 +375,6 @@ async fn sessions_can_be_refused_and_full_queues_reject() {
     }
     assert_eq!(accepted + refused, 200);
     assert!(t(s.shutdown()).await);
-}
-
-/// A Zenoh peer of the test's own, connected to the service's endpoint.
-async fn zenoh_peer(endpoint: &str) -> zenoh::Session {
-    let mut c = zenoh::Config::default();
-    c.insert_json5("mode", "\"peer\"").unwrap();
-    c.insert_json5("listen/endpoints", "[]").unwrap();
-    c.insert_json5("connect/endpoints", &format!("[\"{endpoint}\"]"))
-        .unwrap();
-    c.insert_json5("scouting/multicast/enabled", "false")
-        .unwrap();
-    let z = t(zenoh::open(c)).await.unwrap();
-    // Wait until the service is a connected peer, then for declarations to propagate.
-    t(async {
-        while t(z.info().peers_zid()).await.next().is_none() {
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
-    })
-    .await;
-    z
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

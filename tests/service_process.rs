@@ -4,26 +4,12 @@
 
 mod common;
 
-use std::future::IntoFuture;
 use std::process::Stdio;
 use std::time::{Duration, Instant};
 
+use common::net::{free_port, t, zenoh_peer, T};
 use prost::Message;
 use tracker::wire::pb;
-
-const T: Duration = Duration::from_secs(30);
-
-async fn t<F: IntoFuture>(f: F) -> F::Output {
-    tokio::time::timeout(T, f).await.expect("timed out")
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
 
 fn frame(sequence: u64) -> pb::Frame {
     pb::Frame {
@@ -77,20 +63,7 @@ async fn a_service_process_serves_zenoh_and_stops_on_sigterm() {
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
 
-    let mut c = zenoh::Config::default();
-    c.insert_json5("mode", "\"peer\"").unwrap();
-    c.insert_json5("listen/endpoints", "[]").unwrap();
-    c.insert_json5("connect/endpoints", &format!("[\"{endpoint}\"]"))
-        .unwrap();
-    c.insert_json5("scouting/multicast/enabled", "false")
-        .unwrap();
-    let z = t(zenoh::open(c)).await.unwrap();
-    t(async {
-        while t(z.info().peers_zid()).await.next().is_none() {
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
-    })
-    .await;
+    let z = zenoh_peer(&endpoint).await;
     let tracks = t(z.declare_subscriber("tracker/@v1/taxi_1/sessions/lead/out/tracks"))
         .await
         .unwrap();

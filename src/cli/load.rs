@@ -250,19 +250,12 @@ async fn drive(args: &LoadArgs) -> Result<LoadReport> {
     }
 
     let z = |e: zenoh::Error| anyhow::anyhow!("zenoh: {e}");
-    let mut config = match &args.zenoh_config {
+    let base = match &args.zenoh_config {
         Some(path) => zenoh::Config::from_file(path)
             .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?,
         None => zenoh::Config::default(),
     };
-    config.insert_json5("mode", "\"peer\"").map_err(z)?;
-    config.insert_json5("listen/endpoints", "[]").map_err(z)?;
-    config
-        .insert_json5("connect/endpoints", &serde_json::to_string(&[&args.zenoh])?)
-        .map_err(z)?;
-    config
-        .insert_json5("scouting/multicast/enabled", "false")
-        .map_err(z)?;
+    let config = crate::service::zenoh::peer_of(base, &args.zenoh)?;
     let session = zenoh::open(config).await.map_err(z)?;
     let connect_started = Instant::now();
     while session.info().peers_zid().await.next().is_none() {

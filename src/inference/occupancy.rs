@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
 use ort::session::Session;
-use ort::value::{Tensor, TensorElementType, ValueType};
+use ort::value::{Tensor, TensorElementType, TensorRef, ValueType};
 use thiserror::Error;
 
 use super::image::ImageTensor;
@@ -206,7 +206,7 @@ impl OccupancyNet {
             image.padded_height as i64,
             image.padded_width as i64,
         ];
-        let input = Tensor::from_array((shape, image.data.clone())).map_err(run)?;
+        let input = TensorRef::from_array_view((shape, image.data.as_slice())).map_err(run)?;
         let mut session = self.vp.lock().unwrap_or_else(|e| e.into_inner());
         let outputs = session.run(ort::inputs!["image" => input]).map_err(run)?;
         let (_, mean) = outputs["logit_mean"]
@@ -240,7 +240,7 @@ impl OccupancyNet {
             image.padded_height as i64,
             image.padded_width as i64,
         ];
-        let input = Tensor::from_array((shape, image.data.clone())).map_err(run)?;
+        let input = TensorRef::from_array_view((shape, image.data.as_slice())).map_err(run)?;
         let flag = Tensor::from_array((Vec::<i64>::new(), vec![mc_dropout])).map_err(run)?;
         let count = Tensor::from_array((vec![n as i64], vec![0i64; n])).map_err(run)?;
         let mut session = self.mc.lock().unwrap_or_else(|e| e.into_inner());

@@ -79,6 +79,11 @@ pub fn status_of(code: &str) -> StatusCode {
     }
 }
 
+/// A blocking task that panicked: a bug, answered as 500 `internal`.
+fn internal(e: tokio::task::JoinError) -> ApiError {
+    ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string())
+}
+
 impl From<ServiceError> for ApiError {
     fn from(e: ServiceError) -> Self {
         ApiError::new(status_of(e.code()), e.code(), e.to_string())
@@ -275,9 +280,7 @@ async fn create_session(
     // Reading a calibration file is I/O: off the async runtime.
     let session = tokio::task::spawn_blocking(move || registry.create(spec))
         .await
-        .map_err(|e| {
-            ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string())
-        })??;
+        .map_err(internal)??;
     tracing::info!(session = %session.id, mode = session.mode.as_str(), "session created");
     Ok((StatusCode::CREATED, Json(session.info())).into_response())
 }
@@ -400,6 +403,12 @@ async fn take_frame(
         .and_then(|v| v.to_str().ok()?.parse::<u64>().ok())
     {
         if length > limit as u64 {
+            // Take (and drop) a moderately oversized body before answering, so the client is
+            // not cut off mid-send and reads its 413; beyond 4× the limit the connection just
+            // closes after the answer.
+            if length <= 4 * limit as u64 {
+                let _ = axum::body::to_bytes(body, 4 * limit).await;
+            }
             return Err(ApiError::new(
                 StatusCode::PAYLOAD_TOO_LARGE,
                 "payload_too_large",
@@ -452,9 +461,9 @@ async fn take_frame(
         submit_registry.submit(&session_id, frame, Transport::Http, received_at, query.wait)
     };
     if heavy {
-        Ok(tokio::task::spawn_blocking(submit).await.map_err(|e| {
-            ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string())
-        })??)
+        Ok(tokio::task::spawn_blocking(submit)
+            .await
+            .map_err(internal)??)
     } else {
         Ok(submit()?)
     }
@@ -651,7 +660,7 @@ async fn uncertainty_png(
         })?;
     let png = tokio::task::spawn_blocking(move || map.png())
         .await
-        .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string()))?;
+        .map_err(internal)?;
     Ok((
         [(
             header::CONTENT_TYPE,
@@ -709,7 +718,7 @@ async fn export(
         out
     })
     .await
-    .map_err(|e| ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string()))?;
+    .map_err(internal)?;
     Ok((
         [(
             header::CONTENT_TYPE,

@@ -542,18 +542,13 @@ impl Detectors {
     }
 }
 
-/// Camera frames go through the detector: the frame as the trackers take it.
-fn prepare(
-    input: convert::FrameInput,
-    detectors: &Detectors,
-) -> Result<convert::FrameInput, String> {
-    match input.content {
-        FrameContent::Camera { width, height, rgb } => Ok(convert::FrameInput {
-            content: FrameContent::Occupancy(detectors.occupancy_map(width, height, &rgb)?),
-            ..input
-        }),
-        _ => Ok(input),
+/// Camera frames go through the detector, in place: afterwards the frame is what the trackers
+/// take.
+fn prepare(input: &mut convert::FrameInput, detectors: &Detectors) -> Result<(), String> {
+    if let FrameContent::Camera { width, height, rgb } = &input.content {
+        input.content = FrameContent::Occupancy(detectors.occupancy_map(*width, *height, rgb)?);
     }
+    Ok(())
 }
 
 /// A session's worker: processes its queue in order until it is empty.
@@ -569,32 +564,15 @@ fn drain(session: &Session, metrics: &Metrics, detectors: &Detectors) {
                 }
             }
         };
+        let mut pending = pending;
         let started = Instant::now();
-        let Pending {
-            input,
-            transport,
-            received_at,
-            reply,
-        } = pending;
-        let input = match prepare(input, detectors) {
-            Ok(input) => input,
-            Err(message) => {
-                tracing::warn!(session = %session.id, "camera frame dropped: {message}");
-                metrics.dropped(transport, "no_detector");
-                session.dropped.fetch_add(1, Ordering::Relaxed);
-                if let Some(reply) = reply {
-                    let _ = reply.send(Err(ServiceError::Step(message, "no_detector")));
-                }
-                continue;
-            }
-        };
-        let pending = Pending {
-            input,
-            transport,
-            received_at,
-            reply,
-        };
-        let result = lock(&session.trackers).step(&pending.input);
+        let result = prepare(&mut pending.input, detectors)
+            .map_err(|message| (message, "no_detector"))
+            .and_then(|()| {
+                lock(&session.trackers)
+                    .step(&pending.input)
+                    .map_err(|e| (e.to_string(), e.code()))
+            });
         let outcome = match result {
             Ok(out) => {
                 metrics.processed(started.elapsed(), pending.input.skipped_boxes);
@@ -636,11 +614,11 @@ fn drain(session: &Session, metrics: &Metrics, detectors: &Detectors) {
                 let _ = session.updates.send(published.clone());
                 Ok(published)
             }
-            Err(e) => {
-                tracing::warn!(session = %session.id, sequence = pending.input.sequence, "frame dropped: {e}");
-                metrics.dropped(pending.transport, e.code());
+            Err((message, code)) => {
+                tracing::warn!(session = %session.id, sequence = pending.input.sequence, "frame dropped: {message}");
+                metrics.dropped(pending.transport, code);
                 session.dropped.fetch_add(1, Ordering::Relaxed);
-                Err(ServiceError::Step(e.to_string(), e.code()))
+                Err(ServiceError::Step(message, code))
             }
         };
         if let Some(reply) = pending.reply {

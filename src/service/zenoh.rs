@@ -82,6 +82,25 @@ pub fn zenoh_config(settings: &ServiceSettings) -> Result<zenoh::Config, ZenohEr
     Ok(config)
 }
 
+/// `base` (a config file's, or the default) as a loopback-style peer of one endpoint: mode
+/// peer, no listener, `endpoint` to connect to, multicast scouting off. What clients of the
+/// service use (`tracker load`, the tests).
+pub fn peer_of(mut base: zenoh::Config, endpoint: &str) -> Result<zenoh::Config, ZenohError> {
+    let config_error = |e: zenoh::Error| ZenohError::Config(e.to_string());
+    base.insert_json5("mode", "\"peer\"")
+        .map_err(config_error)?;
+    base.insert_json5("listen/endpoints", "[]")
+        .map_err(config_error)?;
+    base.insert_json5(
+        "connect/endpoints",
+        &serde_json::to_string(&[endpoint]).expect("strings serialise"),
+    )
+    .map_err(config_error)?;
+    base.insert_json5("scouting/multicast/enabled", "false")
+        .map_err(config_error)?;
+    Ok(base)
+}
+
 pub async fn open(settings: &ServiceSettings) -> Result<Session, ZenohError> {
     zenoh::open(zenoh_config(settings)?)
         .await
