@@ -9,6 +9,7 @@ pub mod eval;
 pub mod load;
 pub mod replay;
 pub mod replay_boxes;
+pub mod replay_images;
 pub mod serve;
 pub mod synth;
 
@@ -62,7 +63,8 @@ pub enum Command {
 pub enum ReplayFormatArg {
     /// Folders of occupancy maps (8/16-bit grayscale PNG named by frame index).
     Occupancy,
-    /// Folders of camera images (PNG named by frame index), through the occupancy network.
+    /// Folders of camera images (PNG named by frame index): through the occupancy network
+    /// (`--tracker occupancy`) or a box detector (`--tracker particle|baseline`).
     Images,
     /// MOTChallenge detections (`det.txt`, or a folder of `<seq>/det/det.txt` or `<seq>.txt`).
     Mot,
@@ -104,6 +106,10 @@ pub struct ReplayArgs {
     /// Also write each frame's uncertainty map as `<DIR>/<seq>/<frame>.png`.
     #[arg(long)]
     pub uncertainty: Option<PathBuf>,
+    /// `--format images --tracker particle|baseline`: the box detector (`synthetic`,
+    /// `centernet-coco` or a model folder), overriding the config's `detector.name`.
+    #[arg(long)]
+    pub detector: Option<String>,
     /// Print the speed figures as one JSON object.
     #[arg(long)]
     pub json: bool,
@@ -308,7 +314,28 @@ pub fn run(cli: Cli, stdout: &mut impl Write, stderr: &mut impl Write) -> Result
         Command::Replay(args) => {
             use std::io::IsTerminal;
             let progress = std::io::stderr().is_terminal();
+            if args.detector.is_some()
+                && !(args.format == ReplayFormatArg::Images
+                    && args.tracker != TrackerArg::Occupancy)
+            {
+                bail!("--detector applies to --format images with --tracker particle or baseline");
+            }
             let report = match (args.format, args.tracker) {
+                (ReplayFormatArg::Images, TrackerArg::Particle | TrackerArg::Baseline) => {
+                    if args.class.is_some() || args.uncertainty.is_some() {
+                        bail!("--class and --uncertainty do not apply to camera images in particle mode: the config's detector.classes picks the classes");
+                    }
+                    let report = replay_images::run(&replay_images::ImageReplayConfig {
+                        input: args.input.clone(),
+                        variant: if args.tracker == TrackerArg::Particle { Variant::Particle } else { Variant::Baseline },
+                        config: args.config.clone(),
+                        detector: args.detector.clone(),
+                        seed: args.seed,
+                        output: args.output.clone(),
+                        progress,
+                    })?;
+                    return emit(stdout, args.json, &report, report.table());
+                }
                 (ReplayFormatArg::Occupancy | ReplayFormatArg::Images, TrackerArg::Occupancy) => {
                     if args.class.is_some() {
                         bail!("--class applies to --format kitti");
@@ -352,7 +379,7 @@ pub fn run(cli: Cli, stdout: &mut impl Write, stderr: &mut impl Write) -> Result
                     })?
                 }
                 (format, tracker) => bail!(
-                    "--tracker {} does not read --format {}: occupancy maps and camera images go to the occupancy tracker (images for particle mode need the box detector, issue #5), detections to particle or baseline",
+                    "--tracker {} does not read --format {}: occupancy maps go to the occupancy tracker, detections to particle or baseline, camera images to any",
                     tracker.to_possible_value().map(|v| v.get_name().to_owned()).unwrap_or_default(),
                     format.to_possible_value().map(|v| v.get_name().to_owned()).unwrap_or_default()
                 ),

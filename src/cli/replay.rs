@@ -169,7 +169,7 @@ fn is_sequence(dir: &Path) -> Result<bool, ReplayError> {
 }
 
 /// Sequence folders under `input`: itself if it holds frames, else its subfolders that do.
-fn sequences(input: &Path) -> Result<Vec<(String, PathBuf)>, ReplayError> {
+pub(crate) fn sequences(input: &Path) -> Result<Vec<(String, PathBuf)>, ReplayError> {
     let name_of = |p: &Path| {
         p.file_name()
             .map(|n| n.to_string_lossy().into_owned())

@@ -11,6 +11,13 @@
 //! image_width_px = 1242
 //! image_height_px = 375
 //!
+//! [particle.detector]             # camera frames only: the box detector that makes the boxes
+//! name = "synthetic"              # or "centernet-coco" (or, for replay, a model folder)
+//! samples = 20                    # Monte-Carlo passes of the box head; 0 = dropout off
+//! min_score = 0.3                 # heatmap peaks below this are not boxes
+//! max_detections = 100
+//! classes = ["car", "person"]     # track only these detector classes (default: all)
+//!
 //! [baseline]
 //! threshold = 0.7                 # the baseline always uses threshold sets
 //! ```
@@ -109,12 +116,55 @@ struct Section {
     frame_interval_s: Option<f64>,
     image_width_px: Option<f64>,
     image_height_px: Option<f64>,
+    detector: Option<DetectorSection>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct DetectorSection {
+    name: Option<String>,
+    samples: Option<usize>,
+    min_score: Option<f64>,
+    max_detections: Option<usize>,
+    classes: Option<Vec<String>>,
+}
+
+/// How camera frames become boxes: which box detector, how many Monte-Carlo passes, which
+/// peaks count. Boxes reach the tracker with score logit(peak), so the default `sigmoid`
+/// calibration reads the detector's heatmap probability back unchanged.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CameraDetector {
+    /// `synthetic`, `centernet-coco`, or (replay and detect only) a model folder.
+    pub name: String,
+    /// Monte-Carlo passes of the box head; 0 = one pass with dropout off.
+    pub samples: usize,
+    pub min_score: f64,
+    pub max_detections: usize,
+    /// Only these detector classes are tracked; `None` = all.
+    pub classes: Option<Vec<String>>,
+}
+
+/// At most this many Monte-Carlo passes per frame.
+pub const MAX_DETECTOR_SAMPLES: usize = 200;
+
+impl Default for CameraDetector {
+    fn default() -> Self {
+        CameraDetector {
+            name: "synthetic".into(),
+            samples: 20,
+            min_score: 0.3,
+            max_detections: 100,
+            classes: None,
+        }
+    }
 }
 
 /// A tracker's parameters plus what the replay needs to feed it.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ParticleSettings {
     pub tracker: ParticleConfig,
+    /// For camera frames.
+    pub camera: CameraDetector,
     /// Seconds between consecutive frames.
     pub frame_interval_s: f64,
     /// Image size, the unit of the normalised measurement space.
@@ -139,6 +189,7 @@ pub fn defaults(variant: Variant) -> ParticleSettings {
     }
     ParticleSettings {
         tracker,
+        camera: CameraDetector::default(),
         frame_interval_s: DEFAULT_FRAME_INTERVAL_S,
         image_width_px: DEFAULT_IMAGE_WIDTH_PX,
         image_height_px: DEFAULT_IMAGE_HEIGHT_PX,
@@ -255,6 +306,44 @@ fn apply(variant: Variant, s: Section, path: &Path) -> Result<ParticleSettings, 
                 )));
             }
             *slot = v;
+        }
+    }
+    if let Some(d) = s.detector {
+        let c = &mut out.camera;
+        if let Some(name) = d.name {
+            if name.is_empty() || name.len() > 4096 {
+                return Err(value_error("detector.name must not be empty".into()));
+            }
+            c.name = name;
+        }
+        c.samples = d.samples.unwrap_or(c.samples);
+        if c.samples > MAX_DETECTOR_SAMPLES {
+            return Err(value_error(format!(
+                "detector.samples must be at most {MAX_DETECTOR_SAMPLES}, got {}",
+                c.samples
+            )));
+        }
+        c.min_score = d.min_score.unwrap_or(c.min_score);
+        if !(c.min_score > 0.0 && c.min_score <= 1.0) {
+            return Err(value_error(format!(
+                "detector.min_score must be in (0, 1], got {}",
+                c.min_score
+            )));
+        }
+        c.max_detections = d.max_detections.unwrap_or(c.max_detections);
+        if !(1..=1000).contains(&c.max_detections) {
+            return Err(value_error(format!(
+                "detector.max_detections must be 1 to 1000, got {}",
+                c.max_detections
+            )));
+        }
+        if let Some(classes) = d.classes {
+            if classes.is_empty() || classes.iter().any(|c| c.is_empty() || c.len() > 64) {
+                return Err(value_error(
+                    "detector.classes must list 1 or more names of 1 to 64 bytes".into(),
+                ));
+            }
+            c.classes = Some(classes);
         }
     }
     Ok(out)

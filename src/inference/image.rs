@@ -27,8 +27,13 @@ pub struct ImageTensor {
     pub data: Vec<f32>,
 }
 
-/// Decodes PNG or JPEG bytes.
+/// Decodes PNG or JPEG bytes to a tensor padded to multiples of [`MULTIPLE`].
 pub fn decode(bytes: &[u8], max_pixels: u64) -> Result<ImageTensor, ImageError> {
+    Ok(from_image(&decode_image(bytes, max_pixels)?))
+}
+
+/// Decodes PNG or JPEG bytes, refusing more than `max_pixels` before decoding.
+pub fn decode_image(bytes: &[u8], max_pixels: u64) -> Result<DynamicImage, ImageError> {
     let mut reader = ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| ImageError::Decode(e.to_string()))?;
@@ -48,10 +53,9 @@ pub fn decode(bytes: &[u8], max_pixels: u64) -> Result<ImageTensor, ImageError> 
     let mut limits = Limits::default();
     limits.max_alloc = Some(max_pixels.saturating_mul(16));
     reader.limits(limits);
-    let image = reader
+    reader
         .decode()
-        .map_err(|e| ImageError::Decode(e.to_string()))?;
-    Ok(from_image(&image))
+        .map_err(|e| ImageError::Decode(e.to_string()))
 }
 
 /// From a decoded image.
@@ -61,9 +65,15 @@ pub fn from_image(image: &DynamicImage) -> ImageTensor {
     from_rgb8(width, height, rgb.as_raw())
 }
 
-/// From `width × height` interleaved RGB bytes.
+/// From `width × height` interleaved RGB bytes, padded to multiples of [`MULTIPLE`].
 pub fn from_rgb8(width: usize, height: usize, rgb: &[u8]) -> ImageTensor {
-    let pad = |n: usize| n.div_ceil(MULTIPLE).max(1) * MULTIPLE;
+    from_rgb8_padded(width, height, rgb, MULTIPLE)
+}
+
+/// From `width × height` interleaved RGB bytes, padded to multiples of `multiple`.
+pub fn from_rgb8_padded(width: usize, height: usize, rgb: &[u8], multiple: usize) -> ImageTensor {
+    let multiple = multiple.max(1);
+    let pad = |n: usize| n.div_ceil(multiple).max(1) * multiple;
     let (pw, ph) = (pad(width), pad(height));
     let mut data = vec![0.0f32; 3 * pw * ph];
     for y in 0..ph {

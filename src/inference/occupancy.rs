@@ -9,30 +9,16 @@
 //!   `samples` int64 `[K]` (only its length counts) → output `logit` float32 `[K, 1, H, W]`:
 //!   the backbone once, K dropout masks; deterministic when `mc_dropout` is false.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Mutex;
 
 use ort::session::Session;
-use ort::value::{Tensor, TensorElementType, TensorRef, ValueType};
-use thiserror::Error;
+use ort::value::{Tensor, TensorElementType, TensorRef};
 
 use super::image::ImageTensor;
-use super::runtime::{self, RuntimeError};
+use super::model::{check_contract, open, run_error as run};
+pub use super::model::{models_dir, ModelError};
 use crate::core::occupancy::map::{MapError, OccupancyMap};
-
-#[derive(Debug, Error)]
-pub enum ModelError {
-    #[error(transparent)]
-    Runtime(#[from] RuntimeError),
-    #[error("model {}: {message}", path.display())]
-    Load { path: PathBuf, message: String },
-    #[error("model {}: {message}", path.display())]
-    Contract { path: PathBuf, message: String },
-    #[error("running the occupancy network: {0}")]
-    Run(String),
-    #[error(transparent)]
-    Map(#[from] MapError),
-}
 
 /// One pass of variance propagation, cropped to the image.
 #[derive(Clone, Debug, PartialEq)]
@@ -84,76 +70,6 @@ pub struct OccupancyNet {
     mc: Mutex<Session>,
 }
 
-fn load_error(path: &Path) -> impl Fn(String) -> ModelError + '_ {
-    move |message| ModelError::Load {
-        path: path.to_path_buf(),
-        message,
-    }
-}
-
-/// Checks that `session` has exactly these float32 (or bool) inputs and outputs of these ranks.
-fn check_contract(
-    session: &Session,
-    path: &Path,
-    inputs: &[(&str, TensorElementType, usize)],
-    outputs: &[(&str, TensorElementType, usize)],
-) -> Result<(), ModelError> {
-    let fail = |message: String| ModelError::Contract {
-        path: path.to_path_buf(),
-        message,
-    };
-    for (side, expected, actual) in [
-        ("input", inputs, session.inputs()),
-        ("output", outputs, session.outputs()),
-    ] {
-        let names: Vec<&str> = actual.iter().map(|o| o.name()).collect();
-        if names.len() != expected.len() {
-            return Err(fail(format!(
-                "expected {side}s {:?}, found {names:?}",
-                expected.iter().map(|e| e.0).collect::<Vec<_>>()
-            )));
-        }
-        for (name, ty, rank) in expected {
-            let Some(outlet) = actual.iter().find(|o| o.name() == *name) else {
-                return Err(fail(format!("no {side} named `{name}` (found {names:?})")));
-            };
-            match outlet.dtype() {
-                ValueType::Tensor {
-                    ty: found, shape, ..
-                } if found == ty && shape.len() == *rank => {}
-                other => {
-                    return Err(fail(format!(
-                        "{side} `{name}` must be a {ty:?} tensor of rank {rank}, found {other:?}"
-                    )))
-                }
-            }
-        }
-    }
-    Ok(())
-}
-
-fn open(path: &Path, intra_threads: usize) -> Result<Session, ModelError> {
-    let env = runtime::environment()?;
-    if !path.is_file() {
-        return Err(load_error(path)(
-            "not found (the models ship in models/; set TRACKER_MODELS to their folder)".into(),
-        ));
-    }
-    Session::builder(&env)
-        .map_err(|e| load_error(path)(e.to_string()))?
-        .with_intra_threads(intra_threads.max(1))
-        .map_err(|e| load_error(path)(e.to_string()))?
-        .commit_from_file(path)
-        .map_err(|e| load_error(path)(e.to_string()))
-}
-
-/// The folder the shipped models live in: `$TRACKER_MODELS`, else `models/` of this checkout.
-pub fn models_dir() -> PathBuf {
-    std::env::var_os("TRACKER_MODELS")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("models"))
-}
-
 impl OccupancyNet {
     /// Loads `occupancy_vp.onnx` and `occupancy_mc.onnx` from `dir` and checks their contract.
     /// `intra_threads`: ONNX Runtime threads per run. One stream (replay, detect) runs faster on
@@ -169,6 +85,7 @@ impl OccupancyNet {
             &vp_path,
             &[("image", Float32, 4)],
             &[("logit_mean", Float32, 4), ("logit_var", Float32, 4)],
+            &[],
         )?;
         let mc = open(&mc_path, intra_threads)?;
         check_contract(
@@ -180,6 +97,7 @@ impl OccupancyNet {
                 ("samples", Int64, 1),
             ],
             &[("logit", Float32, 4)],
+            &[],
         )?;
         Ok(OccupancyNet {
             vp: Mutex::new(vp),
@@ -199,7 +117,6 @@ impl OccupancyNet {
 
     /// One variance-propagation pass.
     pub fn propagate(&self, image: &ImageTensor) -> Result<Propagated, ModelError> {
-        let run = |e: ort::Error| ModelError::Run(e.to_string());
         let shape = vec![
             1i64,
             3,
@@ -231,7 +148,6 @@ impl OccupancyNet {
         samples: usize,
         mc_dropout: bool,
     ) -> Result<Vec<Vec<f32>>, ModelError> {
-        let run = |e: ort::Error| ModelError::Run(e.to_string());
         let n = samples.max(1);
         let plane = image.padded_width * image.padded_height;
         let shape = vec![

@@ -11,7 +11,7 @@
 //! new frame is refused (`queue_full`). Sequence numbers must increase strictly and timestamps
 //! too; late and repeated frames are refused (`sequence_conflict`).
 
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, OnceLock, RwLock};
 use std::time::{Duration, Instant};
@@ -22,6 +22,8 @@ use tokio::sync::{broadcast, oneshot};
 use super::config::{valid_name, QueuePolicy, ServiceSettings};
 use super::metrics::{Gauges, Metrics, Transport};
 use super::session::{settings_from_json, SessionTrackers, SettingsError, TrackerSettings};
+use crate::core::particle::tracker::SetMode;
+use crate::inference::boxes::{self, BoxDetector, BoxHead, DetectOptions};
 use crate::inference::occupancy::OccupancyNet;
 use crate::wire::convert::{self, FrameContent, FrameError};
 use crate::wire::message::{Frame, Mode, SessionInfo, SessionSpec, TrackUpdate, UncertaintyMap};
@@ -146,6 +148,8 @@ pub struct Session {
     last_activity: Mutex<Instant>,
     closed: AtomicBool,
     sink: Box<dyn SessionSink>,
+    /// This session's box-detector head, made on its first camera frame (particle sessions).
+    box_head: Mutex<Option<BoxHead>>,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -358,6 +362,7 @@ impl Registry {
             dropped: AtomicU64::new(0),
             last_activity: Mutex::new(Instant::now()),
             closed: AtomicBool::new(false),
+            box_head: Mutex::new(None),
         });
         sessions.insert(id, session.clone());
         self.metrics.session_created();
@@ -517,6 +522,8 @@ impl Registry {
 #[derive(Default)]
 pub struct Detectors {
     occupancy: OnceLock<Result<Arc<OccupancyNet>, String>>,
+    /// Box detectors by name; each session runs its own head (see [`BoxHead`]).
+    boxes: Mutex<HashMap<String, Arc<BoxDetector>>>,
 }
 
 impl Detectors {
@@ -540,13 +547,65 @@ impl Detectors {
             .and_then(|p| Ok(p.probability_map()?))
             .map_err(|e| e.to_string())
     }
+
+    /// A fresh head of the named box detector (loading the detector on first use). A failed
+    /// load is not kept: installing the detector later makes the next frame work.
+    fn box_head(&self, name: &str) -> Result<BoxHead, String> {
+        let detector = {
+            let mut boxes = lock(&self.boxes);
+            match boxes.get(name) {
+                Some(d) => d.clone(),
+                None => {
+                    let dir = boxes::installed(name)?;
+                    let d = BoxDetector::load(&dir, 1).map_err(|e| e.to_string())?;
+                    boxes.insert(name.to_string(), d.clone());
+                    d
+                }
+            }
+        };
+        detector.head().map_err(|e| e.to_string())
+    }
 }
 
-/// Camera frames go through the detector, in place: afterwards the frame is what the trackers
-/// take.
-fn prepare(input: &mut convert::FrameInput, detectors: &Detectors) -> Result<(), String> {
-    if let FrameContent::Camera { width, height, rgb } = &input.content {
-        input.content = FrameContent::Occupancy(detectors.occupancy_map(*width, *height, rgb)?);
+/// Camera frames go through the session's detector, in place: afterwards the frame is what the
+/// trackers take.
+fn prepare(
+    input: &mut convert::FrameInput,
+    session: &Session,
+    detectors: &Detectors,
+) -> Result<(), String> {
+    let FrameContent::Camera { width, height, rgb } = &input.content else {
+        return Ok(());
+    };
+    match &session.settings {
+        TrackerSettings::Occupancy(_) => {
+            input.content = FrameContent::Occupancy(detectors.occupancy_map(*width, *height, rgb)?);
+        }
+        TrackerSettings::Particle { settings, .. } => {
+            let camera = &settings.camera;
+            let mut head = lock(&session.box_head);
+            if head.is_none() {
+                *head = Some(detectors.box_head(&camera.name)?);
+            }
+            let head = head.as_mut().expect("set above");
+            let options = DetectOptions {
+                samples: camera.samples,
+                min_score: camera.min_score as f32,
+                max_detections: camera.max_detections,
+            };
+            let found = head
+                .detect_rgb(*width, *height, rgb, &options)
+                .map_err(|e| e.to_string())?;
+            let monte_carlo = settings.tracker.detection_sets == SetMode::MonteCarlo;
+            let (content, skipped) = convert::camera_boxes(
+                &found,
+                &head.meta().classes,
+                camera.classes.as_deref(),
+                monte_carlo,
+            );
+            input.content = content;
+            input.skipped_boxes += skipped;
+        }
     }
     Ok(())
 }
@@ -566,7 +625,7 @@ fn drain(session: &Session, metrics: &Metrics, detectors: &Detectors) {
         };
         let mut pending = pending;
         let started = Instant::now();
-        let result = prepare(&mut pending.input, detectors)
+        let result = prepare(&mut pending.input, session, detectors)
             .map_err(|message| (message, "no_detector"))
             .and_then(|()| {
                 lock(&session.trackers)

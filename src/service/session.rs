@@ -55,6 +55,8 @@ pub enum SettingsError {
     #[error("config: default_class must be a non-empty string of at most 64 bytes")]
     DefaultClass,
     #[error("config: {0}")]
+    Detector(String),
+    #[error("config: {0}")]
     Particle(#[from] ParticleFileError),
     #[error("config: {0}")]
     Occupancy(#[from] ConfigFileError),
@@ -94,6 +96,21 @@ pub fn settings_from_json(
                 {
                     return Err(SettingsError::CalibrationPath(text.to_string()));
                 }
+            }
+            // Over the network a detector is named, never a path; a named one must be there.
+            if let Some(name) = section
+                .get("detector")
+                .and_then(|d| d.as_object())
+                .and_then(|d| d.get("name"))
+            {
+                let name = name.as_str().unwrap_or_default();
+                if !crate::inference::boxes::NAMED.contains(&name) {
+                    return Err(SettingsError::Detector(format!(
+                        "detector.name must be one of {:?}, got {name:?}",
+                        crate::inference::boxes::NAMED
+                    )));
+                }
+                crate::inference::boxes::installed(name).map_err(SettingsError::Detector)?;
             }
             let text = toml_section(variant.section(), section)?;
             Ok(TrackerSettings::Particle {

@@ -19,6 +19,7 @@ use crate::core::occupancy::map::{MapError, OccupancyMap};
 use crate::core::occupancy::tracker::TrackReport as OccupancyTrack;
 use crate::core::particle::tracker::{Detection as CoreDetection, TrackReport as ParticleTrack};
 use crate::formats::occupancy::{self, DecodeError};
+use crate::inference::boxes::{centre_variance, BoxDetections};
 
 /// What a frame may hold at most (the service's `[limits]`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -55,11 +56,6 @@ pub enum FrameError {
         mode: &'static str,
         payload: &'static str,
     },
-    #[error(
-        "a particle session needs boxes: image frames need a detector, which this service does not \
-         run yet; send detections or samples"
-    )]
-    NoDetector,
     #[error("image of {width} × {height} = {pixels} pixels is more than the limit of {limit}")]
     ImageTooLarge {
         width: u64,
@@ -91,7 +87,6 @@ impl FrameError {
             FrameError::TooManySamples { .. } => "too_many_samples",
             FrameError::TooManyClasses { .. } => "too_many_classes",
             FrameError::WrongPayload { .. } => "wrong_payload",
-            FrameError::NoDetector => "no_detector",
             FrameError::ImageTooLarge { .. } => "image_too_large",
             FrameError::UnsupportedImage(_) => "unsupported_image",
             FrameError::InvalidRawImage(_) => "invalid_image",
@@ -187,8 +182,19 @@ pub fn frame_input(
             check_classes(by_class.len(), limits)?;
             FrameContent::Samples(by_class)
         }
-        (Mode::Particle, Payload::Image(_) | Payload::RawImage(_)) => {
-            return Err(FrameError::NoDetector)
+        (Mode::Particle, Payload::Image(image)) => image_content(&image, false, limits)?,
+        (Mode::Particle, Payload::RawImage(raw)) if raw.encoding == "rgb8" => {
+            FrameContent::Camera {
+                width: raw.width as usize,
+                height: raw.height as usize,
+                rgb: raw_rgb(&raw, limits)?,
+            }
+        }
+        (Mode::Particle, Payload::RawImage(raw)) => {
+            return Err(FrameError::InvalidRawImage(format!(
+                "a particle session takes camera images: encoding \"rgb8\", got \"{}\"",
+                raw.encoding
+            )))
         }
         (Mode::Particle, Payload::Occupancy(_)) => {
             return Err(FrameError::WrongPayload {
@@ -199,7 +205,7 @@ pub fn frame_input(
         (Mode::Occupancy, Payload::Occupancy(map)) => {
             FrameContent::Occupancy(occupancy_map(map, limits)?)
         }
-        (Mode::Occupancy, Payload::Image(image)) => image_content(&image, limits)?,
+        (Mode::Occupancy, Payload::Image(image)) => image_content(&image, true, limits)?,
         (Mode::Occupancy, Payload::RawImage(raw)) if raw.encoding == "rgb8" => {
             FrameContent::Camera {
                 width: raw.width as usize,
@@ -223,6 +229,77 @@ pub fn frame_input(
         content,
         skipped_boxes,
     })
+}
+
+/// A box detector's output as the particle trackers' frame content, by detector class name
+/// (only `tracked` classes, when given): K sample passes when `monte_carlo` and the detector
+/// drew samples, else the mean boxes with their centre-form variance. Scores become
+/// logit(peak) (see [`crate::formats::particle::CameraDetector`]). Boxes without area are left
+/// out and counted in the second value.
+pub fn camera_boxes(
+    detections: &BoxDetections,
+    classes: &[String],
+    tracked: Option<&[String]>,
+    monte_carlo: bool,
+) -> (FrameContent, usize) {
+    let keep = |class: usize| {
+        let name = &classes[class];
+        tracked.is_none_or(|t| t.contains(name))
+    };
+    let logit = |p: f32| {
+        let p = f64::from(p).clamp(1e-6, 1.0 - 1e-6);
+        (p / (1.0 - p)).ln()
+    };
+    let mut skipped = 0;
+    let mut core = |b: &[f64; 4], score: f32, variance_px2: Option<[f64; 4]>| {
+        let bbox = BoxCxcywh {
+            cx: 0.5 * (b[0] + b[2]),
+            cy: 0.5 * (b[1] + b[3]),
+            w: b[2] - b[0],
+            h: b[3] - b[1],
+        };
+        if bbox.w > 0.0 && bbox.h > 0.0 {
+            Some(CoreDetection {
+                bbox,
+                score: logit(score),
+                variance_px2,
+            })
+        } else {
+            skipped += 1;
+            None
+        }
+    };
+    if monte_carlo && !detections.samples.is_empty() {
+        let k = detections.samples.len();
+        let mut by_class: BTreeMap<String, Vec<Vec<CoreDetection>>> = BTreeMap::new();
+        for d in detections.detections.iter().filter(|d| keep(d.class)) {
+            by_class
+                .entry(classes[d.class].clone())
+                .or_insert_with(|| vec![Vec::new(); k]);
+        }
+        for (pass, set) in detections.samples.iter().enumerate() {
+            for b in set.iter().filter(|b| keep(b.class)) {
+                if let Some(d) = core(&b.box_xyxy, b.score, None) {
+                    if let Some(passes) = by_class.get_mut(&classes[b.class]) {
+                        passes[pass].push(d);
+                    }
+                }
+            }
+        }
+        (FrameContent::Samples(by_class), skipped)
+    } else {
+        let mut by_class: BTreeMap<String, Vec<CoreDetection>> = BTreeMap::new();
+        for d in detections.detections.iter().filter(|d| keep(d.class)) {
+            let variance = Some(centre_variance(&d.cov_xyxy));
+            if let Some(c) = core(&d.box_xyxy, d.score, variance) {
+                by_class
+                    .entry(classes[d.class].clone())
+                    .or_default()
+                    .push(c);
+            }
+        }
+        (FrameContent::Boxes(by_class), skipped)
+    }
 }
 
 fn check_classes(got: usize, limits: &FrameLimits) -> Result<(), FrameError> {
@@ -350,8 +427,11 @@ fn occupancy_map(map: MapMsg, limits: &FrameLimits) -> Result<OccupancyMap, Fram
 
 /// An encoded image for an occupancy session: a grayscale PNG is a probability map (value /
 /// max); a colour PNG or a JPEG is a camera frame for the occupancy network.
+/// A PNG or JPEG payload: a grayscale PNG is an occupancy map when `maps` (occupancy
+/// sessions), anything else a camera frame.
 fn image_content(
     image: &CompressedImage,
+    maps: bool,
     limits: &FrameLimits,
 ) -> Result<FrameContent, FrameError> {
     let png = image.format.eq_ignore_ascii_case("png");
@@ -370,7 +450,7 @@ fn image_content(
             check_pixels(u64::from(width), u64::from(height), limits)?;
         }
         // Colour type 0: grayscale, no alpha.
-        if image.data.get(25) == Some(&0) || image.data.len() < 26 {
+        if maps && (image.data.get(25) == Some(&0) || image.data.len() < 26) {
             return Ok(FrameContent::Occupancy(occupancy::decode_png(&image.data)?));
         }
     }
@@ -958,7 +1038,7 @@ mod tests {
         };
         assert_eq!(
             code(Payload::Image(png.clone()), Mode::Particle),
-            "no_detector"
+            "invalid_image"
         );
         assert_eq!(code(Payload::Image(png), Mode::Occupancy), "invalid_image");
         let huge = RawImage {
