@@ -172,7 +172,7 @@ async fn http_sessions_frames_and_a_table_of_bad_inputs() {
     .await;
     assert_eq!(
         (status, body["error"]["code"].as_str()),
-        (422, Some("no_detector")),
+        (422, Some("invalid_image")),
         "{body}"
     );
     let (status, body) = post_json(&c, &url(&s, "/v1/sessions/nobody/tracks"), &json!({})).await;
@@ -849,6 +849,86 @@ async fn camera_frames_run_through_the_occupancy_network() {
     assert_eq!(
         (status, body["error"]["code"].as_str()),
         (422, Some("invalid_image")),
+        "{body}"
+    );
+    assert!(t(s.shutdown()).await);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn camera_frames_for_a_particle_session_match_the_image_replay() {
+    // A sequence of the shipped box-detector test scenes, replayed through the synthetic
+    // detector with Monte-Carlo sets, and then sent frame by frame to a session of that name.
+    let dir = tempfile::tempdir().unwrap();
+    let seq = dir.path().join("input/camseq");
+    std::fs::create_dir_all(&seq).unwrap();
+    let scenes = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/testdata/boxes");
+    let frames: Vec<Vec<u8>> = [0, 0, 0, 1, 1]
+        .iter()
+        .map(|n| std::fs::read(scenes.join(format!("scene_{n:02}.png"))).unwrap())
+        .collect();
+    for (i, png) in frames.iter().enumerate() {
+        std::fs::write(seq.join(format!("{i:06}.png")), png).unwrap();
+    }
+    let config = dir.path().join("camera.toml");
+    std::fs::write(
+        &config,
+        "[particle]\ndetection_sets = \"mc\"\n[particle.detector]\nsamples = 10\n",
+    )
+    .unwrap();
+    let out = dir.path().join("out");
+    tracker::cli::replay_images::run(&tracker::cli::replay_images::ImageReplayConfig {
+        input: dir.path().join("input"),
+        variant: tracker::formats::particle::Variant::Particle,
+        config: Some(config),
+        detector: None,
+        seed: 3,
+        output: out.clone(),
+        progress: false,
+    })
+    .unwrap();
+    let replayed = std::fs::read_to_string(out.join("camseq.txt")).unwrap();
+    assert!(!replayed.is_empty(), "the scenes' objects become tracks");
+
+    let (s, _) = start("").await;
+    let c = reqwest::Client::new();
+    let (status, body) = post_json(
+        &c,
+        &url(&s, "/v1/sessions"),
+        &json!({"id": "camseq", "mode": "particle", "seed": 3,
+                "config": {"detection_sets": "mc", "detector": {"samples": 10}}}),
+    )
+    .await;
+    assert_eq!(status, 201, "{body}");
+    for (i, png) in frames.iter().enumerate() {
+        let u = url(
+            &s,
+            &format!(
+                "/v1/sessions/camseq/frames?wait=true&sequence={}&timestamp_ns={}",
+                i + 1,
+                i as u64 * 100_000_000
+            ),
+        );
+        let (status, body) = post_raw(&c, &u, "image/png", png.clone()).await;
+        assert_eq!(status, 200, "{body}");
+        assert_eq!(body["mode"], "particle");
+    }
+    let r = t(c
+        .get(url(&s, "/v1/sessions/camseq/export?format=mot"))
+        .send())
+    .await
+    .unwrap();
+    assert_eq!(t(r.text()).await.unwrap(), replayed);
+
+    // A detector that is not installed, or named by path, is refused at session creation.
+    let (status, body) = post_json(
+        &c,
+        &url(&s, "/v1/sessions"),
+        &json!({"id": "bypath", "mode": "particle", "config": {"detector": {"name": "/etc"}}}),
+    )
+    .await;
+    assert_eq!(
+        (status, body["error"]["code"].as_str()),
+        (422, Some("invalid_config")),
         "{body}"
     );
     assert!(t(s.shutdown()).await);

@@ -3,8 +3,10 @@
     python models/train/make_testdata.py --out models/testdata
 
 `scene_<seed>.png` (RGB) and `scene_<seed>.json` (its boxes, with kinds: aircraft is the
-held-out, out-of-distribution kind) for a few seeds, at 320 × 240 and 640 × 480. Standard
-library + numpy only (PNG written by hand).
+held-out, out-of-distribution kind) for a few seeds, at 320 × 240 and 640 × 480; and
+`boxes/scene_<n>.png` + `boxes/truth.json`, 12 more 320 × 240 scenes for the box detector's
+precision, recall and covariance coverage tests (boxes clipped to the image, as the detector
+learns them). Standard library + numpy only (PNG written by hand).
 """
 
 import argparse
@@ -51,6 +53,21 @@ def main():
             ]}, indent=1) + "\n"
         )
         print(seed, w, h, [b[0] for b in boxes])
+    boxes_dir = out / "boxes"
+    boxes_dir.mkdir(exist_ok=True)
+    truth = {}
+    for n in range(12):
+        rng = np.random.default_rng(60_000 + n)
+        kinds = ("vehicle", "pedestrian", "aircraft")
+        img, mask, boxes = scenes.scene(rng, 320, 240, kinds=kinds, objects=(3, 6))
+        rgb = (np.transpose(img, (1, 2, 0)) * 255 + 0.5).astype(np.uint8)
+        name = f"scene_{n:02}.png"
+        write_png(boxes_dir / name, rgb)
+        truth[name] = [
+            {"kind": k, "box": [max(int(x1), 0), max(int(y1), 0), min(int(x2), 320), min(int(y2), 240)]}
+            for k, x1, y1, x2, y2 in boxes
+        ]
+    (boxes_dir / "truth.json").write_text(json.dumps(truth, indent=1) + "\n")
 
 
 if __name__ == "__main__":

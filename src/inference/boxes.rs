@@ -40,7 +40,7 @@ pub const NAMED: [&str; 2] = ["synthetic", "centernet-coco"];
 pub fn resolve(name: &str) -> PathBuf {
     match name {
         "synthetic" => models_dir().join("detector"),
-        "centernet-coco" => std::env::var_os("TRACKER_CENTERNET")
+        "centernet-coco" => std::env::var_os("TRACKER_CENTERNET_DIR")
             .map(PathBuf::from)
             .unwrap_or_else(|| {
                 Path::new(env!("CARGO_MANIFEST_DIR")).join(".models/centernet-coco")
@@ -55,7 +55,7 @@ pub fn installed(name: &str) -> Result<PathBuf, String> {
     for file in [BACKBONE_FILE, HEAD_FILE] {
         if !dir.join(file).is_file() {
             let hint = if name == "centernet-coco" {
-                " (run scripts/setup_centernet.sh, or set TRACKER_CENTERNET to its output folder)"
+                " (run scripts/setup_centernet.sh, or set TRACKER_CENTERNET_DIR to its output folder)"
             } else {
                 ""
             };
@@ -370,7 +370,7 @@ fn find_peaks(
         for row in 0..rows {
             for col in 0..cols {
                 let v = plane[row * gw + col];
-                if !(v >= options.min_score) {
+                if v.is_nan() || v < options.min_score {
                     continue;
                 }
                 let mut top = true;

@@ -49,7 +49,9 @@ pub(crate) fn check_contract(
     outputs: &[Port],
     optional: &[Port],
 ) -> Result<(), ModelError> {
-    let sides: [(&str, Vec<(Port, bool)>, Vec<(&str, ValueType)>); 2] = [
+    // (side, expected ports with whether each is required, what the graph has).
+    type Side<'a> = (&'a str, Vec<(Port<'a>, bool)>, Vec<(&'a str, ValueType)>);
+    let sides: [Side; 2] = [
         (
             "input",
             inputs.iter().map(|p| (*p, true)).collect(),
@@ -101,12 +103,14 @@ pub(crate) fn check_contract(
                 ValueType::Tensor {
                     ty: found, shape, ..
                 } if *found == ty && shape.len() == rank => {}
-                other => return Err(ModelError::contract(
-                    path,
-                    format!(
+                other => {
+                    return Err(ModelError::contract(
+                        path,
+                        format!(
                         "{side} `{name}` must be a {ty:?} tensor of rank {rank}, found {other:?}"
                     ),
-                )),
+                    ))
+                }
             }
         }
     }

@@ -185,7 +185,7 @@ struct ClassFilter {
 
 enum Trackers {
     Particle {
-        settings: ParticleSettings,
+        settings: Box<ParticleSettings>,
         filters: Vec<ClassFilter>,
         ids: IdSource,
         max_classes: usize,
@@ -216,7 +216,7 @@ impl SessionTrackers {
     ) -> Result<Self, crate::core::occupancy::tracker::ConfigError> {
         let trackers = match settings {
             TrackerSettings::Particle { settings, .. } => Trackers::Particle {
-                settings: settings.clone(),
+                settings: Box::new(settings.clone()),
                 filters: Vec::new(),
                 ids: IdSource::new(),
                 max_classes,
