@@ -192,3 +192,29 @@ fn replay_runs_camera_sequences_through_the_network_deterministically() {
         common::stderr(&o)
     );
 }
+
+#[test]
+fn a_downscaled_network_pass_gives_a_full_size_map_of_blocks() {
+    let net = OccupancyNet::shipped(1).unwrap();
+    let bytes = std::fs::read(testdata("scene_3.png")).unwrap();
+    let rgb = image::decode_image(&bytes, 1 << 24).unwrap().to_rgb8();
+    let (w, h) = (rgb.width() as usize, rgb.height() as usize);
+    let full = net.camera_map(w, h, rgb.as_raw(), 1).unwrap();
+    let half = net.camera_map(w, h, rgb.as_raw(), 2).unwrap();
+    assert_eq!((half.width(), half.height()), (w, h));
+    // Every 2 × 2 block holds one value.
+    let p = half.probabilities();
+    for y in (0..h).step_by(2) {
+        for x in (0..w).step_by(2) {
+            assert_eq!(p[y * w + x], p[(y + 1) * w + x + 1]);
+        }
+    }
+    // The two agree on what is occupied for most pixels (the scene's objects are large).
+    let agree = full
+        .probabilities()
+        .iter()
+        .zip(p)
+        .filter(|(a, b)| (**a >= 0.5) == (**b >= 0.5))
+        .count();
+    assert!(agree as f64 / (w * h) as f64 > 0.95, "{agree} of {}", w * h);
+}

@@ -1,6 +1,6 @@
 """Trains the project's small box detector (CenterNet-style) and exports it as backbone + box head.
 
-    python models/train/detector.py --out models/detector [--steps 1500] [--seed 0]
+    python models/train/detector.py --out models/detector [--steps 1000] [--seed 0]
 
 Network (stride 4, no normalisation layers):
 - backbone: image [1, 3, H, W] (RGB 0..1, H and W multiples of 16) -> `features` [1, 32, H/4, W/4]
@@ -46,6 +46,10 @@ P_DROP = 0.2
 CLASSES = ("vehicle", "pedestrian")
 MC_SAMPLES = 50
 SCORE_THRESHOLD = 0.3
+# The smallest Laplace scale, in stride units (0.2 px): without a floor the NLL drives the
+# scale of easy boxes towards zero and the gradients blow up (a first run diverged at step 1400).
+LOG_B_MIN = -3.0
+GRAD_CLIP = 5.0
 
 
 def conv(cin, cout, stride=1):
@@ -89,7 +93,7 @@ class BoxHead(nn.Module):
 def to_pixels(raw):
     """Raw head output -> (distances px, log variance px²). Laplace scale b: variance 2b²."""
     dist = torch.exp(raw[:, :4].clamp(-6, 6)) * STRIDE
-    log_b = raw[:, 4:].clamp(-8, 6) + math.log(STRIDE)
+    log_b = raw[:, 4:].clamp(LOG_B_MIN, 6) + math.log(STRIDE)
     return dist, math.log(2.0) + 2.0 * log_b
 
 
@@ -279,7 +283,7 @@ def finalize(out, meta):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", default="models/detector")
-    ap.add_argument("--steps", type=int, default=1500)
+    ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
@@ -303,14 +307,15 @@ def main():
         d = torch.tensor([c[3] for c in cells], dtype=torch.float32) / STRIDE
         r = raw[n, :, i, j]
         mu = torch.exp(r[:, :4].clamp(-6, 6))
-        log_b = r[:, 4:].clamp(-8, 6)
+        log_b = r[:, 4:].clamp(LOG_B_MIN, 6)
         # Laplace NLL in stride units; the distance error is relative to the box's size.
         loss_box = ((d - mu).abs() / log_b.exp() + log_b).mean()
         loss = loss_heat + 0.5 * loss_box
         opt.zero_grad()
         loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, GRAD_CLIP)
         opt.step()
-        if step == int(args.steps * 0.75):
+        if step == int(args.steps * 0.6):
             for g in opt.param_groups:
                 g["lr"] = 5e-4
         if step % 50 == 0:

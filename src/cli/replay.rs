@@ -225,15 +225,18 @@ pub fn run(config: &ReplayConfig) -> Result<ReplayReport, ReplayError> {
                     path: path.to_path_buf(),
                     source,
                 })?;
-                let tensor =
-                    image::decode(&bytes, 1 << 26).map_err(|source| ReplayError::Image {
+                let rgb = image::decode_image(&bytes, 1 << 26)
+                    .map_err(|source| ReplayError::Image {
                         path: path.to_path_buf(),
                         source,
-                    })?;
-                let propagated = net.propagate(&tensor)?;
-                Ok(propagated
-                    .probability_map()
-                    .map_err(crate::inference::occupancy::ModelError::from)?)
+                    })?
+                    .to_rgb8();
+                Ok(net.camera_map(
+                    rgb.width() as usize,
+                    rgb.height() as usize,
+                    rgb.as_raw(),
+                    settings.network_downscale,
+                )?)
             }
         }
     };

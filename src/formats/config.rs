@@ -34,6 +34,8 @@ pub enum ConfigFileError {
     },
     #[error("{}: [occupancy] frame_interval_s must be positive and finite, got {value}", path.display())]
     FrameInterval { path: PathBuf, value: f64 },
+    #[error("{}: [occupancy] network_downscale must be 1 to 8, got {value}", path.display())]
+    NetworkDownscale { path: PathBuf, value: usize },
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -47,7 +49,7 @@ struct File {
     baseline: Option<toml::Value>,
 }
 
-#[derive(Debug, Default, Deserialize)]
+#[derive(Clone, Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct PixelSection {
     p_false_positive: Option<f64>,
@@ -59,6 +61,7 @@ struct PixelSection {
 #[serde(deny_unknown_fields)]
 struct OccupancySection {
     frame_interval_s: Option<f64>,
+    network_downscale: Option<usize>,
     pixel: Option<PixelSection>,
     gap_px: Option<u32>,
     margin_px: Option<u32>,
@@ -86,6 +89,10 @@ pub struct OccupancySettings {
     pub tracker: OccupancyConfig,
     /// Seconds between consecutive maps (frame indices are converted with it).
     pub frame_interval_s: f64,
+    /// Camera frames only: the occupancy network sees the image shrunk by this integer factor
+    /// (box filter) and its map is brought back to full size (nearest), for speed on large
+    /// frames; 1 = full resolution.
+    pub network_downscale: usize,
 }
 
 /// Time between maps when a config does not say: 10 Hz, KITTI's camera rate.
@@ -96,13 +103,14 @@ impl Default for OccupancySettings {
         OccupancySettings {
             tracker: OccupancyConfig::default(),
             frame_interval_s: DEFAULT_FRAME_INTERVAL_S,
+            network_downscale: 1,
         }
     }
 }
 
-fn apply(section: OccupancySection) -> (OccupancyConfig, Option<f64>) {
+fn apply(section: &OccupancySection) -> (OccupancyConfig, Option<f64>) {
     let d = OccupancyConfig::default();
-    let p = section.pixel.unwrap_or_default();
+    let p = section.pixel.clone().unwrap_or_default();
     let pixel = PixelModel {
         p_false_positive: p.p_false_positive.unwrap_or(d.pixel.p_false_positive),
         p_true_positive: p.p_true_positive.unwrap_or(d.pixel.p_true_positive),
@@ -139,7 +147,8 @@ fn apply(section: OccupancySection) -> (OccupancyConfig, Option<f64>) {
 /// Parses a config file's text; `path` is for messages.
 pub fn parse_occupancy(text: &str, path: &Path) -> Result<OccupancySettings, ConfigFileError> {
     let file: File = parse_toml(text, path)?;
-    let (tracker, interval) = apply(file.occupancy.unwrap_or_default());
+    let section = file.occupancy.unwrap_or_default();
+    let (tracker, interval) = apply(&section);
     tracker
         .validate()
         .map_err(|source| ConfigFileError::Occupancy {
@@ -153,9 +162,17 @@ pub fn parse_occupancy(text: &str, path: &Path) -> Result<OccupancySettings, Con
             value: frame_interval_s,
         });
     }
+    let network_downscale = section.network_downscale.unwrap_or(1);
+    if !(1..=8).contains(&network_downscale) {
+        return Err(ConfigFileError::NetworkDownscale {
+            path: path.to_path_buf(),
+            value: network_downscale,
+        });
+    }
     Ok(OccupancySettings {
         tracker,
         frame_interval_s,
+        network_downscale,
     })
 }
 

@@ -377,6 +377,35 @@ mod tests {
     use super::*;
 
     #[test]
+    fn the_shipped_camera_configs_name_their_detectors() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+        for (file, name, classes) in [
+            ("camera_synthetic.toml", "synthetic", None),
+            (
+                "camera_coco.toml",
+                "centernet-coco",
+                Some(vec!["car".to_string(), "person".into()]),
+            ),
+        ] {
+            let p = read(&dir.join(file), Variant::Particle).unwrap();
+            assert_eq!(p.tracker.detection_sets, SetMode::MonteCarlo);
+            assert_eq!((p.camera.name.as_str(), p.camera.samples), (name, 20));
+            assert_eq!(p.camera.classes, classes);
+            let b = read(&dir.join(file), Variant::Baseline).unwrap();
+            assert_eq!((b.camera.name.as_str(), b.camera.samples), (name, 0));
+        }
+        let bad = |text: &str| {
+            parse(text, Path::new("c.toml"), Variant::Particle)
+                .unwrap_err()
+                .to_string()
+        };
+        assert!(bad("[particle.detector]\nsamples = 201\n").contains("at most 200"));
+        assert!(bad("[particle.detector]\nmin_score = 0\n").contains("min_score"));
+        assert!(bad("[particle.detector]\nclasses = []\n").contains("classes"));
+        assert!(bad("[particle.detector]\nshape = 1\n").contains("shape"));
+    }
+
+    #[test]
     fn empty_file_gives_each_variants_defaults() {
         let p = parse("", Path::new("c.toml"), Variant::Particle).unwrap();
         assert_eq!(p, defaults(Variant::Particle));

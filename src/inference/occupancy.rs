@@ -266,3 +266,54 @@ pub fn agreement(propagated: &Propagated, mc: &McMoments) -> f64 {
         .collect();
     correlation(&a, &b)
 }
+
+impl OccupancyNet {
+    /// A camera frame (`width × height` interleaved RGB) → the probit probability map at full
+    /// size. With `downscale` f > 1 the network sees the image shrunk f times (each pixel the
+    /// mean of its f × f block, partial blocks at the edges averaged over what they hold), about
+    /// f² times faster, and each map pixel takes the value of its block (nearest).
+    pub fn camera_map(
+        &self,
+        width: usize,
+        height: usize,
+        rgb: &[u8],
+        downscale: usize,
+    ) -> Result<OccupancyMap, ModelError> {
+        let f = downscale.max(1);
+        if f == 1 {
+            return Ok(self
+                .propagate(&super::image::from_rgb8(width, height, rgb))?
+                .probability_map()?);
+        }
+        let (sw, sh) = (width.div_ceil(f), height.div_ceil(f));
+        let mut small = vec![0u8; 3 * sw * sh];
+        for by in 0..sh {
+            for bx in 0..sw {
+                let mut sum = [0u32; 3];
+                let mut n = 0u32;
+                for y in by * f..((by + 1) * f).min(height) {
+                    for x in bx * f..((bx + 1) * f).min(width) {
+                        let i = 3 * (y * width + x);
+                        for c in 0..3 {
+                            sum[c] += u32::from(rgb[i + c]);
+                        }
+                        n += 1;
+                    }
+                }
+                for c in 0..3 {
+                    small[3 * (by * sw + bx) + c] = ((sum[c] + n / 2) / n) as u8;
+                }
+            }
+        }
+        let low = self
+            .propagate(&super::image::from_rgb8(sw, sh, &small))?
+            .probability_map()?;
+        let p = low.probabilities();
+        let mut full = Vec::with_capacity(width * height);
+        for y in 0..height {
+            let row = &p[(y / f) * sw..(y / f + 1) * sw];
+            full.extend((0..width).map(|x| row[x / f]));
+        }
+        Ok(OccupancyMap::new(width, height, full)?)
+    }
+}

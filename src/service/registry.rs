@@ -533,6 +533,7 @@ impl Detectors {
         width: usize,
         height: usize,
         rgb: &[u8],
+        downscale: usize,
     ) -> Result<crate::core::occupancy::map::OccupancyMap, String> {
         let net = self
             .occupancy
@@ -542,9 +543,7 @@ impl Detectors {
                     .map_err(|e| e.to_string())
             })
             .clone()?;
-        let tensor = crate::inference::image::from_rgb8(width, height, rgb);
-        net.propagate(&tensor)
-            .and_then(|p| Ok(p.probability_map()?))
+        net.camera_map(width, height, rgb, downscale)
             .map_err(|e| e.to_string())
     }
 
@@ -578,8 +577,13 @@ fn prepare(
         return Ok(());
     };
     match &session.settings {
-        TrackerSettings::Occupancy(_) => {
-            input.content = FrameContent::Occupancy(detectors.occupancy_map(*width, *height, rgb)?);
+        TrackerSettings::Occupancy(o) => {
+            input.content = FrameContent::Occupancy(detectors.occupancy_map(
+                *width,
+                *height,
+                rgb,
+                o.network_downscale,
+            )?);
         }
         TrackerSettings::Particle { settings, .. } => {
             let camera = &settings.camera;
