@@ -174,6 +174,33 @@ fn replay_runs_camera_sequences_through_the_network_deterministically() {
     let first = run("a");
     assert!(!first.is_empty(), "the scene's objects become tracks");
     assert_eq!(first, run("b"));
+    // The same frames through the synthetic box detector into the particle tracker, with
+    // Monte-Carlo sets: seeded dropout makes the replay repeat too.
+    let particle = |out: &str| {
+        let out = dir.path().join(out);
+        let o = common::run(&[
+            "replay",
+            "--input",
+            dir.path().join("cams").to_str().unwrap(),
+            "--format",
+            "images",
+            "--tracker",
+            "particle",
+            "--config",
+            concat!(env!("CARGO_MANIFEST_DIR"), "/configs/camera_synthetic.toml"),
+            "--output",
+            out.to_str().unwrap(),
+            "--json",
+        ]);
+        assert!(o.status.success(), "{}", common::stderr(&o));
+        let figures: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!(figures["total"]["frames"], 4);
+        assert!(figures["total"]["detector_seconds"].as_f64().unwrap() > 0.0);
+        std::fs::read_to_string(out.join("road.txt")).unwrap()
+    };
+    let tracks = particle("c");
+    assert!(!tracks.is_empty(), "the scene's objects become tracks");
+    assert_eq!(tracks, particle("d"));
     let o = common::run(&[
         "replay",
         "--input",
@@ -182,12 +209,14 @@ fn replay_runs_camera_sequences_through_the_network_deterministically() {
         "images",
         "--tracker",
         "particle",
+        "--detector",
+        dir.path().to_str().unwrap(),
         "--output",
-        dir.path().join("c").to_str().unwrap(),
+        dir.path().join("e").to_str().unwrap(),
     ]);
     assert!(!o.status.success());
     assert!(
-        common::stderr(&o).contains("box detector"),
+        common::stderr(&o).contains("backbone.onnx not found"),
         "{}",
         common::stderr(&o)
     );
