@@ -313,3 +313,34 @@ fn centernet_coco_finds_cars_and_people_in_kitti_frames() {
         .sum();
     assert!(people >= 6, "{people} people in three frames of 0016");
 }
+
+#[test]
+fn a_downscaled_pass_finds_large_objects_and_reports_them_in_image_pixels() {
+    // scene_3 is 640 × 480: its objects are twice the training size, so the detector sees it
+    // shrunk twice; its boxes and covariances come back in the frame's pixels.
+    let detector = synthetic();
+    let mut head = detector.head().unwrap();
+    let img = rgb(&root().join("models/testdata/scene_3.png"));
+    let options = DetectOptions {
+        samples: 10,
+        downscale: 2,
+        ..DetectOptions::default()
+    };
+    let found = detect(&mut head, &img, &options);
+    assert_eq!((found.width, found.height), (640, 480));
+    for truth in [[325.0, 209.0, 345.0, 276.0], [27.0, 332.0, 65.0, 456.0]] {
+        assert!(
+            found
+                .detections
+                .iter()
+                .any(|d| d.class == 1 && iou(&d.box_xyxy, &truth) >= 0.5),
+            "no pedestrian at {truth:?}: {:?}",
+            found.detections
+        );
+    }
+    for set in &found.samples {
+        for b in set {
+            assert!(b.box_xyxy[2] <= 700.0 && b.box_xyxy[3] <= 520.0);
+        }
+    }
+}

@@ -32,6 +32,10 @@ pub struct DetectArgs {
     /// Box detectors: heatmap peaks below this are not detections.
     #[arg(long, default_value_t = 0.3)]
     pub min_score: f32,
+    /// Box detectors: the network sees the image shrunk this many times (boxes come back in
+    /// the image's pixels).
+    #[arg(long, default_value_t = 1)]
+    pub downscale: usize,
     /// Box detectors: draw the boxes (and the sample boxes, thin) over the image.
     #[arg(long)]
     pub overlay: Option<PathBuf>,
@@ -215,19 +219,23 @@ fn run_boxes(args: &DetectArgs, dir: &Path) -> Result<BoxReport> {
             particle::MAX_DETECTOR_SAMPLES
         );
     }
+    if !(1..=8).contains(&args.downscale) {
+        bail!("--downscale must be 1 to 8");
+    }
     let options = DetectOptions {
         samples,
         min_score: args.min_score,
         max_detections: 100,
+        downscale: args.downscale,
     };
     let (w, h) = (rgb.width() as usize, rgb.height() as usize);
-    let tensor = detector.tensor(w, h, rgb.as_raw());
-    // The first run pays for allocation and planning; report the second. A fresh head for the
-    // reported run keeps its samples those of a first call.
-    head.detect(&tensor, &options)?;
+    // The first run pays for allocation and planning: time the second. The boxes printed come
+    // from a fresh head's first call, so they are what a new stream would get.
+    head.detect_rgb(w, h, rgb.as_raw(), &options)?;
+    head.detect_rgb(w, h, rgb.as_raw(), &options)?;
     let timings = head.last_timings();
     let mut head = detector.head()?;
-    let found = head.detect(&tensor, &options)?;
+    let found = head.detect_rgb(w, h, rgb.as_raw(), &options)?;
     let classes = &head.meta().classes;
     let out = |class: usize, score: f32, b: [f64; 4], cov: Option<Vec<f64>>| BoxOut {
         class: classes[class].clone(),

@@ -95,11 +95,7 @@ pub fn run(config: &ImageReplayConfig) -> Result<ImageReplayReport, ImageReplayE
         &dir,
         crate::inference::occupancy::OccupancyNet::stream_threads(),
     )?;
-    let options = DetectOptions {
-        samples: camera.samples,
-        min_score: camera.min_score as f32,
-        max_detections: camera.max_detections,
-    };
+    let options = DetectOptions::from(&camera);
     let monte_carlo = settings.tracker.detection_sets == SetMode::MonteCarlo;
     let interval_ns = (settings.frame_interval_s * 1e9).round() as u64;
     let tracker_settings = TrackerSettings::Particle {

@@ -17,6 +17,7 @@
 //! min_score = 0.3                 # heatmap peaks below this are not boxes
 //! max_detections = 100
 //! classes = ["car", "person"]     # track only these detector classes (default: all)
+//! downscale = 1                   # the detector sees the frame shrunk this many times (speed)
 //!
 //! [baseline]
 //! threshold = 0.7                 # the baseline always uses threshold sets
@@ -127,6 +128,7 @@ struct DetectorSection {
     min_score: Option<f64>,
     max_detections: Option<usize>,
     classes: Option<Vec<String>>,
+    downscale: Option<usize>,
 }
 
 /// How camera frames become boxes: which box detector, how many Monte-Carlo passes, which
@@ -142,6 +144,8 @@ pub struct CameraDetector {
     pub max_detections: usize,
     /// Only these detector classes are tracked; `None` = all.
     pub classes: Option<Vec<String>>,
+    /// The detector sees the frame shrunk this many times (1–8; speed on large frames).
+    pub downscale: usize,
 }
 
 /// At most this many Monte-Carlo passes per frame.
@@ -155,6 +159,7 @@ impl Default for CameraDetector {
             min_score: 0.3,
             max_detections: 100,
             classes: None,
+            downscale: 1,
         }
     }
 }
@@ -335,6 +340,13 @@ fn apply(variant: Variant, s: Section, path: &Path) -> Result<ParticleSettings, 
             return Err(value_error(format!(
                 "detector.max_detections must be 1 to 1000, got {}",
                 c.max_detections
+            )));
+        }
+        c.downscale = d.downscale.unwrap_or(c.downscale);
+        if !(1..=8).contains(&c.downscale) {
+            return Err(value_error(format!(
+                "detector.downscale must be 1 to 8, got {}",
+                c.downscale
             )));
         }
         if let Some(classes) = d.classes {

@@ -125,6 +125,9 @@ pub struct DetectOptions {
     /// Heatmap peaks below this are not detections.
     pub min_score: f32,
     pub max_detections: usize,
+    /// [`BoxHead::detect_rgb`] shrinks the image this many times before the network (box
+    /// filter) and scales boxes and covariances back: about f² times less work.
+    pub downscale: usize,
 }
 
 impl Default for DetectOptions {
@@ -133,6 +136,18 @@ impl Default for DetectOptions {
             samples: 20,
             min_score: 0.3,
             max_detections: 100,
+            downscale: 1,
+        }
+    }
+}
+
+impl From<&crate::formats::particle::CameraDetector> for DetectOptions {
+    fn from(c: &crate::formats::particle::CameraDetector) -> Self {
+        DetectOptions {
+            samples: c.samples,
+            min_score: c.min_score as f32,
+            max_detections: c.max_detections,
+            downscale: c.downscale,
         }
     }
 }
@@ -452,8 +467,25 @@ impl BoxHead {
         rgb: &[u8],
         options: &DetectOptions,
     ) -> Result<BoxDetections, ModelError> {
-        let tensor = self.detector.tensor(width, height, rgb);
-        self.detect(&tensor, options)
+        let f = options.downscale.max(1);
+        if f == 1 {
+            let tensor = self.detector.tensor(width, height, rgb);
+            return self.detect(&tensor, options);
+        }
+        let (sw, sh, small) = image::shrink_rgb8(width, height, rgb, f);
+        let tensor = self.detector.tensor(sw, sh, &small);
+        let mut found = self.detect(&tensor, options)?;
+        let (k, k2) = (f as f64, (f * f) as f64);
+        found.width = width;
+        found.height = height;
+        for d in &mut found.detections {
+            d.box_xyxy = d.box_xyxy.map(|v| v * k);
+            d.cov_xyxy = d.cov_xyxy.map(|v| v * k2);
+        }
+        for b in found.samples.iter_mut().flatten() {
+            b.box_xyxy = b.box_xyxy.map(|v| v * k);
+        }
+        Ok(found)
     }
 
     /// Detects boxes in a tensor padded to the detector's input multiple.
@@ -630,6 +662,7 @@ mod tests {
             samples: 0,
             min_score: 0.3,
             max_detections: 10,
+            downscale: 1,
         };
         let peaks = find_peaks(&heat, 1, 3, 4, 3, 3, &options);
         let cells: Vec<(usize, usize)> = peaks.iter().map(|p| (p.row, p.col)).collect();

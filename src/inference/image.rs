@@ -106,3 +106,46 @@ impl ImageTensor {
         out
     }
 }
+
+/// `width × height` interleaved RGB shrunk `f` times: each pixel the mean of its f × f block
+/// (partial blocks at the right and bottom edges averaged over what they hold). Returns the new
+/// width, height and pixels.
+pub fn shrink_rgb8(width: usize, height: usize, rgb: &[u8], f: usize) -> (usize, usize, Vec<u8>) {
+    let f = f.max(1);
+    let (sw, sh) = (width.div_ceil(f), height.div_ceil(f));
+    let mut small = vec![0u8; 3 * sw * sh];
+    for by in 0..sh {
+        for bx in 0..sw {
+            let mut sum = [0u32; 3];
+            let mut n = 0u32;
+            for y in by * f..((by + 1) * f).min(height) {
+                for x in bx * f..((bx + 1) * f).min(width) {
+                    let i = 3 * (y * width + x);
+                    for c in 0..3 {
+                        sum[c] += u32::from(rgb[i + c]);
+                    }
+                    n += 1;
+                }
+            }
+            for c in 0..3 {
+                small[3 * (by * sw + bx) + c] = ((sum[c] + n / 2) / n) as u8;
+            }
+        }
+    }
+    (sw, sh, small)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shrinking_averages_blocks_and_keeps_partial_edges() {
+        // 3 × 1 pixels, f = 2: the first block averages two pixels, the edge block holds one.
+        let rgb = [0, 10, 20, 100, 110, 120, 7, 8, 9];
+        let (w, h, small) = shrink_rgb8(3, 1, &rgb, 2);
+        assert_eq!((w, h), (2, 1));
+        assert_eq!(small, vec![50, 60, 70, 7, 8, 9]);
+        assert_eq!(shrink_rgb8(3, 1, &rgb, 1).2, rgb.to_vec());
+    }
+}

@@ -285,26 +285,7 @@ impl OccupancyNet {
                 .propagate(&super::image::from_rgb8(width, height, rgb))?
                 .probability_map()?);
         }
-        let (sw, sh) = (width.div_ceil(f), height.div_ceil(f));
-        let mut small = vec![0u8; 3 * sw * sh];
-        for by in 0..sh {
-            for bx in 0..sw {
-                let mut sum = [0u32; 3];
-                let mut n = 0u32;
-                for y in by * f..((by + 1) * f).min(height) {
-                    for x in bx * f..((bx + 1) * f).min(width) {
-                        let i = 3 * (y * width + x);
-                        for c in 0..3 {
-                            sum[c] += u32::from(rgb[i + c]);
-                        }
-                        n += 1;
-                    }
-                }
-                for c in 0..3 {
-                    small[3 * (by * sw + bx) + c] = ((sum[c] + n / 2) / n) as u8;
-                }
-            }
-        }
+        let (sw, sh, small) = super::image::shrink_rgb8(width, height, rgb, f);
         let low = self
             .propagate(&super::image::from_rgb8(sw, sh, &small))?
             .probability_map()?;

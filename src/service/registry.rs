@@ -592,11 +592,7 @@ fn prepare(
                 *head = Some(detectors.box_head(&camera.name)?);
             }
             let head = head.as_mut().expect("set above");
-            let options = DetectOptions {
-                samples: camera.samples,
-                min_score: camera.min_score as f32,
-                max_detections: camera.max_detections,
-            };
+            let options = DetectOptions::from(camera);
             let found = head
                 .detect_rgb(*width, *height, rgb, &options)
                 .map_err(|e| e.to_string())?;
