@@ -75,6 +75,19 @@ pub enum ImageReplayError {
     },
 }
 
+fn read_rgb(path: &Path) -> Result<::image::RgbImage, ImageReplayError> {
+    let bytes = std::fs::read(path).map_err(|source| ImageReplayError::Read {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    Ok(image::decode_image(&bytes, 1 << 26)
+        .map_err(|source| ImageReplayError::Image {
+            path: path.to_path_buf(),
+            source,
+        })?
+        .to_rgb8())
+}
+
 /// Classes a replayed sequence may hold (one filter each).
 const MAX_CLASSES: usize = 16;
 
@@ -123,56 +136,61 @@ pub fn run(config: &ImageReplayConfig) -> Result<ImageReplayReport, ImageReplayE
         let first_index = frames.first().map_or(0, |f| f.0);
         let (mut tracking, mut detecting) = (Duration::ZERO, Duration::ZERO);
         let mut rows = Vec::new();
-        for (index, path) in &frames {
-            let bytes = std::fs::read(path).map_err(|source| ImageReplayError::Read {
-                path: path.clone(),
-                source,
-            })?;
-            let rgb = image::decode_image(&bytes, 1 << 26)
-                .map_err(|source| ImageReplayError::Image {
-                    path: path.clone(),
-                    source,
-                })?
-                .to_rgb8();
-            let t = Instant::now();
-            let found = head.detect_rgb(
-                rgb.width() as usize,
-                rgb.height() as usize,
-                rgb.as_raw(),
-                &options,
-            )?;
-            detecting += t.elapsed();
-            let (content, skipped_boxes) = convert::camera_boxes(
-                &found,
-                &head.meta().classes,
-                camera.classes.as_deref(),
-                monte_carlo,
-            );
-            let frame = index - first_index + 1;
-            let input = FrameInput {
-                sequence: u64::from(frame),
-                timestamp_ns: u64::from(index - first_index) * interval_ns,
-                content,
-                skipped_boxes,
-            };
-            let t = Instant::now();
-            let out = trackers
-                .step(&input)
-                .map_err(|source| ImageReplayError::Step {
-                    path: path.clone(),
-                    source,
-                })?;
-            tracking += t.elapsed();
-            for track in &out.update.tracks {
-                rows.push(MotTrackBox {
-                    frame,
-                    id: track.id,
-                    bbox: convert::track_box(track),
-                    score: track.existence_probability,
-                });
+        // Frames are read and decoded one step ahead on their own thread (as the service
+        // decodes at intake while a session's worker runs the detector).
+        let (send, decoded) = std::sync::mpsc::sync_channel(2);
+        let reader = std::thread::scope(|scope| -> Result<(), ImageReplayError> {
+            scope.spawn(|| {
+                for (_, path) in &frames {
+                    if send.send(read_rgb(path)).is_err() {
+                        return;
+                    }
+                }
+            });
+            for ((index, path), rgb) in frames.iter().zip(decoded) {
+                let rgb = rgb?;
+                let t = Instant::now();
+                let found = head.detect_rgb(
+                    rgb.width() as usize,
+                    rgb.height() as usize,
+                    rgb.as_raw(),
+                    &options,
+                )?;
+                detecting += t.elapsed();
+                let (content, skipped_boxes) = convert::camera_boxes(
+                    &found,
+                    &head.meta().classes,
+                    camera.classes.as_deref(),
+                    monte_carlo,
+                );
+                let frame = index - first_index + 1;
+                let input = FrameInput {
+                    sequence: u64::from(frame),
+                    timestamp_ns: u64::from(index - first_index) * interval_ns,
+                    content,
+                    skipped_boxes,
+                };
+                let t = Instant::now();
+                let out = trackers
+                    .step(&input)
+                    .map_err(|source| ImageReplayError::Step {
+                        path: path.clone(),
+                        source,
+                    })?;
+                tracking += t.elapsed();
+                for track in &out.update.tracks {
+                    rows.push(MotTrackBox {
+                        frame,
+                        id: track.id,
+                        bbox: convert::track_box(track),
+                        score: track.existence_probability,
+                    });
+                }
+                progress.inc(1);
             }
-            progress.inc(1);
-        }
+            Ok(())
+        });
+        reader?;
         progress.finish_and_clear();
         let out_path = config.output.join(format!("{name}.txt"));
         write_tracks(&out_path, &rows).map_err(write_error(&out_path))?;

@@ -368,8 +368,9 @@ struct Peak {
     col: usize,
 }
 
-/// 3 × 3 non-maximum suppression (a cell is kept when no neighbour is larger), score at least
-/// `min_score`, strongest first (ties by class, row, column), at most `max_detections`.
+/// 3 × 3 non-maximum suppression per class (a cell is kept when no neighbour is larger), score
+/// at least `min_score`, strongest first (ties by class, row, column), one class per cell, at
+/// most `max_detections`.
 fn find_peaks(
     heat: &[f32],
     classes: usize,
@@ -413,6 +414,10 @@ fn find_peaks(
             .total_cmp(&a.score)
             .then((a.class, a.row, a.col).cmp(&(b.class, b.row, b.col)))
     });
+    // One object per cell: where several classes peak at the same cell (COCO's car and truck
+    // on one vehicle), the strongest class keeps it; otherwise each class would start a track.
+    let mut seen = std::collections::HashSet::new();
+    peaks.retain(|p| seen.insert((p.row, p.col)));
     peaks.truncate(options.max_detections);
     peaks
 }
@@ -680,6 +685,13 @@ mod tests {
             },
         );
         assert_eq!((top[0].row, top[0].col), (2, 3));
+        // Two classes peaking at one cell: the stronger one keeps it.
+        let two = [0.8, 0.1, 0.6, 0.1];
+        let peaks = find_peaks(&two, 2, 1, 2, 1, 2, &options);
+        assert_eq!(
+            peaks.iter().map(|p| (p.class, p.col)).collect::<Vec<_>>(),
+            vec![(0, 0)]
+        );
     }
 
     #[test]

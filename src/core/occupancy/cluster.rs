@@ -29,34 +29,45 @@ pub struct Cluster {
 }
 
 /// Appends the runs of occupied pixels (p ≥ 0.5) of a row-major probability map to `out`.
-/// Skips unoccupied stretches eight pixels at a time.
+/// Skips unoccupied stretches, and runs through occupied ones, sixteen pixels at a time (a
+/// branch-free test that vectorises).
 pub fn find_runs(probability: &[f32], width: usize, out: &mut Vec<Run>) {
+    const CHUNK: usize = 16;
     out.clear();
     for (y, row) in probability.chunks_exact(width).enumerate() {
         let mut x = 0;
         while x < width {
-            if x + 8 <= width
-                && row[x..x + 8]
-                    .iter()
-                    .fold(0u32, |acc, &p| acc | u32::from(p >= 0.5))
-                    == 0
-            {
-                x += 8;
-                continue;
-            }
-            if row[x] >= 0.5 {
-                let start = x;
-                while x < width && row[x] >= 0.5 {
+            if row[x] < 0.5 {
+                while x + CHUNK <= width
+                    && !row[x..x + CHUNK]
+                        .iter()
+                        .fold(false, |acc, &p| acc | (p >= 0.5))
+                {
+                    x += CHUNK;
+                }
+                while x < width && row[x] < 0.5 {
                     x += 1;
                 }
-                out.push(Run {
-                    y: y as u32,
-                    x1: start as u32,
-                    x2: x as u32,
-                });
-            } else {
+                if x == width {
+                    break;
+                }
+            }
+            let start = x;
+            while x + CHUNK <= width
+                && row[x..x + CHUNK]
+                    .iter()
+                    .fold(true, |acc, &p| acc & (p >= 0.5))
+            {
+                x += CHUNK;
+            }
+            while x < width && row[x] >= 0.5 {
                 x += 1;
             }
+            out.push(Run {
+                y: y as u32,
+                x1: start as u32,
+                x2: x as u32,
+            });
         }
     }
 }

@@ -173,6 +173,15 @@ impl LogTables {
     }
 }
 
+/// `v.round() as i64` (halves away from zero) for |v| ≤ 2⁵², NaN → 0, without the library call
+/// `round` is on a baseline x86-64 target: the fraction `v − trunc(v)` is exact in that range.
+#[inline]
+fn round_half_away(v: f64) -> i64 {
+    let t = v as i64;
+    let fraction = v - t as f64;
+    t + i64::from(fraction >= 0.5) - i64::from(fraction <= -0.5)
+}
+
 /// A box with whole-pixel edges: columns `x1..x2`, rows `y1..y2` (half-open), in image pixels.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct PixelBox {
@@ -185,11 +194,11 @@ pub struct PixelBox {
 impl PixelBox {
     /// Snaps a continuous box (centre, size in pixels) to whole-pixel edges, at least 1 × 1.
     pub fn snap(cx: f64, cy: f64, w: f64, h: f64) -> PixelBox {
-        let clamp = |v: f64| v.clamp(-1.0e6, 1.0e6);
-        let x1 = clamp(cx - w / 2.0).round() as i64;
-        let y1 = clamp(cy - h / 2.0).round() as i64;
-        let x2 = (clamp(cx + w / 2.0).round() as i64).max(x1 + 1);
-        let y2 = (clamp(cy + h / 2.0).round() as i64).max(y1 + 1);
+        let round = |v: f64| round_half_away(v.clamp(-1.0e6, 1.0e6));
+        let x1 = round(cx - w / 2.0);
+        let y1 = round(cy - h / 2.0);
+        let x2 = round(cx + w / 2.0).max(x1 + 1);
+        let y2 = round(cy + h / 2.0).max(y1 + 1);
         PixelBox { x1, y1, x2, y2 }
     }
 
@@ -202,9 +211,77 @@ impl PixelBox {
     }
 }
 
+/// Which table coordinates (0..=n along one axis of a region) a measurement keeps: the
+/// low-edge span `a1..=b1` (where the boxes' left or top edges, grown by every ring, fall)
+/// and the high-edge span `a2..=b2` (right or bottom edges), stored one after the other —
+/// or, when the two meet or overlap, one merged span. Within a span the table index is linear
+/// in the coordinate, so a box's corners still walk fixed diagonals of the tables.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+struct Axis {
+    a1: usize,
+    b1: usize,
+    a2: usize,
+    b2: usize,
+    /// Index of `a2` (0 when merged, with `a2 = a1`).
+    off2: usize,
+    len: usize,
+}
+
+impl Axis {
+    fn new(lo: (usize, usize), hi: (usize, usize)) -> Axis {
+        if lo.1 + 1 < hi.0 {
+            let off2 = lo.1 - lo.0 + 1;
+            Axis {
+                a1: lo.0,
+                b1: lo.1,
+                a2: hi.0,
+                b2: hi.1,
+                off2,
+                len: off2 + hi.1 - hi.0 + 1,
+            }
+        } else {
+            let (a, b) = (lo.0.min(hi.0), lo.1.max(hi.1));
+            Axis {
+                a1: a,
+                b1: b,
+                a2: a,
+                b2: b,
+                off2: 0,
+                len: b - a + 1,
+            }
+        }
+    }
+
+    /// Every coordinate 0..=n.
+    fn full(n: usize) -> Axis {
+        Axis::new((0, n), (0, n))
+    }
+
+    /// Table index of a low-edge coordinate.
+    #[inline]
+    fn lo(&self, v: usize) -> usize {
+        debug_assert!(v >= self.a1 && v <= self.b1, "{v} outside {self:?}");
+        v - self.a1
+    }
+
+    /// Table index of a high-edge coordinate.
+    #[inline]
+    fn hi(&self, v: usize) -> usize {
+        debug_assert!(v >= self.a2 && v <= self.b2, "{v} outside {self:?}");
+        self.off2 + v - self.a2
+    }
+
+    /// The spans, with the table index of their first coordinate.
+    fn spans(&self) -> impl Iterator<Item = (usize, usize, usize)> {
+        let second = (self.off2 > 0).then_some((self.a2, self.b2, self.off2));
+        std::iter::once((self.a1, self.b1, 0)).chain(second)
+    }
+}
+
 /// A set of pixels a track is scored on (a cluster with its margin, or the unoccupied pixels
-/// near a track), with per-ring summed-area tables over its bounding region. Reusable: `build`
-/// keeps the storage of the previous measurement.
+/// near a track), with per-ring summed-area tables over its region. The tables keep only the
+/// table columns and rows that the boxes to be scored can read (see `build_for`), so they
+/// stay small enough for the cache. Reusable: a build keeps the storage of the previous one.
 #[derive(Clone, Debug, Default)]
 pub struct Measurement {
     /// Region of the image covered, half-open pixel ranges.
@@ -217,14 +294,19 @@ pub struct Measurement {
     /// Number of pixels in the set.
     pub pixels: usize,
     layers: usize,
-    /// Summed-area tables of the telescoped gains, `(width + 1) × (height + 1)` cells of
-    /// `layers` values each (interleaved, so building them is one contiguous update per pixel).
+    cols: Axis,
+    rows: Axis,
+    /// Summed-area tables of the telescoped gains at the kept (row, column) coordinates,
+    /// `layers` values per cell (interleaved, so building them is one contiguous update).
     sat: Vec<f64>,
+    /// One row of column sums (the table row of the pixel row being added).
+    acc: Vec<f64>,
 }
 
 impl Measurement {
     /// Builds the tables for the region `x0..x0+width, y0..y0+height` from its pixels' codes
-    /// (row-major, `width × height`), [`NOT_MEMBER`] for pixels outside the set.
+    /// (row-major, `width × height`), [`NOT_MEMBER`] for pixels outside the set, so that any
+    /// box can be scored.
     pub fn build(
         &mut self,
         tables: &LogTables,
@@ -234,49 +316,197 @@ impl Measurement {
         height: usize,
         codes: &[u16],
     ) {
+        let (cols, rows) = (Axis::full(width), Axis::full(height));
+        self.build_axes(tables, x0, y0, width, height, codes, cols, rows);
+    }
+
+    /// As [`build`](Self::build), keeping only what scoring `boxes` reads: [`gain`](Self::gain)
+    /// is then valid for these boxes only (and any box whose edges, grown by every ring, fall
+    /// where theirs do).
+    #[allow(clippy::too_many_arguments)]
+    pub fn build_for(
+        &mut self,
+        tables: &LogTables,
+        x0: i64,
+        y0: i64,
+        width: usize,
+        height: usize,
+        codes: &[u16],
+        boxes: &[PixelBox],
+    ) {
+        let g = tables.rings() as i64;
+        let (w, h) = (width as i64, height as i64);
+        let clamp = |v: i64, n: i64| v.clamp(0, n) as usize;
+        // The extremes of each edge over the boxes (clamping is monotone, so it can follow).
+        let mut e = [
+            i64::MAX,
+            i64::MIN,
+            i64::MAX,
+            i64::MIN,
+            i64::MAX,
+            i64::MIN,
+            i64::MAX,
+            i64::MIN,
+        ];
+        for b in boxes {
+            e[0] = e[0].min(b.x1);
+            e[1] = e[1].max(b.x1);
+            e[2] = e[2].min(b.x2);
+            e[3] = e[3].max(b.x2);
+            e[4] = e[4].min(b.y1);
+            e[5] = e[5].max(b.y1);
+            e[6] = e[6].min(b.y2);
+            e[7] = e[7].max(b.y2);
+        }
+        let (lx, hx, ly, hy) = if boxes.is_empty() {
+            ((0, 0), (0, 0), (0, 0), (0, 0))
+        } else {
+            (
+                (clamp(e[0] - x0 - g, w), clamp(e[1] - x0, w)),
+                (clamp(e[2] - x0, w), clamp(e[3] - x0 + g, w)),
+                (clamp(e[4] - y0 - g, h), clamp(e[5] - y0, h)),
+                (clamp(e[6] - y0, h), clamp(e[7] - y0 + g, h)),
+            )
+        };
+        let (cols, rows) = (Axis::new(lx, hx), Axis::new(ly, hy));
+        self.build_axes(tables, x0, y0, width, height, codes, cols, rows);
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn build_axes(
+        &mut self,
+        tables: &LogTables,
+        x0: i64,
+        y0: i64,
+        width: usize,
+        height: usize,
+        codes: &[u16],
+        cols: Axis,
+        rows: Axis,
+    ) {
         debug_assert_eq!(codes.len(), width * height);
         let layers = tables.rings() + 1;
-        let stride = (width + 1) * layers;
         self.x0 = x0;
         self.y0 = y0;
         self.width = width;
         self.height = height;
         self.layers = layers;
-        self.sat.clear();
-        self.sat.resize(stride * (height + 1), 0.0);
-        let sat = &mut self.sat;
-        let (absent_total, pixels) = match layers {
-            // The default σ = 1 px needs 8 layers; a fixed-size running row keeps its sums in
-            // registers and lets the per-pixel update vectorise.
-            6 => fill_tables(sat, tables, width, height, codes, [0.0; 6]),
-            7 => fill_tables(sat, tables, width, height, codes, [0.0; 7]),
-            8 => fill_tables(sat, tables, width, height, codes, [0.0; 8]),
-            9 => fill_tables(sat, tables, width, height, codes, [0.0; 9]),
-            10 => fill_tables(sat, tables, width, height, codes, [0.0; 10]),
-            _ => fill_tables(sat, tables, width, height, codes, vec![0.0; layers]),
-        };
+        self.cols = cols;
+        self.rows = rows;
+        // Grown, never cleared: every cell read is written below.
+        let cells = cols.len * rows.len * layers;
+        if self.sat.len() < cells {
+            self.sat.resize(cells, 0.0);
+        }
+        let acc_len = cols.len * layers;
+        if self.acc.len() < acc_len {
+            self.acc.resize(acc_len, 0.0);
+        }
+        // Σ log p(o,u|∅) from a histogram of the codes: integer counting per pixel (four
+        // interleaved histograms, so runs of one code do not queue on one counter), one
+        // multiply-add per code.
+        let mut counts = [[0u32; CODES]; 4];
+        let mut quads = codes.chunks_exact(4);
+        for q in &mut quads {
+            for (h, &c) in counts.iter_mut().zip(q) {
+                h[usize::from(c).min(CODES - 1)] += 1;
+            }
+        }
+        for &c in quads.remainder() {
+            counts[0][usize::from(c).min(CODES - 1)] += 1;
+        }
+        let mut absent_total = 0.0;
+        for (c, &absent) in tables.absent[..NOT_MEMBER as usize].iter().enumerate() {
+            let n = counts[0][c] + counts[1][c] + counts[2][c] + counts[3][c];
+            if n > 0 {
+                absent_total += f64::from(n) * absent;
+            }
+        }
+        let outside: u32 = counts.iter().map(|h| h[NOT_MEMBER as usize]).sum();
         self.absent_total = absent_total;
-        self.pixels = pixels;
+        self.pixels = codes.len() - outside as usize;
+        let sat = &mut self.sat[..cells];
+        let acc = &mut self.acc[..acc_len];
+        fill_dispatch(sat, acc, tables, width, height, codes, cols, rows, layers);
     }
 
     /// Σ over the measurement's pixels of log p(o,u | box) − log p(o,u | ∅).
     pub fn gain(&self, b: &PixelBox) -> f64 {
-        let stride = (self.width + 1) * self.layers;
-        let clip_x = |v: i64| (v - self.x0).clamp(0, self.width as i64) as usize;
-        let clip_y = |v: i64| (v - self.y0).clamp(0, self.height as i64) as usize;
+        let layers = self.layers;
+        if layers == 0 {
+            return 0.0;
+        }
+        let stride = self.cols.len * layers;
+        let (w, h) = (self.width as i64, self.height as i64);
+        let (x1, x2) = (b.x1 - self.x0, b.x2 - self.x0);
+        let (y1, y2) = (b.y1 - self.y0, b.y2 - self.y0);
+        let sat = &self.sat[..stride * self.rows.len];
+        let (cols, rows) = (&self.cols, &self.rows);
+        let grow = layers as i64 - 1;
         // Pixels of ring ≤ k form the box grown by k on each side.
+        if x1 - grow >= 0 && x2 + grow <= w && y1 - grow >= 0 && y2 + grow <= h {
+            // Every grown box inside the region (the common case): each of the four corners
+            // walks a diagonal of the tables, a fixed step per ring.
+            let (x1, x2) = (x1 as usize, x2 as usize);
+            let (y1, y2) = (y1 as usize, y2 as usize);
+            let tl = rows.lo(y1) * stride + cols.lo(x1) * layers;
+            let tr = rows.lo(y1) * stride + cols.hi(x2) * layers;
+            let bl = rows.hi(y2) * stride + cols.lo(x1) * layers;
+            let br = rows.hi(y2) * stride + cols.hi(x2) * layers;
+            return match layers {
+                6 => corner_walk::<6>(sat, stride, tl, tr, bl, br),
+                7 => corner_walk::<7>(sat, stride, tl, tr, bl, br),
+                8 => corner_walk::<8>(sat, stride, tl, tr, bl, br),
+                9 => corner_walk::<9>(sat, stride, tl, tr, bl, br),
+                10 => corner_walk::<10>(sat, stride, tl, tr, bl, br),
+                _ => {
+                    let (down, right) = (stride, layers + 1);
+                    let (up, left) = (stride, layers - 1);
+                    let mut total = 0.0;
+                    for k in 0..layers {
+                        total += (sat[br + k * (down + right)] - sat[bl + k * down - k * left])
+                            - (sat[tr + k * right - k * up] - sat[tl - k * (up + left)]);
+                    }
+                    total
+                }
+            };
+        }
+        // Clamped coordinates keep a ≤ b and c ≤ d; an empty rectangle then sums to exactly 0
+        // as grouped below, so no branch. An axis whose grown edges all fall inside the region
+        // walks its tables linearly, as above.
+        let clamp = |v: i64, hi: i64| v.max(0).min(hi) as usize;
+        let x_inside = x1 - grow >= 0 && x2 + grow <= w;
+        let y_inside = y1 - grow >= 0 && y2 + grow <= h;
+        let (a0, b0) = if x_inside {
+            (cols.lo(x1 as usize) * layers, cols.hi(x2 as usize) * layers)
+        } else {
+            (0, 0)
+        };
+        let (c0, d0) = if y_inside {
+            (rows.lo(y1 as usize) * stride, rows.hi(y2 as usize) * stride)
+        } else {
+            (0, 0)
+        };
         let mut total = 0.0;
-        for k in 0..self.layers {
-            let grow = k as i64;
-            let (a, bx) = (clip_x(b.x1 - grow), clip_x(b.x2 + grow));
-            let (c, d) = (clip_y(b.y1 - grow), clip_y(b.y2 + grow));
-            if a >= bx || c >= d {
-                continue;
-            }
-            let (a, bx) = (a * self.layers + k, bx * self.layers + k);
-            total +=
-                self.sat[d * stride + bx] - self.sat[c * stride + bx] - self.sat[d * stride + a]
-                    + self.sat[c * stride + a];
+        for k in 0..layers {
+            let g = k as i64;
+            let (a, bx) = if x_inside {
+                (a0 - k * (layers - 1), b0 + k * (layers + 1))
+            } else {
+                (
+                    cols.lo(clamp(x1 - g, w)) * layers + k,
+                    cols.hi(clamp(x2 + g, w)) * layers + k,
+                )
+            };
+            let (c, d) = if y_inside {
+                (c0 - k * stride, d0 + k * stride)
+            } else {
+                (
+                    rows.lo(clamp(y1 - g, h)) * stride,
+                    rows.hi(clamp(y2 + g, h)) * stride,
+                )
+            };
+            total += (sat[d + bx] - sat[d + a]) - (sat[c + bx] - sat[c + a]);
         }
         total
     }
@@ -287,49 +517,233 @@ impl Measurement {
     }
 }
 
-/// Fills `sat` (zeroed, `(width + 1) × (height + 1)` cells of `running.len()` layers) with the
-/// summed-area tables of the codes' telescoped gains; returns Σ log p(o,u|∅) and the number of
-/// member pixels. `running` is one row's prefix sums: an array when the layer count is known at
-/// compile time.
-fn fill_tables<R: AsMut<[f64]>>(
+/// The fast path of [`Measurement::gain`] for `L` layers known at compile time: layer k's
+/// rectangle has its corners k cells out along the four diagonals from the box's corners.
+#[inline(always)]
+fn corner_walk<const L: usize>(
+    sat: &[f64],
+    stride: usize,
+    tl: usize,
+    tr: usize,
+    bl: usize,
+    br: usize,
+) -> f64 {
+    // One bounds check per corner; each walk then stays inside its slice.
+    // Steps per ring: down-right, down-left, up-right, up-left (stride > L + 1 here: the
+    // fast path's region holds both grown edges, so at least 2L columns are kept).
+    let (step_br, step_bl) = (stride + L + 1, stride - (L - 1));
+    let (step_tr, step_tl) = (stride - (L + 1), stride + L - 1);
+    let last = L - 1;
+    let br = &sat[br..=br + last * step_br];
+    let bl = &sat[bl..=bl + last * step_bl];
+    let tr = &sat[tr - last * step_tr..=tr];
+    let tl = &sat[tl - last * step_tl..=tl];
+    let mut total = 0.0;
+    for k in 0..L {
+        let back = last - k;
+        // SAFETY: k and back are at most `last`, and each slice holds exactly
+        // `last · step + 1` values (checked by the slicing above).
+        let (v_br, v_bl, v_tr, v_tl) = unsafe {
+            (
+                *br.get_unchecked(k * step_br),
+                *bl.get_unchecked(k * step_bl),
+                *tr.get_unchecked(back * step_tr),
+                *tl.get_unchecked(back * step_tl),
+            )
+        };
+        total += (v_br - v_bl) - (v_tr - v_tl);
+    }
+    total
+}
+
+/// The table fill with the layer count fixed at compile time for the usual counts (the
+/// default σ = 1 px needs 8 layers): the running row sums stay in registers and every
+/// per-pixel update is a couple of vector additions.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn fill_layers(
     sat: &mut [f64],
+    acc: &mut [f64],
     tables: &LogTables,
     width: usize,
     height: usize,
     codes: &[u16],
-    mut running: R,
-) -> (f64, usize) {
-    let running = running.as_mut();
-    let layers = running.len();
-    let stride = (width + 1) * layers;
-    let mut absent_total = 0.0;
-    let mut pixels = 0;
-    for (ry, row_codes) in codes.chunks_exact(width.max(1)).enumerate().take(height) {
-        running.fill(0.0);
-        let (above, below) = sat.split_at_mut((ry + 1) * stride);
-        let above = &above[ry * stride + layers..];
-        let row = &mut below[layers..stride];
-        for ((&c, out), up) in row_codes
-            .iter()
-            .zip(row.chunks_exact_mut(layers))
-            .zip(above.chunks_exact(layers))
-        {
-            absent_total += tables.absent(c);
-            pixels += usize::from(c != NOT_MEMBER);
-            // Re-slicing to `layers` (a constant once `R` is an array) lets the compiler drop
-            // the bounds checks and unroll.
-            let (t, out, up) = (
-                &tables.telescoped(c)[..layers],
-                &mut out[..layers],
-                &up[..layers],
-            );
-            for k in 0..layers {
-                running[k] += t[k];
-                out[k] = up[k] + running[k];
-            }
+    cols: Axis,
+    rows: Axis,
+    layers: usize,
+) {
+    match layers {
+        6 => fill_fixed::<6>(sat, acc, tables, width, height, codes, cols, rows),
+        7 => fill_fixed::<7>(sat, acc, tables, width, height, codes, cols, rows),
+        8 => fill_fixed::<8>(sat, acc, tables, width, height, codes, cols, rows),
+        9 => fill_fixed::<9>(sat, acc, tables, width, height, codes, cols, rows),
+        10 => fill_fixed::<10>(sat, acc, tables, width, height, codes, cols, rows),
+        _ => fill_any(sat, acc, tables, width, height, codes, cols, rows, layers),
+    }
+}
+
+/// The same code compiled for AVX2 (four `f64` lanes instead of SSE2's two). Only element-wise
+/// additions in the same order, no FMA: the sums are bit-identical to the SSE2 build, so the
+/// tracks do not depend on the CPU.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn fill_layers_avx2(
+    sat: &mut [f64],
+    acc: &mut [f64],
+    tables: &LogTables,
+    width: usize,
+    height: usize,
+    codes: &[u16],
+    cols: Axis,
+    rows: Axis,
+    layers: usize,
+) {
+    fill_layers(sat, acc, tables, width, height, codes, cols, rows, layers)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn fill_dispatch(
+    sat: &mut [f64],
+    acc: &mut [f64],
+    tables: &LogTables,
+    width: usize,
+    height: usize,
+    codes: &[u16],
+    cols: Axis,
+    rows: Axis,
+    layers: usize,
+) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            return unsafe {
+                fill_layers_avx2(sat, acc, tables, width, height, codes, cols, rows, layers)
+            };
         }
     }
-    (absent_total, pixels)
+    fill_layers(sat, acc, tables, width, height, codes, cols, rows, layers)
+}
+
+/// Fills `sat` (`rows.len × cols.len` cells of `L` layers) with the summed-area tables of
+/// the codes' telescoped gains at the kept coordinates. Per pixel row: the running row sums
+/// over the pixels up to the last kept column, added into `acc` (the column sums) at the kept
+/// columns; `acc` is copied into the table at the kept rows. Pixel rows and columns beyond the
+/// last kept coordinate are never read.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn fill_fixed<const L: usize>(
+    sat: &mut [f64],
+    acc: &mut [f64],
+    tables: &LogTables,
+    width: usize,
+    height: usize,
+    codes: &[u16],
+    cols: Axis,
+    rows: Axis,
+) {
+    let telescoped = &tables.telescoped[..CODES * L];
+    let term = |c: u16| -> &[f64; L] {
+        let c = usize::from(c).min(CODES - 1);
+        telescoped[c * L..(c + 1) * L].try_into().unwrap()
+    };
+    let stride = cols.len * L;
+    acc.fill(0.0);
+    // Pixel rows above the first kept row and columns left of the first kept column would
+    // cancel from every rectangle sum read (all its corners lie at or beyond them): the sums
+    // start there, with exactly the same rectangle sums and fewer additions.
+    let mut next_row = rows.a1;
+    for (y0, y1, at) in rows.spans() {
+        // Table rows y0..=y1: row Y sums the pixel rows above it.
+        for y in y0..=y1 {
+            // Bring the column sums to table row y.
+            while next_row < y {
+                let row_codes = &codes[next_row * width..(next_row + 1) * width];
+                let mut running = [0.0f64; L];
+                let mut x = cols.a1;
+                for (a, b, at) in cols.spans() {
+                    for &c in &row_codes[x..a] {
+                        let t = term(c);
+                        for k in 0..L {
+                            running[k] += t[k];
+                        }
+                    }
+                    let cells = acc[at * L..(at + b - a + 1) * L].chunks_exact_mut(L);
+                    for (i, cell) in cells.enumerate() {
+                        let cell: &mut [f64; L] = cell.try_into().unwrap();
+                        for k in 0..L {
+                            cell[k] += running[k];
+                        }
+                        if a + i < b {
+                            let t = term(row_codes[a + i]);
+                            for k in 0..L {
+                                running[k] += t[k];
+                            }
+                        }
+                    }
+                    x = b;
+                }
+                next_row += 1;
+            }
+            let out = &mut sat[(at + y - y0) * stride..(at + y - y0 + 1) * stride];
+            out.copy_from_slice(&acc[..stride]);
+        }
+    }
+    debug_assert!(next_row <= height);
+}
+
+/// [`fill_fixed`] for a layer count not known at compile time.
+#[allow(clippy::too_many_arguments)]
+fn fill_any(
+    sat: &mut [f64],
+    acc: &mut [f64],
+    tables: &LogTables,
+    width: usize,
+    height: usize,
+    codes: &[u16],
+    cols: Axis,
+    rows: Axis,
+    layers: usize,
+) {
+    let stride = cols.len * layers;
+    acc.fill(0.0);
+    let mut running = vec![0.0f64; layers];
+    let mut next_row = rows.a1;
+    for (y0, y1, at) in rows.spans() {
+        for y in y0..=y1 {
+            while next_row < y {
+                let row_codes = &codes[next_row * width..(next_row + 1) * width];
+                running.fill(0.0);
+                let mut x = cols.a1;
+                for (a, b, at) in cols.spans() {
+                    for &c in &row_codes[x..a] {
+                        for (r, t) in running.iter_mut().zip(tables.telescoped(c)) {
+                            *r += t;
+                        }
+                    }
+                    for i in 0..=b - a {
+                        let cell = &mut acc[(at + i) * layers..(at + i + 1) * layers];
+                        for (v, r) in cell.iter_mut().zip(&running) {
+                            *v += r;
+                        }
+                        if a + i < b {
+                            for (r, t) in
+                                running.iter_mut().zip(tables.telescoped(row_codes[a + i]))
+                            {
+                                *r += t;
+                            }
+                        }
+                    }
+                    x = b;
+                }
+                next_row += 1;
+            }
+            let out = &mut sat[(at + y - y0) * stride..(at + y - y0 + 1) * stride];
+            out.copy_from_slice(&acc[..stride]);
+        }
+    }
+    debug_assert!(next_row <= height);
 }
 
 #[cfg(test)]
@@ -363,6 +777,67 @@ mod tests {
         .validate()
         .is_err());
         assert!(PixelModel { sigma_px: 0.0, ..m }.validate().is_err());
+    }
+
+    #[test]
+    fn the_vector_builds_agree_bit_for_bit() {
+        // The AVX2 fill (when this CPU has it) and the baseline one give the same tables, so
+        // a replay's tracks do not depend on the machine.
+        let mut rng = Rng::seed_from_u64(21);
+        for sigma in [1.0, 2.5] {
+            let tables = LogTables::new(&PixelModel {
+                sigma_px: sigma,
+                ..PixelModel::default()
+            });
+            let layers = tables.rings() + 1;
+            let (w, h) = (57, 41);
+            let codes: Vec<u16> = (0..w * h)
+                .map(|_| {
+                    if rng.chance(0.2) {
+                        NOT_MEMBER
+                    } else {
+                        pixel_code(rng.uniform() as f32)
+                    }
+                })
+                .collect();
+            let (cols, rows) = (Axis::new((0, 20), (35, 57)), Axis::full(h));
+            let cells = cols.len * rows.len * layers;
+            let (mut a, mut b) = (vec![0.0; cells], vec![1.0; cells]);
+            let (mut acc_a, mut acc_b) =
+                (vec![0.0; cols.len * layers], vec![0.0; cols.len * layers]);
+            fill_layers(
+                &mut a, &mut acc_a, &tables, w, h, &codes, cols, rows, layers,
+            );
+            fill_dispatch(
+                &mut b, &mut acc_b, &tables, w, h, &codes, cols, rows, layers,
+            );
+            assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()));
+        }
+    }
+
+    #[test]
+    fn fast_rounding_matches_the_library() {
+        let mut rng = Rng::seed_from_u64(11);
+        let mut values = vec![
+            0.5,
+            -0.5,
+            1.5,
+            -1.5,
+            2.5,
+            0.49999999999999994,
+            -0.49999999999999994,
+            1e6,
+            -1e6,
+            0.0,
+            -0.0,
+            4503599627370495.5,
+            f64::NAN,
+        ];
+        values.extend((0..10_000).map(|_| rng.uniform_in(-1e3, 1e3)));
+        values.extend((0..1000).map(|_| (rng.below(4000) as f64 - 2000.0) / 2.0));
+        for v in values {
+            assert_eq!(round_half_away(v), v.round() as i64, "{v}");
+        }
     }
 
     #[test]
@@ -450,13 +925,41 @@ mod tests {
                     .map(|(&c, &m)| if m { c } else { NOT_MEMBER })
                     .collect();
                 m.build(&tables, x0, y0, w, h, &local);
-                for _ in 0..20 {
-                    let bw = 1.0 + rng.uniform() * w as f64;
-                    let bh = 1.0 + rng.uniform() * h as f64;
-                    // Boxes inside, straddling and outside the region.
-                    let cx = x0 as f64 + rng.uniform_in(-20.0, w as f64 + 20.0);
-                    let cy = y0 as f64 + rng.uniform_in(-20.0, h as f64 + 20.0);
-                    let b = PixelBox::snap(cx, cy, bw, bh);
+                let boxes: Vec<PixelBox> = (0..30)
+                    .map(|j| {
+                        // Every third box well inside the region (the tables' fast path),
+                        // the others anywhere (clamped).
+                        let inner = j % 3 == 0;
+                        let shrink = if inner { 3.0 } else { 1.0 };
+                        let bw = 1.0 + rng.uniform() * w as f64 / shrink;
+                        let bh = 1.0 + rng.uniform() * h as f64 / shrink;
+                        // Boxes inside, straddling and outside the region.
+                        let (cx, cy) = if inner {
+                            (
+                                x0 as f64 + w as f64 / 2.0 + rng.uniform_in(-3.0, 3.0),
+                                y0 as f64 + h as f64 / 2.0 + rng.uniform_in(-3.0, 3.0),
+                            )
+                        } else {
+                            (
+                                x0 as f64 + rng.uniform_in(-20.0, w as f64 + 20.0),
+                                y0 as f64 + rng.uniform_in(-20.0, h as f64 + 20.0),
+                            )
+                        };
+                        PixelBox::snap(cx, cy, bw, bh)
+                    })
+                    .collect();
+                // Tables kept only where a few of the boxes read (a cluster of similar boxes,
+                // as a particle cloud is, or all of them).
+                let mut few = Measurement::default();
+                let start = rng.below(25) as usize;
+                let subset = if rng.chance(0.5) {
+                    &boxes[start..start + 5]
+                } else {
+                    &boxes[..]
+                };
+                few.build_for(&tables, x0, y0, w, h, &local, subset);
+                for (j, b) in boxes.iter().enumerate() {
+                    let b = *b;
                     let local = PixelBox {
                         x1: b.x1 - x0,
                         y1: b.y1 - y0,
@@ -469,6 +972,13 @@ mod tests {
                         (fast - naive).abs() <= 1e-9 * naive.abs(),
                         "sigma {sigma}: fast {fast} naive {naive}"
                     );
+                    if subset.contains(&b) {
+                        let kept = few.log_likelihood(&b);
+                        assert!(
+                            (kept - naive).abs() <= 1e-9 * naive.abs(),
+                            "sigma {sigma}, box {j}: kept tables {kept} naive {naive}"
+                        );
+                    }
                 }
             }
         }

@@ -107,18 +107,28 @@ pub fn uncertainty_u8(p: f32) -> u8 {
 }
 
 /// A pixel's occupancy and 8-bit uncertainty in one number: `o·256 + round(255·u)`. Written
-/// without branches so that a pass over a map vectorises.
+/// without branches so that a pass over a map vectorises (see [`pixel_codes`]).
 #[inline]
 pub fn pixel_code(p: f32) -> u16 {
     let occupied = p >= 0.5;
-    // 255·u = 510·(1 − p) or 510·p; 1 − p is exact for p in [0.5, 1].
-    let scaled = if occupied {
-        (1.0 - p) * 510.0
-    } else {
-        p * 510.0
-    };
-    let u = ((scaled + 0.5) as u16).min(255);
+    // 255·u = 510·(1 − p) if p ≥ 0.5, else 510·p: the smaller of the two (1 − p is exact for
+    // p in [0.5, 1]).
+    let scaled = p.min(1.0 - p) * 510.0;
+    // Halves rounded up, held to [0, 255]: NaN and values outside [0, 1] give 0, as a
+    // saturating conversion would. `max` returns 0 for NaN.
+    // (Not `clamp`: that keeps NaN.)
+    #[allow(clippy::manual_clamp)]
+    let rounded = (scaled + 0.5).max(0.0).min(255.0);
+    // SAFETY: `rounded` is finite and in [0, 255], so the conversion is exact (truncation).
+    let u = unsafe { rounded.to_int_unchecked::<i32>() } as u16;
     (u16::from(occupied) << 8) | u
+}
+
+/// [`pixel_code`] of every probability of `p` into `out` (same length).
+pub fn pixel_codes(p: &[f32], out: &mut [u16]) {
+    for (o, &p) in out.iter_mut().zip(p) {
+        *o = pixel_code(p);
+    }
 }
 
 #[cfg(test)]
@@ -134,6 +144,55 @@ mod tests {
         assert_eq!(uncertainty_u8(0.5), 255);
         assert_eq!(uncertainty_u8(0.0), 0);
         assert_eq!(uncertainty_u8(0.75), 128);
+    }
+
+    /// The code as first written (a select and a saturating conversion).
+    fn reference_code(p: f32) -> u16 {
+        let occupied = p >= 0.5;
+        let scaled = if occupied {
+            (1.0 - p) * 510.0
+        } else {
+            p * 510.0
+        };
+        let u = ((scaled + 0.5) as u16).min(255);
+        (u16::from(occupied) << 8) | u
+    }
+
+    #[test]
+    fn pixel_codes_match_the_reference_formula() {
+        let mut values = vec![
+            0.0,
+            -0.0,
+            0.5,
+            1.0,
+            0.25,
+            0.75,
+            -0.5,
+            1.5,
+            2.0,
+            -1e30,
+            1e30,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+            f32::MIN_POSITIVE,
+        ];
+        // Every k/1020 (where 510·p lands on halves) and its neighbours, then a dense sweep.
+        for k in 0..=1020 {
+            let v = k as f32 / 1020.0;
+            values.extend([
+                v,
+                f32::from_bits(v.to_bits() + 1),
+                f32::from_bits(v.to_bits().max(1) - 1),
+            ]);
+        }
+        values.extend((0..=200_000).map(|i| i as f32 / 200_000.0));
+        let mut out = vec![0u16; values.len()];
+        pixel_codes(&values, &mut out);
+        for (&p, &c) in values.iter().zip(&out) {
+            assert_eq!(c, reference_code(p), "p = {p} ({:#x})", p.to_bits());
+            assert_eq!(pixel_code(p), c);
+        }
     }
 
     #[test]

@@ -3,4 +3,5 @@
 pub mod cluster;
 pub mod likelihood;
 pub mod map;
+pub mod normal;
 pub mod tracker;

@@ -26,10 +26,9 @@
 use thiserror::Error;
 
 use super::cluster::{cluster_runs, find_runs, Cluster, Run};
-use super::likelihood::{
-    pixel_code, LogTables, Measurement, ModelError, PixelBox, PixelModel, NOT_MEMBER,
-};
-use super::map::OccupancyMap;
+use super::likelihood::{LogTables, Measurement, ModelError, PixelBox, PixelModel, NOT_MEMBER};
+use super::map::{pixel_codes, OccupancyMap};
+use super::normal::Ziggurat;
 use crate::core::rng::Rng;
 
 /// State dimension: centre x, centre y, width, height (pixels) and their rates (pixels/s).
@@ -287,7 +286,10 @@ fn corners(mean: &Vector) -> (f64, f64, f64, f64) {
 #[derive(Debug, Default)]
 struct Scratch {
     runs: Vec<Run>,
-    particles: Vec<Vector>,
+    /// Box hypotheses (cx, cy, w, h) of the update in progress.
+    particles: Vec<[f64; 4]>,
+    /// The same, snapped to pixels.
+    boxes: Vec<PixelBox>,
     gains: Vec<f64>,
     /// Which pixels of a measurement region belong to a cluster or its margin.
     membership: Vec<u8>,
@@ -301,6 +303,7 @@ struct Scratch {
 pub struct OccupancyTracker {
     config: OccupancyConfig,
     tables: LogTables,
+    normal: Ziggurat,
     tracks: Vec<Track>,
     next_id: u64,
     scratch: Scratch,
@@ -311,6 +314,7 @@ impl OccupancyTracker {
         config.validate()?;
         Ok(OccupancyTracker {
             tables: LogTables::new(&config.pixel),
+            normal: Ziggurat::new(),
             config,
             tracks: Vec::new(),
             next_id: 1,
@@ -393,31 +397,6 @@ impl OccupancyTracker {
                     .filter(|&(o, _)| o != t)
                     .map(|(_, b)| *b),
             );
-            match cluster_of[t] {
-                Some(c) => cluster_measurement(
-                    &mut measurement,
-                    &self.tables,
-                    &self.config,
-                    track,
-                    &clusters[c],
-                    probability,
-                    width,
-                    height,
-                    &mut scratch.membership,
-                    &mut scratch.local_codes,
-                    &others,
-                ),
-                None => absence_measurement(
-                    &mut measurement,
-                    &self.tables,
-                    &self.config,
-                    track,
-                    probability,
-                    width,
-                    height,
-                    &mut scratch.local_codes,
-                ),
-            }
             // The cluster guides the proposal only when it looks like the predicted object (not
             // two objects merged, not a sliver of one).
             let predicted = [track.mean[0], track.mean[1], track.mean[2], track.mean[3]];
@@ -429,16 +408,44 @@ impl OccupancyTracker {
                     ratio(g[2], predicted[2]) < GUIDE_MAX_SIZE_RATIO
                         && ratio(g[3], predicted[3]) < GUIDE_MAX_SIZE_RATIO
                 });
+            let l = draw_particles(&self.config, track, guide, &self.normal, rng, &mut scratch);
+            let region = match cluster_of[t] {
+                Some(c) => cluster_measurement(
+                    &self.tables,
+                    &self.config,
+                    track,
+                    &clusters[c],
+                    probability,
+                    width,
+                    height,
+                    &mut scratch.membership,
+                    &mut scratch.local_codes,
+                    &others,
+                    particle_extent(&scratch.boxes),
+                ),
+                None => absence_measurement(
+                    &self.config,
+                    track,
+                    probability,
+                    width,
+                    height,
+                    &mut scratch.local_codes,
+                ),
+            };
             let matched = cluster_of[t].is_some();
-            update(
+            let codes = std::mem::take(&mut scratch.local_codes);
+            score_and_refit(
                 &self.config,
+                &self.tables,
                 track,
-                &measurement,
+                &mut measurement,
+                region,
+                &codes,
                 matched,
-                guide,
-                rng,
+                &l,
                 &mut scratch,
             );
+            scratch.local_codes = codes;
             track.age += 1;
         }
         scratch.measurement = measurement;
@@ -608,6 +615,26 @@ fn predict(config: &OccupancyConfig, track: &mut Track, dt: f64) {
     track.log_odds = logit(p_exist.clamp(1e-300, 1.0 - 1e-16)).max(-config.max_log_odds);
 }
 
+/// The smallest box holding every one of `boxes` (None for none).
+fn particle_extent(boxes: &[PixelBox]) -> Option<PixelBox> {
+    let first = *boxes.first()?;
+    Some(boxes.iter().fold(first, |e, b| PixelBox {
+        x1: e.x1.min(b.x1),
+        y1: e.y1.min(b.y1),
+        x2: e.x2.max(b.x2),
+        y2: e.y2.max(b.y2),
+    }))
+}
+
+/// A measurement's region of the image, half-open pixel ranges from (x0, y0).
+#[derive(Clone, Copy, Debug)]
+struct Region {
+    x0: i64,
+    y0: i64,
+    width: usize,
+    height: usize,
+}
+
 /// How far, in standard deviations, particle boxes are expected to reach from the prediction.
 const REACH_SIGMAS: f64 = 3.0;
 
@@ -618,7 +645,6 @@ const REACH_SIGMAS: f64 = 3.0;
 /// box that spreads over empty pixels must pay for them wherever it spreads.
 #[allow(clippy::too_many_arguments)]
 fn cluster_measurement(
-    out: &mut Measurement,
     tables: &LogTables,
     config: &OccupancyConfig,
     track: &Track,
@@ -629,7 +655,8 @@ fn cluster_measurement(
     membership: &mut Vec<u8>,
     local: &mut Vec<u16>,
     others: &[PixelBox],
-) {
+    particles: Option<PixelBox>,
+) -> Region {
     let grow = i64::from(config.margin_px) + tables.rings() as i64;
     let sd = |i: usize| track.cov[i][i].sqrt();
     let (px1, py1, px2, py2) = corners(&track.mean);
@@ -643,6 +670,18 @@ fn cluster_measurement(
         (i64::from(cluster.x2).max((px2 + reach_x).ceil() as i64) + grow).clamp(0, width as i64);
     let y1 =
         (i64::from(cluster.y2).max((py2 + reach_y).ceil() as i64) + grow).clamp(0, height as i64);
+    // Every hypothesis drawn, grown by the rings, lies inside too: each box pays for every
+    // pixel it spreads over (and is scored on the tables' unclamped fast path).
+    let rings = tables.rings() as i64;
+    let (x0, y0, x1, y1) = match particles {
+        Some(p) => (
+            x0.min(p.x1 - rings).clamp(0, width as i64),
+            y0.min(p.y1 - rings).clamp(0, height as i64),
+            x1.max(p.x2 + rings).clamp(0, width as i64),
+            y1.max(p.y2 + rings).clamp(0, height as i64),
+        ),
+        None => (x0, y0, x1, y1),
+    };
     let (rw, rh) = ((x1 - x0) as usize, (y1 - y0) as usize);
     membership.clear();
     membership.resize(rw * rh, 0);
@@ -681,30 +720,33 @@ fn cluster_measurement(
     for ry in 0..rh {
         let image_row = &probability[(y0 as usize + ry) * width + x0 as usize..][..rw];
         let member_row = &membership[ry * rw..(ry + 1) * rw];
-        local.extend(image_row.iter().zip(member_row).map(|(&p, &m)| {
-            let c = pixel_code(p);
-            if m == 1 || (m == 0 && c < 256) {
-                c
-            } else {
-                NOT_MEMBER
-            }
-        }));
+        // Two simple passes (codes, then membership) that the compiler vectorises.
+        let start = local.len();
+        local.resize(start + rw, 0);
+        pixel_codes(image_row, &mut local[start..]);
+        for (c, &m) in local[start..].iter_mut().zip(member_row) {
+            let keep = (m == 1) | ((m == 0) & (*c < 256));
+            *c = if keep { *c } else { NOT_MEMBER };
+        }
     }
-    out.build(tables, x0, y0, rw, rh, local);
+    Region {
+        x0,
+        y0,
+        width: rw,
+        height: rh,
+    }
 }
 
 /// The unoccupied pixels around a track's predicted box: evidence that it is not there.
 #[allow(clippy::too_many_arguments)]
 fn absence_measurement(
-    out: &mut Measurement,
-    tables: &LogTables,
     config: &OccupancyConfig,
     track: &Track,
     probability: &[f32],
     width: usize,
     height: usize,
     local: &mut Vec<u16>,
-) {
+) -> Region {
     let b = PixelBox::snap(track.mean[0], track.mean[1], track.mean[2], track.mean[3]);
     let m = i64::from(config.absence_margin_px);
     let x0 = (b.x1 - m).clamp(0, width as i64);
@@ -715,16 +757,19 @@ fn absence_measurement(
     local.clear();
     for ry in 0..rh {
         let image_row = &probability[(y0 as usize + ry) * width + x0 as usize..][..rw];
-        local.extend(image_row.iter().map(|&p| {
-            let c = pixel_code(p);
-            if c < 256 {
-                c
-            } else {
-                NOT_MEMBER
-            }
-        }));
+        let start = local.len();
+        local.resize(start + rw, 0);
+        pixel_codes(image_row, &mut local[start..]);
+        for c in &mut local[start..] {
+            *c = if *c < 256 { *c } else { NOT_MEMBER };
+        }
     }
-    out.build(tables, x0, y0, rw, rh, local);
+    Region {
+        x0,
+        y0,
+        width: rw,
+        height: rh,
+    }
 }
 
 /// Particle update of one track.
@@ -751,33 +796,55 @@ fn cluster_box(c: &Cluster) -> [f64; 4] {
 /// narrower by its inverse) does not guide the proposal.
 const GUIDE_MAX_SIZE_RATIO: f64 = 1.25;
 
-/// Relative spread of the cluster-guided half of the proposal (per box dimension), plus 1 px.
+/// Spread of the cluster-guided half of the proposal, relative to the box's width (for the
+/// centre's x and the width) or height (centre's y, height), plus 1 px.
 const GUIDE_SPREAD: f64 = 0.05;
 
 /// log N(x; mean, L Lᵀ) up to the constant shared by every particle of one update.
-fn log_gauss4(x: &[f64; 4], mean: &[f64], l: &[[f64; 4]; 4], log_det_l: f64) -> f64 {
-    let d = [
-        x[0] - mean[0],
-        x[1] - mean[1],
-        x[2] - mean[2],
-        x[3] - mean[3],
-    ];
+/// `l_inv_diag` holds 1 / l[i][i].
+fn log_gauss4(
+    x: &[f64; 4],
+    mean: &[f64; 4],
+    l: &[[f64; 4]; 4],
+    l_inv_diag: &[f64; 4],
+    log_det_l: f64,
+) -> f64 {
     let mut y = [0.0; 4];
+    let mut q = 0.0;
     for i in 0..4 {
-        y[i] = (d[i] - (0..i).map(|j| l[i][j] * y[j]).sum::<f64>()) / l[i][i];
+        let mut r = x[i] - mean[i];
+        for j in 0..i {
+            r -= l[i][j] * y[j];
+        }
+        y[i] = r * l_inv_diag[i];
+        q += y[i] * y[i];
     }
-    -0.5 * y.iter().map(|v| v * v).sum::<f64>() - log_det_l
+    -0.5 * q - log_det_l
 }
 
-fn update(
+/// out = mean + L z, L lower triangular.
+#[inline]
+fn lower_times(out: &mut [f64; 4], mean: &[f64; 4], l: &[[f64; 4]; 4], z: &[f64; 4]) {
+    for i in 0..4 {
+        let mut v = mean[i];
+        for j in 0..=i {
+            v += l[i][j] * z[j];
+        }
+        out[i] = v;
+    }
+}
+
+/// First half of the particle update: draws the box hypotheses into `scratch` (`particles`,
+/// their snapped `boxes`, and in `gains` log prior − log proposal) and returns the Cholesky
+/// factor of the predicted box covariance.
+fn draw_particles(
     config: &OccupancyConfig,
-    track: &mut Track,
-    measurement: &Measurement,
-    refit: bool,
+    track: &Track,
     guide: Option<[f64; 4]>,
+    zig: &Ziggurat,
     rng: &mut Rng,
     scratch: &mut Scratch,
-) {
+) -> [[f64; 4]; 4] {
     let n = config.particles;
     let mut p_bb = [[0.0; 4]; 4];
     for (i, row) in p_bb.iter_mut().enumerate() {
@@ -789,45 +856,102 @@ fn update(
     // around the cluster's box too, so that an object that moved further than the prediction
     // expects is still found. Importance weights (likelihood × prior / proposal) keep the
     // estimate of the posterior and of the likelihood ratio unbiased.
-    let guide_sd = guide.map(|g| g.map(|v| GUIDE_SPREAD * v.abs() + 1.0));
-    let guide_l = guide_sd.map(|sd| {
-        let mut m = [[0.0; 4]; 4];
-        for i in 0..4 {
-            m[i][i] = sd[i];
-        }
-        m
+    // Relative to the box's size in every dimension (the centre's spread follows the box's
+    // extent along its axis, not its distance from the image origin).
+    let guide_sd = guide.map(|g| {
+        let (sw, sh) = (
+            GUIDE_SPREAD * g[2].abs() + 1.0,
+            GUIDE_SPREAD * g[3].abs() + 1.0,
+        );
+        [sw, sh, sw, sh]
     });
+    // Per-update constants of the two proposal densities (log N up to the shared constant).
+    let l_inv_diag = [1.0 / l[0][0], 1.0 / l[1][1], 1.0 / l[2][2], 1.0 / l[3][3]];
+    let guide_inv_sd = guide_sd.map(|sd| sd.map(|v| 1.0 / v));
+    let log_det_guide: f64 = guide_sd.map_or(0.0, |sd| sd.iter().map(|v| v.ln()).sum());
+    let prior_mean = [track.mean[0], track.mean[1], track.mean[2], track.mean[3]];
     scratch.particles.clear();
     scratch.gains.clear();
+    scratch.boxes.clear();
     for k in 0..n {
-        let z = [rng.normal(), rng.normal(), rng.normal(), rng.normal()];
+        let z = [
+            zig.sample(rng),
+            zig.sample(rng),
+            zig.sample(rng),
+            zig.sample(rng),
+        ];
+        let z2 = z[0] * z[0] + z[1] * z[1] + z[2] * z[2] + z[3] * z[3];
         let mut b4 = [0.0; 4];
-        match (guide, guide_sd) {
-            (Some(g), Some(sd)) if k % 2 == 1 => {
-                for i in 0..4 {
-                    b4[i] = g[i] + sd[i] * z[i];
+        // log prior − log proposal, with the proposal the even mixture of prior and guide.
+        // The density of the component a particle was drawn from is −|z|²/2 − log det; the
+        // other is a triangular (prior) or diagonal (guide) solve.
+        let mut log_ratio = 0.0;
+        match (guide, guide_sd, guide_inv_sd) {
+            (Some(g), Some(sd), Some(inv)) => {
+                let (log_prior, log_guide);
+                if k % 2 == 1 {
+                    for i in 0..4 {
+                        b4[i] = g[i] + sd[i] * z[i];
+                    }
+                    log_guide = -0.5 * z2 - log_det_guide;
+                    log_prior = log_gauss4(&b4, &prior_mean, &l, &l_inv_diag, log_det_l);
+                } else {
+                    lower_times(&mut b4, &prior_mean, &l, &z);
+                    log_prior = -0.5 * z2 - log_det_l;
+                    let mut q = 0.0;
+                    for i in 0..4 {
+                        let y = (b4[i] - g[i]) * inv[i];
+                        q += y * y;
+                    }
+                    log_guide = -0.5 * q - log_det_guide;
                 }
+                // log_prior − log(½ e^log_prior + ½ e^log_guide) = ln 2 − ln(1 + e^δ).
+                let delta = log_guide - log_prior;
+                log_ratio = std::f64::consts::LN_2
+                    - if delta > 0.0 {
+                        delta + (-delta).exp().ln_1p()
+                    } else {
+                        delta.exp().ln_1p()
+                    };
             }
-            _ => {
-                for i in 0..4 {
-                    b4[i] = track.mean[i] + (0..=i).map(|j| l[i][j] * z[j]).sum::<f64>();
-                }
-            }
+            _ => lower_times(&mut b4, &prior_mean, &l, &z),
         }
-        let b = PixelBox::snap(b4[0], b4[1], b4[2].max(1.0), b4[3].max(1.0));
-        let mut log_weight = measurement.gain(&b);
-        if let (Some(g), Some(gl)) = (guide, guide_l) {
-            let log_prior = log_gauss4(&b4, &track.mean[..4], &l, log_det_l);
-            let log_guide = log_gauss4(&b4, &g, &gl, (0..4).map(|i| gl[i][i].ln()).sum());
-            let hi = log_prior.max(log_guide);
-            let log_proposal =
-                hi + (0.5 * (log_prior - hi).exp() + 0.5 * (log_guide - hi).exp()).ln();
-            log_weight += log_prior - log_proposal;
-        }
-        let mut x = [0.0; STATE];
-        x[..4].copy_from_slice(&b4);
-        scratch.gains.push(log_weight);
-        scratch.particles.push(x);
+        scratch
+            .boxes
+            .push(PixelBox::snap(b4[0], b4[1], b4[2].max(1.0), b4[3].max(1.0)));
+        scratch.gains.push(log_ratio);
+        scratch.particles.push(b4);
+    }
+    l
+}
+
+/// Second half: scores the hypotheses drawn by [`draw_particles`] on the measurement (the
+/// hypotheses are known before the pixels are looked at, so the tables keep only what scoring
+/// them reads), updates the likelihood ratio and, if `refit`, the track's Gaussian.
+#[allow(clippy::too_many_arguments)]
+fn score_and_refit(
+    config: &OccupancyConfig,
+    tables: &LogTables,
+    track: &mut Track,
+    measurement: &mut Measurement,
+    region: Region,
+    codes: &[u16],
+    refit: bool,
+    l: &[[f64; 4]; 4],
+    scratch: &mut Scratch,
+) {
+    let n = config.particles;
+    measurement.build_for(
+        tables,
+        region.x0,
+        region.y0,
+        region.width,
+        region.height,
+        codes,
+        &scratch.boxes,
+    );
+    for (g, b) in scratch.gains.iter_mut().zip(&scratch.boxes) {
+        *g += measurement.gain(b);
     }
     let max_gain = scratch
         .gains
@@ -882,7 +1006,7 @@ fn update(
             track.cov[r][2],
             track.cov[r][3],
         ];
-        *row = solve4(&l, &p_rb);
+        *row = solve4(l, &p_rb);
     }
     let innovation = [
         m[0] - track.mean[0],
