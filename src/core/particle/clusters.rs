@@ -16,6 +16,7 @@
 
 use std::cell::RefCell;
 use std::collections::HashMap;
+use std::hash::{BuildHasherDefault, Hasher};
 
 use crate::core::assignment::AssignmentSolver;
 
@@ -62,10 +63,56 @@ pub struct PairTable {
     /// outside the gate), row-major.
     ratios: Vec<Vec<f64>>,
     clusters: Vec<Cluster>,
-    /// Sums already computed: (cluster, offset index, alive, included).
-    memo: RefCell<HashMap<(u32, u32, Mask, Mask), f64>>,
-    /// Per cluster and offset, the last problem solved.
-    solved: RefCell<Vec<Solved>>,
+    /// Problems already solved this frame: (cluster, offset index, alive, included) → index
+    /// into `pool`. Particles whose survivors and detection sets agree on a cluster (all of
+    /// them with threshold sets, many with stochastic sets in small clusters) share the solved
+    /// tables and only draw their own sample.
+    memo: RefCell<Memo>,
+    /// Solved problems; the first `pool_used` belong to this frame, the rest keep their buffers.
+    pool: RefCell<(Vec<Solved>, usize)>,
+}
+
+/// (cluster, offset index, alive, included) → index of the solved problem.
+type Memo = HashMap<(u32, u32, Mask, Mask), u32, BuildHasherDefault<MixHasher>>;
+
+/// A small multiply–mix hasher for the memo's fixed-width keys (SipHash's DoS resistance is
+/// not needed for keys made by the tracker itself). Lookups only: iteration order is unused.
+#[derive(Default)]
+struct MixHasher(u64);
+
+impl MixHasher {
+    #[inline]
+    fn mix(&mut self, v: u64) {
+        self.0 = (self.0.rotate_left(5) ^ v).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
+    }
+}
+
+impl Hasher for MixHasher {
+    #[inline]
+    fn finish(&self) -> u64 {
+        let h = self.0;
+        (h ^ (h >> 29)).wrapping_mul(0xbf58_476d_1ce4_e5b9) ^ (h >> 32)
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for chunk in bytes.chunks(8) {
+            let mut b = [0u8; 8];
+            b[..chunk.len()].copy_from_slice(chunk);
+            self.mix(u64::from_le_bytes(b));
+        }
+    }
+    #[inline]
+    fn write_u32(&mut self, v: u32) {
+        self.mix(v as u64);
+    }
+    #[inline]
+    fn write_u64(&mut self, v: u64) {
+        self.mix(v);
+    }
+    #[inline]
+    fn write_u128(&mut self, v: u128) {
+        self.mix(v as u64);
+        self.mix((v >> 64) as u64);
+    }
 }
 
 impl PairTable {
@@ -83,9 +130,7 @@ impl PairTable {
         self.detections = detections;
         self.log_pair.clear();
         self.memo.get_mut().clear();
-        for st in self.solved.get_mut() {
-            st.key = None;
-        }
+        self.pool.get_mut().1 = 0;
         let mut fill = fill;
         for i in 0..objects {
             for j in 0..detections {
@@ -185,11 +230,10 @@ impl PairTable {
 }
 
 /// One cluster's restricted problem, solved: its members, ratios and dynamic-programme tables.
-/// A table keeps the last solved problem of each cluster, so particles that share survivors and
-/// detections (all of them, with threshold sets) reuse it and only draw their sample.
+/// A table keeps every problem solved this frame, so particles that share survivors and
+/// detections on a cluster reuse it and only draw their sample.
 #[derive(Clone, Debug, Default)]
 struct Solved {
-    key: Option<(Mask, Mask)>,
     /// The walked ("large") side is the detections, not the objects.
     transposed: bool,
     /// Walked members, then subset members (object or detection indices).
@@ -204,6 +248,12 @@ struct Solved {
     table: Vec<f64>,
     /// `f_k = table_k · e^{scale_k}`: each step is renormalised so long chains cannot overflow.
     scale: Vec<f64>,
+    /// Index buffers of a programme step (see [`Solved::frontier`]).
+    next_of: Vec<usize>,
+    /// A neighbour of the step's member: its index, its offset in the next step's states, and
+    /// its bit in the step's state index (0 when it is not open, so never used).
+    nb: Vec<(usize, usize, usize)>,
+    remaining: Vec<usize>,
     log_sum: f64,
     /// Beyond the exact limit: the best assignment, (large index, small index), is the sample.
     approximate: Option<Vec<(usize, usize)>>,
@@ -217,21 +267,6 @@ fn compress(mask: Mask, domain: Mask) -> usize {
         let low = d & d.wrapping_neg();
         if mask & low != 0 {
             out |= 1 << bit;
-        }
-        bit += 1;
-        d &= d - 1;
-    }
-    out
-}
-
-/// The inverse of [`compress`]: the subset of `domain` whose index is `index`.
-#[inline]
-fn expand(index: usize, domain: Mask) -> Mask {
-    let (mut d, mut out, mut bit) = (domain, 0 as Mask, 0);
-    while d != 0 {
-        let low = d & d.wrapping_neg();
-        if index >> bit & 1 == 1 {
-            out |= low;
         }
         bit += 1;
         d &= d - 1;
@@ -256,34 +291,38 @@ impl Solved {
     fn frontier(&mut self) -> bool {
         let (l, s) = (self.large.len(), self.small.len());
         self.neighbours.clear();
-        for k in 0..l {
+        for row in self.ratio.chunks_exact(s) {
             let mut n: Mask = 0;
-            for t in 0..s {
-                if self.ratio[k * s + t] > 0.0 {
+            for (t, &r) in row.iter().enumerate() {
+                if r > 0.0 {
                     n |= 1 << t;
                 }
             }
             self.neighbours.push(n);
         }
-        // Greedy order: next is the member that opens the fewest new subset members.
+        // Greedy order: next is the member that opens the fewest new subset members (the first
+        // such in index order; `remaining` is kept in index order).
         self.order.clear();
-        let mut taken: Mask = 0;
+        self.remaining.clear();
+        self.remaining.extend(0..l);
         let mut reached: Mask = 0;
         for _ in 0..l {
             let mut best = 0;
             let mut best_new = u32::MAX;
-            for k in 0..l {
-                if taken >> k & 1 == 0 {
-                    let new = (self.neighbours[k] & !reached).count_ones();
-                    if new < best_new {
-                        best_new = new;
-                        best = k;
+            for (q, &k) in self.remaining.iter().enumerate() {
+                let fresh = self.neighbours[k] & !reached;
+                let new = if fresh == 0 { 0 } else { fresh.count_ones() };
+                if new < best_new {
+                    best_new = new;
+                    best = q;
+                    if new == 0 {
+                        break; // nothing can open fewer
                     }
                 }
             }
-            taken |= 1 << best;
-            reached |= self.neighbours[best];
-            self.order.push(best);
+            let k = self.remaining.remove(best);
+            reached |= self.neighbours[k];
+            self.order.push(k);
         }
         // Open members at step k: reached before it and needed at or after it.
         self.domain.clear();
@@ -311,24 +350,77 @@ impl Solved {
             self.offsets.push(size);
             size += 1usize << d.count_ones();
         }
-        self.table.clear();
-        self.table.resize(size, 0.0);
+        // Every entry is written before it is read: no need to clear.
+        if self.table.len() < size {
+            self.table.resize(size, 0.0);
+        }
         self.table[self.offsets[l]] = 1.0;
         self.scale.clear();
         self.scale.resize(l + 1, 0.0);
+        // Index arithmetic of a step, without per-state `compress`/`expand`: the state index
+        // `ci` of step k (bit b = the b-th open member is used) maps to the index of its used
+        // members in step k + 1's domain (`next_of`), built from `ci` with its lowest bit
+        // cleared; a free neighbour `t` adds its image to that index. The sums are the same
+        // floating-point operations in the same order as with `compress`/`expand`.
+        if self.next_of.len() < 1 << EXACT_LIMIT {
+            self.next_of.resize(1 << EXACT_LIMIT, 0);
+        }
+        let next_of = &mut self.next_of;
+        next_of[0] = 0;
         for k in (0..l).rev() {
             let member = self.order[k];
             let (d, next) = (self.domain[k], self.domain[k + 1]);
             let (here, there) = (self.offsets[k], self.offsets[k + 1]);
-            for ci in 0..1usize << d.count_ones() {
-                let used = expand(ci, d);
-                let mut v = self.table[there + compress(used & next, next)];
-                let mut free = self.neighbours[member] & !used;
-                while free != 0 {
-                    let t = free.trailing_zeros() as usize;
-                    free &= free - 1;
-                    v += self.ratio[member * s + t]
-                        * self.table[there + compress((used | 1 << t) & next, next)];
+            let image = |t: u32| -> usize {
+                if next >> t & 1 == 1 {
+                    let below = if t == 0 {
+                        0
+                    } else {
+                        next & (Mask::MAX >> (128 - t))
+                    };
+                    1usize << below.count_ones()
+                } else {
+                    0
+                }
+            };
+            let mut pos_image = [0usize; EXACT_LIMIT];
+            let mut rest = d;
+            let mut nd = 0;
+            while rest != 0 {
+                let t = rest.trailing_zeros();
+                rest &= rest - 1;
+                pos_image[nd] = image(t);
+                nd += 1;
+            }
+            self.nb.clear();
+            let mut rest = self.neighbours[member];
+            while rest != 0 {
+                let t = rest.trailing_zeros();
+                rest &= rest - 1;
+                let open = if d >> t & 1 == 1 {
+                    let below = if t == 0 {
+                        0
+                    } else {
+                        d & (Mask::MAX >> (128 - t))
+                    };
+                    1usize << below.count_ones()
+                } else {
+                    0
+                };
+                self.nb.push((t as usize, image(t), open));
+            }
+            let row = &self.ratio[member * s..member * s + s];
+            for ci in 0..1usize << nd {
+                if ci > 0 {
+                    let low = ci & (ci - 1);
+                    next_of[ci] = next_of[low] | pos_image[ci.trailing_zeros() as usize];
+                }
+                let base = there + next_of[ci];
+                let mut v = self.table[base];
+                for &(t, step, open) in &self.nb {
+                    if ci & open == 0 {
+                        v += row[t] * self.table[base + step];
+                    }
                 }
                 self.table[here + ci] = v;
             }
@@ -452,9 +544,9 @@ impl ClusterSolver {
         mut sample: Option<(&mut dyn FnMut() -> f64, &mut [u32])>,
     ) -> f64 {
         let mut total = 0.0;
-        let offsets = table.ratios.len();
-        let mut solved = table.solved.borrow_mut();
-        solved.resize_with(table.clusters.len() * offsets, Solved::default);
+        let mut memo = table.memo.borrow_mut();
+        let mut pool = table.pool.borrow_mut();
+        let (pool, pool_used) = &mut *pool;
         for (ci, c) in table.clusters.iter().enumerate() {
             let (a, z) = (alive & c.object_mask, included & c.detection_mask);
             if a == 0 || z == 0 {
@@ -465,22 +557,36 @@ impl ClusterSolver {
                 }
                 continue;
             }
-            let st = &mut solved[ci * offsets + offset];
-            if st.key != Some((a, z)) {
-                if sample.is_none() && (a.count_ones() > 1 || z.count_ones() > 1) {
-                    if let Some(v) = table.memo.borrow().get(&(ci as u32, offset as u32, a, z)) {
-                        total += v;
-                        continue;
+            if a & (a - 1) == 0 && z & (z - 1) == 0 {
+                // One object, one detection: Σ = 1 + r, sampled as `Solved::sample` would.
+                let (i, j) = (a.trailing_zeros() as usize, z.trailing_zeros() as usize);
+                let r = table.ratios[offset][i * table.detections + j];
+                let log_sum = (1.0 + r).ln();
+                total += log_sum;
+                if let Some((uniform, assigned)) = sample.as_mut() {
+                    assigned[i] = NONE;
+                    let u = uniform() * log_sum.exp() - 1.0;
+                    if u >= 0.0 {
+                        assigned[i] = j as u32;
                     }
                 }
-                self.solve(st, table, offset, a, z, c);
-                if a.count_ones() > 1 || z.count_ones() > 1 {
-                    table
-                        .memo
-                        .borrow_mut()
-                        .insert((ci as u32, offset as u32, a, z), st.log_sum);
-                }
+                continue;
             }
+            let key = (ci as u32, offset as u32, a, z);
+            let index = match memo.get(&key) {
+                Some(&k) => k as usize,
+                None => {
+                    let k = *pool_used;
+                    *pool_used += 1;
+                    if pool.len() < *pool_used {
+                        pool.push(Solved::default());
+                    }
+                    self.solve(&mut pool[k], table, offset, a, z, c);
+                    memo.insert(key, k as u32);
+                    k
+                }
+            };
+            let st = &pool[index];
             total += st.log_sum;
             if let Some((uniform, assigned)) = sample.as_mut() {
                 st.sample(*uniform, assigned);
@@ -498,7 +604,6 @@ impl ClusterSolver {
         z: Mask,
         c: &Cluster,
     ) {
-        st.key = Some((a, z));
         st.approximate = None;
         let (na, nz) = (a.count_ones(), z.count_ones());
         // The smaller side is enumerated by subsets; the larger is walked.

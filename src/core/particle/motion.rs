@@ -129,6 +129,29 @@ impl BoxState {
         (d2, -0.5 * (d2 + log_det + 4.0 * LN_2PI))
     }
 
+    /// [`BoxState::log_likelihood`]'s `log N` when its squared Mahalanobis distance is at most
+    /// `gate`, else `-inf`; the logarithms are skipped for gated-out pairs (same arithmetic,
+    /// same result bit for bit).
+    #[inline]
+    pub fn gated_log_likelihood(&self, m: &Measurement, gate: f64) -> f64 {
+        let mut d2 = 0.0;
+        let mut s = [0.0; 4];
+        for (a, sa) in s.iter_mut().enumerate() {
+            let (y, v) = self.axes[a].innovation(m.z[a], m.variance[a]);
+            d2 += y * y / v;
+            *sa = v;
+        }
+        if d2 <= gate {
+            let mut log_det = 0.0;
+            for sa in s {
+                log_det += sa.ln();
+            }
+            -0.5 * (d2 + log_det + 4.0 * LN_2PI)
+        } else {
+            f64::NEG_INFINITY
+        }
+    }
+
     pub fn update(&mut self, m: &Measurement) {
         for a in 0..4 {
             self.axes[a].update(m.z[a], m.variance[a]);

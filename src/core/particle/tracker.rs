@@ -354,7 +354,10 @@ struct Scratch {
     slot_cardinality: Vec<u32>,
     slot_weight: Vec<f64>,
     source_weight: Vec<f64>,
-    source_state: Vec<Option<BoxState>>,
+    /// Per source, its index in `states` (`u32::MAX`: not computed yet); a dense scene has
+    /// thousands of sources and few used, so the per-source slot is kept small.
+    source_state: Vec<u32>,
+    states: Vec<BoxState>,
     key_of_source: Vec<usize>,
     keys: Vec<u64>,
     key_moments: Vec<Moments>,
@@ -660,12 +663,9 @@ impl ParticleTracker {
                     boxes.len(),
                     &[offset, offset_eff],
                     |i, j| {
-                        let (d2, log_l) = comps[i].state.log_likelihood(&boxes[j].measurement);
-                        if d2 <= c.gate_mahalanobis2 {
-                            log_l
-                        } else {
-                            f64::NEG_INFINITY
-                        }
+                        comps[i]
+                            .state
+                            .gated_log_likelihood(&boxes[j].measurement, c.gate_mahalanobis2)
                     },
                 );
             }
@@ -862,7 +862,8 @@ impl ParticleTracker {
         }
         let key_count = s.keys.len();
         s.source_state.clear();
-        s.source_state.resize(sources, None);
+        s.source_state.resize(sources, u32::MAX);
+        s.states.clear();
         s.key_existence.clear();
         s.key_existence.resize(key_count, 0.0);
         s.key_detected_total.clear();
@@ -895,8 +896,9 @@ impl ParticleTracker {
                 if w <= 0.0 {
                     continue;
                 }
-                if s.source_state[src].is_none() {
-                    s.source_state[src] = Some(if src < birth_base {
+                if s.source_state[src] == u32::MAX {
+                    s.source_state[src] = s.states.len() as u32;
+                    s.states.push(if src < birth_base {
                         let (ci, rest) = (src / per_component, src % per_component);
                         let mut state = s.predicted[ci].state;
                         if rest > 0 {
@@ -910,7 +912,7 @@ impl ParticleTracker {
                     });
                 }
                 let k = s.key_of_source[src];
-                s.key_moments[k].add(w, s.source_state[src].as_ref().expect("filled above"));
+                s.key_moments[k].add(w, &s.states[s.source_state[src] as usize]);
                 let detected = src >= birth_base || src % per_component != 0;
                 if detected {
                     s.key_detected[k] += w;
