@@ -169,6 +169,20 @@ fn is_sequence(dir: &Path) -> Result<bool, ReplayError> {
 }
 
 /// Sequence folders under `input`: itself if it holds frames, else its subfolders that do.
+/// A camera frame on disk (PNG or JPEG, up to 2²⁶ pixels), as RGB.
+pub(crate) fn read_camera_frame(path: &Path) -> Result<::image::RgbImage, ReplayError> {
+    let bytes = std::fs::read(path).map_err(|source| ReplayError::Read {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    Ok(image::decode_image(&bytes, 1 << 26)
+        .map_err(|source| ReplayError::Image {
+            path: path.to_path_buf(),
+            source,
+        })?
+        .to_rgb8())
+}
+
 pub(crate) fn sequences(input: &Path) -> Result<Vec<(String, PathBuf)>, ReplayError> {
     let name_of = |p: &Path| {
         p.file_name()
@@ -221,16 +235,7 @@ pub fn run(config: &ReplayConfig) -> Result<ReplayReport, ReplayError> {
         match &net {
             None => Ok(occupancy::read_png(path)?),
             Some(net) => {
-                let bytes = std::fs::read(path).map_err(|source| ReplayError::Read {
-                    path: path.to_path_buf(),
-                    source,
-                })?;
-                let rgb = image::decode_image(&bytes, 1 << 26)
-                    .map_err(|source| ReplayError::Image {
-                        path: path.to_path_buf(),
-                        source,
-                    })?
-                    .to_rgb8();
+                let rgb = read_camera_frame(path)?;
                 Ok(net.camera_map(
                     rgb.width() as usize,
                     rgb.height() as usize,

@@ -19,7 +19,6 @@ use crate::formats::mot::MotTrackBox;
 use crate::formats::occupancy::{self as frames_on_disk, OccupancyFileError};
 use crate::formats::particle::{self, ParticleFileError, Variant};
 use crate::inference::boxes::{self, BoxDetector, DetectOptions};
-use crate::inference::image::{self, ImageError};
 use crate::inference::model::ModelError;
 use crate::service::session::{SessionTrackers, StepError, TrackerSettings};
 use crate::wire::convert::{self, FrameInput};
@@ -42,25 +41,13 @@ pub enum ImageReplayError {
     #[error(transparent)]
     Config(#[from] ParticleFileError),
     #[error(transparent)]
-    Sequences(#[from] replay::ReplayError),
+    Replay(#[from] replay::ReplayError),
     #[error(transparent)]
     Frames(#[from] OccupancyFileError),
     #[error(transparent)]
     Model(#[from] ModelError),
     #[error("{}: {message}", dir.display())]
     Detector { dir: PathBuf, message: String },
-    #[error("cannot read {}: {source}", path.display())]
-    Read {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("{}: {source}", path.display())]
-    Image {
-        path: PathBuf,
-        #[source]
-        source: ImageError,
-    },
     #[error("{}: {source}", path.display())]
     Step {
         path: PathBuf,
@@ -73,19 +60,6 @@ pub enum ImageReplayError {
         #[source]
         source: std::io::Error,
     },
-}
-
-fn read_rgb(path: &Path) -> Result<::image::RgbImage, ImageReplayError> {
-    let bytes = std::fs::read(path).map_err(|source| ImageReplayError::Read {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    Ok(image::decode_image(&bytes, 1 << 26)
-        .map_err(|source| ImageReplayError::Image {
-            path: path.to_path_buf(),
-            source,
-        })?
-        .to_rgb8())
 }
 
 /// Classes a replayed sequence may hold (one filter each).
@@ -142,7 +116,7 @@ pub fn run(config: &ImageReplayConfig) -> Result<ImageReplayReport, ImageReplayE
         let reader = std::thread::scope(|scope| -> Result<(), ImageReplayError> {
             scope.spawn(|| {
                 for (_, path) in &frames {
-                    if send.send(read_rgb(path)).is_err() {
+                    if send.send(replay::read_camera_frame(path)).is_err() {
                         return;
                     }
                 }
