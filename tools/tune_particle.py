@@ -45,14 +45,22 @@ SPACE = {
     "report_max_missed": (0, 3, "int"),
     "report_min_hits": (1, 4, "int"),
     "report_detected_share": (0.02, 1.0, "log"),
+    "label_memory_s": (0.0, 3.0, "lin"),
+    "label_memory_iou": (0.1, 0.8, "lin"),
+    "report_min_score": (-3.0, 6.0, "lin"),
+    "score_decay": (0.0, 0.95, "lin"),
+    "score_miss": (-5.0, 1.0, "lin"),
 }
-CHOICES = {"weighting": ["joint", "per_set"]}
+CHOICES = {"weighting": ["joint", "per_set"], "output": ["map_bin", "marginal"]}
 # The tracker's built-in defaults (src/core/particle/tracker.rs), where the search starts.
 DEFAULTS = {
     "survival": 0.99, "detection": 0.9, "clutter_per_frame": 1.0, "birth_per_frame": 0.2,
     "gate_mahalanobis2": 25.0, "measurement_std_position": 0.05, "measurement_std_size": 0.08,
     "acceleration_std_position": 1.0, "acceleration_std_size": 1.0, "birth_rate_std": 1.0,
     "report_existence": 0.5, "report_max_missed": 0, "report_min_hits": 1, "report_detected_share": 0.5,
+    "label_memory_s": 1.0, "label_memory_iou": 0.5, "score_decay": 0.8, "score_miss": -1.0,
+    # Built in there is no score gate (report_min_score unset); the search starts at 0 log-odds.
+    "report_min_score": 0.0,
 }
 BASELINE_SPACE = {"threshold": (0.3, 0.95, "lin")}
 
@@ -113,8 +121,14 @@ def run_trial(args, params, workdir, index):
     if args.seqs:
         ev += ["--seqs", args.seqs]
     res = subprocess.run(ev, check=True, capture_output=True, text=True)
-    m = json.loads(res.stdout)["combined"]
+    scores = json.loads(res.stdout)
+    m = scores["combined"]
     shutil.rmtree(d, ignore_errors=True)
+    if args.objective == "sequences":
+        # Every sequence with ground truth counts the same, however long: a configuration must
+        # work on each kind of scene, not only on the longest ones.
+        per = [s["metrics"] for s in scores["sequences"] if s["metrics"]["gt"] > 0]
+        return sum(x["hota"] + x["mota"] + x["idf1"] for x in per) / len(per), m
     return m["hota"] + m["mota"] + m["idf1"], m
 
 
@@ -136,6 +150,8 @@ def main():
     ap.add_argument("--class", dest="cls", default="car")
     ap.add_argument("--seqs", default=TUNING_SEQS, help="sequences scored (comma-separated); '' for all")
     ap.add_argument("--calibration", help="calibration file the configs refer to")
+    ap.add_argument("--objective", choices=["combined", "sequences"], default="sequences",
+                    help="HOTA + MOTA + IDF1 of all sequences together, or their mean over sequences")
     ap.add_argument("--trials", type=int, default=200)
     ap.add_argument("--random", type=int, default=None, help="initial random trials (default: trials / 3)")
     ap.add_argument("--jobs", type=int, default=2)
@@ -180,7 +196,9 @@ def main():
 
     results = []  # (score, params, metrics)
     # The first trial is the starting point: the built-in defaults, overridden by --start.
-    proposals = [dict(DEFAULTS, **({"threshold": 0.7} if args.tracker == "baseline" else {"weighting": "per_set"}), **start)]
+    first = dict(DEFAULTS, **({"threshold": 0.7} if args.tracker == "baseline" else {"weighting": "per_set"}))
+    first.update(start)
+    proposals = [first]
     index = 0
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
         while index < args.trials:
@@ -196,8 +214,10 @@ def main():
                     keys = rng.sample(sorted(space), k=rng.randint(1, 3))
                     for k in keys:
                         parent[k] = perturb(rng, k, space[k], parent[k])
-                    if args.tracker == "particle" and rng.random() < 0.1:
-                        parent["weighting"] = rng.choice(CHOICES["weighting"])
+                    if args.tracker == "particle":
+                        for name, options in CHOICES.items():
+                            if rng.random() < 0.1:
+                                parent[name] = rng.choice(options)
                     batch.append(parent)
             futures = [pool.submit(run_trial, args, p, workdir, index + k) for k, p in enumerate(batch)]
             for p, fut in zip(batch, futures):

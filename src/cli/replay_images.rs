@@ -86,7 +86,7 @@ pub fn run(config: &ImageReplayConfig) -> Result<ImageReplayReport, ImageReplayE
     let monte_carlo = settings.tracker.detection_sets == SetMode::MonteCarlo;
     let interval_ns = (settings.frame_interval_s * 1e9).round() as u64;
     let tracker_settings = TrackerSettings::Particle {
-        settings,
+        settings: Box::new(settings),
         variant: config.variant,
         default_class: "object".into(),
     };

@@ -6,6 +6,7 @@
 //! particles = 50
 //! detection_sets = "stochastic"   # or "mc"; "threshold" with `threshold = 0.7`
 //! weighting = "per_set"           # or "joint"
+//! output = "map_bin"              # or "marginal"
 //! calibration = "kitti_car_calibration.toml"   # a `tracker calibrate` file, or "sigmoid" / "identity"
 //! frame_interval_s = 0.1
 //! image_width_px = 1242
@@ -34,7 +35,9 @@ use thiserror::Error;
 use super::calibration::{self as calibration_file, CalibrationFileError};
 use super::{parse_toml, TomlFileError};
 use crate::core::calibration::Calibration;
-use crate::core::particle::tracker::{ConfigError, ParticleConfig, SetMode, Weighting};
+use crate::core::particle::tracker::{
+    ConfigError, OutputFrame, ParticleConfig, SetMode, Weighting,
+};
 
 /// Which section a tracker reads.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -95,6 +98,7 @@ struct Section {
     detection_sets: Option<String>,
     threshold: Option<f64>,
     weighting: Option<String>,
+    output: Option<String>,
     calibration: Option<String>,
     survival: Option<f64>,
     detection: Option<f64>,
@@ -112,6 +116,11 @@ struct Section {
     report_detected_share: Option<f64>,
     report_min_hits: Option<u32>,
     label_iou: Option<f64>,
+    label_memory_s: Option<f64>,
+    label_memory_iou: Option<f64>,
+    report_min_score: Option<f64>,
+    score_decay: Option<f64>,
+    score_miss: Option<f64>,
     max_bins: Option<usize>,
     min_bin_weight: Option<f64>,
     frame_interval_s: Option<f64>,
@@ -247,6 +256,16 @@ fn apply(variant: Variant, s: Section, path: &Path) -> Result<ParticleSettings, 
             )))
         }
     };
+    t.output = match s.output.as_deref() {
+        None => t.output,
+        Some("map_bin") => OutputFrame::MapBin,
+        Some("marginal") => OutputFrame::Marginal,
+        Some(other) => {
+            return Err(value_error(format!(
+                "output must be \"map_bin\" or \"marginal\", got \"{other}\""
+            )))
+        }
+    };
     if let Some(c) = s.calibration.as_deref() {
         t.calibration = match c {
             "sigmoid" => Calibration::Sigmoid,
@@ -266,6 +285,9 @@ fn apply(variant: Variant, s: Section, path: &Path) -> Result<ParticleSettings, 
     macro_rules! set {
         ($($field:ident),*) => { $( if let Some(v) = s.$field { t.$field = v; } )* };
     }
+    if s.report_min_score.is_some() {
+        t.report_min_score = s.report_min_score;
+    }
     set!(
         survival,
         detection,
@@ -283,6 +305,10 @@ fn apply(variant: Variant, s: Section, path: &Path) -> Result<ParticleSettings, 
         report_detected_share,
         report_min_hits,
         label_iou,
+        label_memory_s,
+        label_memory_iou,
+        score_decay,
+        score_miss,
         max_bins,
         min_bin_weight
     );

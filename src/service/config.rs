@@ -343,7 +343,7 @@ fn resolve(
                 occupancy_config::read_occupancy(&file).map_err(|e| tracker_error(e.into()))?;
             (
                 TrackerSettings::Particle {
-                    settings: particle,
+                    settings: Box::new(particle),
                     variant,
                     default_class: default_class.clone(),
                 },

@@ -20,7 +20,7 @@ use crate::wire::message::{Mode, TrackUpdate, UncertaintyMap};
 #[derive(Clone, Debug, PartialEq)]
 pub enum TrackerSettings {
     Particle {
-        settings: ParticleSettings,
+        settings: Box<ParticleSettings>,
         variant: Variant,
         /// Class of boxes that name none.
         default_class: String,
@@ -114,7 +114,7 @@ pub fn settings_from_json(
             }
             let text = toml_section(variant.section(), section)?;
             Ok(TrackerSettings::Particle {
-                settings: particle::parse(&text, &label, variant)?,
+                settings: Box::new(particle::parse(&text, &label, variant)?),
                 variant,
                 default_class,
             })
@@ -216,7 +216,7 @@ impl SessionTrackers {
     ) -> Result<Self, crate::core::occupancy::tracker::ConfigError> {
         let trackers = match settings {
             TrackerSettings::Particle { settings, .. } => Trackers::Particle {
-                settings: Box::new(settings.clone()),
+                settings: settings.clone(),
                 filters: Vec::new(),
                 ids: IdSource::new(),
                 max_classes,

@@ -70,12 +70,24 @@ pub enum Weighting {
     PerSet,
 }
 
+/// Which tracks make the output frame.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum OutputFrame {
+    /// The paper's: the objects of the heaviest cardinality bin.
+    MapBin,
+    /// Every object of any kept bin, judged by its existence over all particles (state from the
+    /// heaviest bin holding it): three objects of existence 0.6 are all reported, where the
+    /// heaviest bin (cardinality 2, weight 0.43) holds only two.
+    Marginal,
+}
+
 #[derive(Clone, Debug, PartialEq)]
 pub struct ParticleConfig {
     /// N, particles per frame.
     pub particles: usize,
     pub detection_sets: SetMode,
     pub weighting: Weighting,
+    pub output: OutputFrame,
     /// Raw detector score → P(box is real).
     pub calibration: Calibration,
     /// p_S, per frame.
@@ -111,6 +123,19 @@ pub struct ParticleConfig {
     pub report_min_hits: u32,
     /// An unreported component overlapping a reported track this much takes its label.
     pub label_iou: f64,
+    /// How long a reported track's label outlives its last report, in seconds: a new track
+    /// whose box overlaps (IoU ≥ `label_memory_iou`) the remembered track's predicted box takes
+    /// its ID instead of a new one (0 turns the memory off).
+    pub label_memory_s: f64,
+    pub label_memory_iou: f64,
+    /// A track's confidence score: the log-odds that it is a real object rather than a detector
+    /// phantom, accumulated over frames as `score ← score_decay · score + share · logit(p̄) +
+    /// (1 − share) · score_miss`, where `share` is the weight that associates it with a box and p̄
+    /// the calibrated probability of its boxes (geometric mean in odds). With
+    /// `report_min_score`, only tracks at or above it are reported (`None`: no such gate).
+    pub report_min_score: Option<f64>,
+    pub score_decay: f64,
+    pub score_miss: f64,
     /// Cardinality bins kept for the next frame, at most.
     pub max_bins: usize,
     /// Bins lighter than this share of the total weight are dropped.
@@ -123,6 +148,7 @@ impl Default for ParticleConfig {
             particles: 50,
             detection_sets: SetMode::Stochastic,
             weighting: Weighting::PerSet,
+            output: OutputFrame::MapBin,
             calibration: Calibration::Sigmoid,
             survival: 0.99,
             detection: 0.9,
@@ -140,6 +166,11 @@ impl Default for ParticleConfig {
             report_detected_share: 0.5,
             report_min_hits: 1,
             label_iou: 0.5,
+            label_memory_s: 1.0,
+            label_memory_iou: 0.5,
+            report_min_score: None,
+            score_decay: 0.8,
+            score_miss: -1.0,
             max_bins: 8,
             min_bin_weight: 1e-4,
         }
@@ -213,6 +244,20 @@ impl ParticleConfig {
         check("report_detected_share", d, d > 0.0 && d <= 1.0, "in (0, 1]")?;
         let l = self.label_iou;
         check("label_iou", l, l > 0.0 && l <= 1.0, "in (0, 1]")?;
+        non_negative("label_memory_s", self.label_memory_s)?;
+        let l = self.label_memory_iou;
+        check("label_memory_iou", l, l > 0.0 && l <= 1.0, "in (0, 1]")?;
+        let d = self.score_decay;
+        check("score_decay", d, (0.0..1.0).contains(&d), "in [0, 1)")?;
+        check(
+            "score_miss",
+            self.score_miss,
+            self.score_miss.is_finite(),
+            "finite",
+        )?;
+        if let Some(m) = self.report_min_score {
+            check("report_min_score", m, m.is_finite(), "finite")?;
+        }
         let b = self.max_bins as f64;
         check("max_bins", b, b >= 1.0, "at least 1")?;
         let w = self.min_bin_weight;
@@ -321,6 +366,21 @@ struct Meta {
     born_step: u64,
     hits: u32,
     missed: u32,
+    /// Confidence score (log-odds, see `ParticleConfig::report_min_score`).
+    score: f64,
+}
+
+/// A reported track's label, kept `label_memory_s` past its last report.
+#[derive(Clone, Copy, Debug)]
+struct Remembered {
+    id: u64,
+    /// Its state at the last report, predicted to the current frame.
+    state: BoxState,
+    /// Seconds since the last report.
+    unseen_s: f64,
+    born_step: u64,
+    hits: u32,
+    score: f64,
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -362,8 +422,11 @@ struct Scratch {
     keys: Vec<u64>,
     key_moments: Vec<Moments>,
     key_detected: Vec<f64>,
+    /// Per key, Σ weight · logit(probability of the associated box).
+    key_logit: Vec<f64>,
     key_existence: Vec<f64>,
     key_detected_total: Vec<f64>,
+    key_logit_total: Vec<f64>,
     reports: Vec<TrackReport>,
 }
 
@@ -376,6 +439,7 @@ pub struct ParticleTracker {
     height_px: f64,
     bins: Vec<Bin>,
     meta: Vec<Meta>,
+    memory: Vec<Remembered>,
     next_key: u64,
     steps: u64,
     last: StepStats,
@@ -414,6 +478,7 @@ impl ParticleTracker {
                 components: Vec::new(),
             }],
             meta: Vec::new(),
+            memory: Vec::new(),
             next_key: 0,
             steps: 0,
             last: StepStats::default(),
@@ -620,6 +685,11 @@ impl ParticleTracker {
         s.bin_alive.clear();
         let accel = [c.acceleration_std_position, c.acceleration_std_size];
         let min_size = [1.0 / self.width_px, 1.0 / self.height_px];
+        for m in &mut self.memory {
+            m.state.predict(dt_s, accel, min_size);
+            m.unseen_s += dt_s;
+        }
+        self.memory.retain(|m| m.unseen_s <= c.label_memory_s);
         for bin in &self.bins {
             s.bin_base.push(s.predicted.len());
             let mut alive: Mask = 0;
@@ -868,6 +938,8 @@ impl ParticleTracker {
         s.key_existence.resize(key_count, 0.0);
         s.key_detected_total.clear();
         s.key_detected_total.resize(key_count, 0.0);
+        s.key_logit_total.clear();
+        s.key_logit_total.resize(key_count, 0.0);
 
         // Which slots survive: heaviest first, at most max_bins, above the floor.
         let mut order: Vec<usize> = (0..slots).collect();
@@ -885,12 +957,15 @@ impl ParticleTracker {
             .collect();
 
         let mut new_bins: Vec<Bin> = Vec::with_capacity(kept.len());
-        let mut winner_detected: Vec<(u64, f64)> = Vec::new();
+        // (key, detected share, mean logit of the associated boxes' probabilities).
+        let mut winner_detected: Vec<(u64, f64, f64)> = Vec::new();
         for &slot in &kept {
             s.key_moments.clear();
             s.key_moments.resize(key_count, Moments::default());
             s.key_detected.clear();
             s.key_detected.resize(key_count, 0.0);
+            s.key_logit.clear();
+            s.key_logit.resize(key_count, 0.0);
             for src in 0..sources {
                 let w = s.source_weight[slot * sources + src];
                 if w <= 0.0 {
@@ -913,9 +988,17 @@ impl ParticleTracker {
                 }
                 let k = s.key_of_source[src];
                 s.key_moments[k].add(w, &s.states[s.source_state[src] as usize]);
-                let detected = src >= birth_base || src % per_component != 0;
-                if detected {
+                let flat = if src >= birth_base {
+                    Some(src - birth_base)
+                } else {
+                    (src % per_component).checked_sub(1)
+                };
+                if let Some(flat) = flat {
                     s.key_detected[k] += w;
+                    if slot == winner {
+                        let (p, j) = locate(&s.pass_base, flat);
+                        s.key_logit[k] += w * logit(s.passes[p][j].probability);
+                    }
                 }
             }
             let card = s.slot_cardinality[slot] as usize;
@@ -938,7 +1021,17 @@ impl ParticleTracker {
                     });
                 }
                 if slot == winner {
-                    winner_detected.push((s.keys[k], s.key_detected[k] / s.key_moments[k].weight));
+                    let detected = s.key_detected[k];
+                    let mean_logit = if detected > 0.0 {
+                        s.key_logit[k] / detected
+                    } else {
+                        0.0
+                    };
+                    winner_detected.push((
+                        s.keys[k],
+                        detected / s.key_moments[k].weight,
+                        mean_logit,
+                    ));
                 }
             }
             new_bins.push(Bin {
@@ -946,12 +1039,25 @@ impl ParticleTracker {
                 components,
             });
         }
-        // Existence over all particles.
+        // Existence over all particles (and, for the marginal output, detection and box odds).
+        let marginal = c.output == OutputFrame::Marginal;
         for slot in 0..slots {
             for src in 0..sources {
                 let w = s.source_weight[slot * sources + src];
-                if w > 0.0 {
-                    s.key_existence[s.key_of_source[src]] += w;
+                if w <= 0.0 {
+                    continue;
+                }
+                let k = s.key_of_source[src];
+                s.key_existence[k] += w;
+                let flat = if src >= birth_base {
+                    Some(src - birth_base)
+                } else {
+                    (src % per_component).checked_sub(1)
+                };
+                if let (true, Some(flat)) = (marginal, flat) {
+                    let (p, j) = locate(&s.pass_base, flat);
+                    s.key_detected_total[k] += w;
+                    s.key_logit_total[k] += w * logit(s.passes[p][j].probability);
                 }
             }
         }
@@ -966,15 +1072,42 @@ impl ParticleTracker {
         let steps = self.steps;
         let mut reports = std::mem::take(&mut s.reports);
         reports.clear();
-        let winner_bin = &new_bins[0];
-        for comp in &winner_bin.components {
-            let detected_share = winner_detected
-                .iter()
-                .find(|d| d.0 == comp.key)
-                .map_or(0.0, |d| d.1);
+        // The output frame's candidates: (component, detected share, mean logit of its boxes).
+        let mut candidates: Vec<(Component, f64, f64)> = Vec::new();
+        match c.output {
+            OutputFrame::MapBin => {
+                for comp in &new_bins[0].components {
+                    let (share, mean_logit) = winner_detected
+                        .iter()
+                        .find(|d| d.0 == comp.key)
+                        .map_or((0.0, 0.0), |d| (d.1, d.2));
+                    candidates.push((*comp, share, mean_logit));
+                }
+            }
+            OutputFrame::Marginal => {
+                for comp in new_bins.iter().flat_map(|b| &b.components) {
+                    if candidates.iter().any(|(o, _, _)| o.key == comp.key) {
+                        continue;
+                    }
+                    let k = s.keys.iter().position(|&k| k == comp.key).expect("a key");
+                    let detected = s.key_detected_total[k];
+                    let share = detected / s.key_existence[k];
+                    let mean_logit = if detected > 0.0 {
+                        s.key_logit_total[k] / detected
+                    } else {
+                        0.0
+                    };
+                    candidates.push((*comp, share, mean_logit));
+                }
+            }
+        }
+        // Tracks that already have an ID are reported first, so that a new track can take over
+        // the ID of a remembered one that is not reported this frame.
+        let mut pending: Vec<(usize, usize, f64, bool)> = Vec::new();
+        for (ci, &(comp, detected_share, mean_logit)) in candidates.iter().enumerate() {
             let detected = detected_share >= c.report_detected_share;
-            let meta = match self.meta.iter_mut().position(|m| m.key == comp.key) {
-                Some(i) => &mut self.meta[i],
+            let mi = match self.meta.iter().position(|m| m.key == comp.key) {
+                Some(i) => i,
                 None => {
                     self.meta.push(Meta {
                         key: comp.key,
@@ -982,45 +1115,106 @@ impl ParticleTracker {
                         born_step: steps,
                         hits: 0,
                         missed: 0,
+                        score: 0.0,
                     });
-                    self.meta.last_mut().expect("just pushed")
+                    self.meta.len() - 1
                 }
             };
+            let meta = &mut self.meta[mi];
             if detected {
                 meta.hits += 1;
                 meta.missed = 0;
             } else {
                 meta.missed += 1;
             }
+            meta.score = c.score_decay * meta.score
+                + detected_share * mean_logit
+                + (1.0 - detected_share) * c.score_miss;
+            let scored = c.report_min_score.is_none_or(|m| meta.score >= m);
             let existence = existence_of(comp.key);
             // Once reported, a track stays confirmed: min_hits gates only its start.
             let confirmed = meta.id.is_some() || meta.hits >= c.report_min_hits;
-            if existence >= c.report_existence && meta.missed <= c.report_max_missed && confirmed {
-                let id = *meta.id.get_or_insert_with(|| ids.take());
-                reports.push(report(
-                    id,
-                    &comp.state,
-                    existence,
-                    meta,
-                    steps,
-                    detected,
-                    self.width_px,
-                    self.height_px,
-                ));
+            if existence >= c.report_existence
+                && meta.missed <= c.report_max_missed
+                && confirmed
+                && scored
+            {
+                pending.push((ci, mi, existence, detected));
             }
         }
-        // Labels for the other bins: an unreported component overlapping a reported track.
-        let labelled: Vec<(u64, BoxCxcywh)> = winner_bin
-            .components
+        pending.sort_by_key(|&(_, mi, _, _)| self.meta[mi].id.is_none());
+        for (ci, mi, existence, detected) in pending {
+            let comp = &candidates[ci].0;
+            if self.meta[mi].id.is_none() {
+                let own = pixels(&comp.state, self.width_px, self.height_px)
+                    .to_xywh()
+                    .to_xyxy();
+                let heir = self
+                    .memory
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, m)| m.unseen_s > 0.0)
+                    .map(|(i, m)| {
+                        let theirs = pixels(&m.state, self.width_px, self.height_px);
+                        (iou(&own, &theirs.to_xywh().to_xyxy()), i)
+                    })
+                    .filter(|(o, _)| *o >= c.label_memory_iou)
+                    .max_by(|a, b| a.0.total_cmp(&b.0).then(b.1.cmp(&a.1)));
+                let id = match heir {
+                    Some((_, i)) => {
+                        let m = self.memory[i];
+                        // The key that held the ID gives it up; it may take it back later.
+                        for other in self.meta.iter_mut().filter(|o| o.id == Some(m.id)) {
+                            other.id = None;
+                        }
+                        let meta = &mut self.meta[mi];
+                        meta.born_step = meta.born_step.min(m.born_step);
+                        meta.hits += m.hits;
+                        meta.score = meta.score.max(m.score);
+                        m.id
+                    }
+                    None => ids.take(),
+                };
+                self.meta[mi].id = Some(id);
+            }
+            let meta = &self.meta[mi];
+            let id = meta.id.expect("assigned above");
+            reports.push(report(
+                id,
+                &comp.state,
+                existence,
+                meta,
+                steps,
+                detected,
+                self.width_px,
+                self.height_px,
+            ));
+            let remembered = Remembered {
+                id,
+                state: comp.state,
+                unseen_s: 0.0,
+                born_step: meta.born_step,
+                hits: meta.hits,
+                score: meta.score,
+            };
+            match self.memory.iter_mut().find(|m| m.id == id) {
+                Some(m) => *m = remembered,
+                None => self.memory.push(remembered),
+            }
+        }
+        reports.sort_by_key(|r| r.id);
+        // Labels for the other bins: an unreported component overlapping a labelled track.
+        let labelled: Vec<(u64, BoxCxcywh)> = candidates
             .iter()
-            .filter(|comp| {
+            .filter(|(comp, _, _)| {
                 self.meta
                     .iter()
                     .any(|m| m.key == comp.key && m.id.is_some())
             })
-            .map(|comp| (comp.key, pixels(&comp.state, self.width_px, self.height_px)))
+            .map(|(comp, _, _)| (comp.key, pixels(&comp.state, self.width_px, self.height_px)))
             .collect();
-        for bin in new_bins.iter_mut().skip(1) {
+        let first_relabelled = if marginal { 0 } else { 1 };
+        for bin in new_bins.iter_mut().skip(first_relabelled) {
             for k in 0..bin.components.len() {
                 let key = bin.components[k].key;
                 if self.meta.iter().any(|m| m.key == key && m.id.is_some()) {
@@ -1098,6 +1292,12 @@ fn report(
             detected,
         }
     }
+}
+
+/// log(p / (1 − p)), with p kept within [1e-9, 1 − 1e-9].
+fn logit(p: f64) -> f64 {
+    let p = p.clamp(1e-9, 1.0 - 1e-9);
+    (p / (1.0 - p)).ln()
 }
 
 /// (pass, box) of a flat box index.
@@ -1278,6 +1478,134 @@ mod tests {
             assert!(
                 out.iter().flatten().all(|r| r.bbox.to_xywh().x < 800.0),
                 "the false box is never reported"
+            );
+        }
+    }
+
+    fn distinct_ids(out: &[Vec<TrackReport>]) -> Vec<u64> {
+        let mut ids: Vec<u64> = out.iter().flatten().map(|r| r.id).collect();
+        ids.sort();
+        ids.dedup();
+        ids
+    }
+
+    #[test]
+    fn an_object_lost_by_every_particle_gets_its_id_back_within_label_memory() {
+        let frames = occlusion_scene();
+        for config in modes() {
+            // p_S and p_D under which four misses in a row kill the object in every particle.
+            let config = ParticleConfig {
+                survival: 0.9,
+                detection: 0.98,
+                ..config
+            };
+            let forgetful = ParticleConfig {
+                label_memory_s: 0.0,
+                ..config.clone()
+            };
+            let out = run(&forgetful, &frames, 1);
+            assert!(
+                out[12].is_empty(),
+                "{:?}: lost in the gap",
+                config.detection_sets
+            );
+            assert_eq!(
+                distinct_ids(&out).len(),
+                2,
+                "without memory: a new ID after the gap"
+            );
+            let out = run(&config, &frames, 1);
+            assert_eq!(out[15].len(), 1, "tracked again after the gap");
+            assert_eq!(
+                distinct_ids(&out).len(),
+                1,
+                "{:?}: one ID: {out:?}",
+                config.detection_sets
+            );
+            assert!(
+                out[15][0].age_frames > 10,
+                "the age runs on from the first track"
+            );
+            // The memory has a limit: a longer gap gives a new ID.
+            let short = ParticleConfig {
+                label_memory_s: 0.25,
+                ..config.clone()
+            };
+            assert_eq!(distinct_ids(&run(&short, &frames, 1)).len(), 2);
+        }
+    }
+
+    #[test]
+    fn report_min_score_holds_back_tracks_of_improbable_boxes() {
+        // Two steady objects: boxes of logit 4 (p = 0.98) and of logit -1 (p = 0.27).
+        let frames: Vec<Vec<Detection>> = (0..30)
+            .map(|k| {
+                let x = 100.0 + 5.0 * k as f64;
+                vec![
+                    detection(x, 180.0, 80.0, 50.0, 4.0),
+                    detection(x + 500.0, 150.0, 60.0, 40.0, -1.0),
+                ]
+            })
+            .collect();
+        let config = ParticleConfig {
+            weighting: Weighting::Joint,
+            ..ParticleConfig::default()
+        };
+        let out = run(&config, &frames, 3);
+        assert_eq!(
+            out[29].len(),
+            2,
+            "without the gate both are tracked: {:?}",
+            out[29]
+        );
+        let gated = ParticleConfig {
+            report_min_score: Some(0.0),
+            ..config
+        };
+        let out = run(&gated, &frames, 3);
+        assert!(
+            out[5..]
+                .iter()
+                .all(|f| f.len() == 1 && f[0].bbox.cx < 700.0),
+            "{out:?}"
+        );
+    }
+
+    #[test]
+    fn the_marginal_output_reports_objects_the_heaviest_bin_leaves_out() {
+        // Four steady objects whose boxes are real with probability 0.5 and, if real, found
+        // with p_D = 0.98: each exists in about half the weight, so the heaviest cardinality bin
+        // holds only two or three of them.
+        let frames: Vec<Vec<Detection>> = (0..20)
+            .map(|_| {
+                (0..4)
+                    .map(|i| detection(100.0 + 250.0 * i as f64, 150.0, 80.0, 50.0, 0.0))
+                    .collect()
+            })
+            .collect();
+        let map_bin = ParticleConfig {
+            particles: 200,
+            detection: 0.98,
+            report_existence: 0.4,
+            report_detected_share: 0.3,
+            label_memory_s: 0.0,
+            ..ParticleConfig::default()
+        };
+        let marginal = ParticleConfig {
+            output: OutputFrame::Marginal,
+            ..map_bin.clone()
+        };
+        let mean = |out: &[Vec<TrackReport>]| {
+            out[5..].iter().map(|f| f.len()).sum::<usize>() as f64 / 15.0
+        };
+        for seed in 1..4 {
+            let (a, b) = (run(&map_bin, &frames, seed), run(&marginal, &frames, seed));
+            assert!(mean(&a) < 3.5, "heaviest bin: {}", mean(&a));
+            assert!(
+                mean(&b) > mean(&a) + 0.5,
+                "marginal {} vs bin {}",
+                mean(&b),
+                mean(&a)
             );
         }
     }
