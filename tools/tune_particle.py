@@ -51,7 +51,11 @@ SPACE = {
     "score_decay": (0.0, 0.95, "lin"),
     "score_miss": (-5.0, 1.0, "lin"),
 }
-CHOICES = {"weighting": ["joint", "per_set"], "output": ["map_bin", "marginal"]}
+CHOICES = {
+    "weighting": ["joint", "per_set"],
+    "output": ["map_bin", "marginal"],
+    "motion": ["constant_velocity", "perspective"],
+}
 # The tracker's built-in defaults (src/core/particle/tracker.rs), where the search starts.
 DEFAULTS = {
     "survival": 0.99, "detection": 0.9, "clutter_per_frame": 1.0, "birth_per_frame": 0.2,
@@ -163,8 +167,11 @@ def main():
     args = ap.parse_args()
 
     space = dict(SPACE)
+    # The same tracker either way; only how sets are weighted means nothing for threshold sets.
+    choices = dict(CHOICES)
     if args.tracker == "baseline":
         space.update(BASELINE_SPACE)
+        del choices["weighting"]
     rng = random.Random(args.search_seed)
     n_random = args.random if args.random is not None else max(1, args.trials // 3)
     # Only the sequences being tuned on are replayed.
@@ -184,12 +191,11 @@ def main():
         import tomllib
         with open(args.start, "rb") as f:
             data = tomllib.load(f)
-        start = {k: v for k, v in data.get(args.tracker, data).items() if k in space or k in CHOICES}
+        start = {k: v for k, v in data.get(args.tracker, data).items() if k in space or k in choices}
 
     def random_params():
         p = {k: sample(rng, k, s) for k, s in space.items()}
-        if args.tracker == "particle":
-            p.update({k: rng.choice(v) for k, v in CHOICES.items()})
+        p.update({k: rng.choice(v) for k, v in choices.items()})
         return p
 
 
@@ -214,10 +220,9 @@ def main():
                     keys = rng.sample(sorted(space), k=rng.randint(1, 3))
                     for k in keys:
                         parent[k] = perturb(rng, k, space[k], parent[k])
-                    if args.tracker == "particle":
-                        for name, options in CHOICES.items():
-                            if rng.random() < 0.1:
-                                parent[name] = rng.choice(options)
+                    for name, options in choices.items():
+                        if rng.random() < 0.1:
+                            parent[name] = rng.choice(options)
                     batch.append(parent)
             futures = [pool.submit(run_trial, args, p, workdir, index + k) for k, p in enumerate(batch)]
             for p, fut in zip(batch, futures):

@@ -7,6 +7,7 @@
 //! detection_sets = "stochastic"   # or "mc"; "threshold" with `threshold = 0.7`
 //! weighting = "per_set"           # or "joint"
 //! output = "map_bin"              # or "marginal"
+//! motion = "constant_velocity"    # or "perspective"
 //! calibration = "kitti_car_calibration.toml"   # a `tracker calibrate` file, or "sigmoid" / "identity"
 //! frame_interval_s = 0.1
 //! image_width_px = 1242
@@ -36,7 +37,7 @@ use super::calibration::{self as calibration_file, CalibrationFileError};
 use super::{parse_toml, TomlFileError};
 use crate::core::calibration::Calibration;
 use crate::core::particle::tracker::{
-    ConfigError, OutputFrame, ParticleConfig, SetMode, Weighting,
+    ConfigError, Motion, OutputFrame, ParticleConfig, SetMode, Weighting,
 };
 
 /// Which section a tracker reads.
@@ -99,6 +100,7 @@ struct Section {
     threshold: Option<f64>,
     weighting: Option<String>,
     output: Option<String>,
+    motion: Option<String>,
     calibration: Option<String>,
     survival: Option<f64>,
     detection: Option<f64>,
@@ -263,6 +265,16 @@ fn apply(variant: Variant, s: Section, path: &Path) -> Result<ParticleSettings, 
         Some(other) => {
             return Err(value_error(format!(
                 "output must be \"map_bin\" or \"marginal\", got \"{other}\""
+            )))
+        }
+    };
+    t.motion = match s.motion.as_deref() {
+        None => t.motion,
+        Some("constant_velocity") => Motion::ConstantVelocity,
+        Some("perspective") => Motion::Perspective,
+        Some(other) => {
+            return Err(value_error(format!(
+                "motion must be \"constant_velocity\" or \"perspective\", got \"{other}\""
             )))
         }
     };

@@ -62,6 +62,21 @@ impl Axis {
     }
 }
 
+/// How an object's box moves between frames.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Motion {
+    /// Each of `cx, cy, w, h` at constant velocity.
+    #[default]
+    ConstantVelocity,
+    /// Constant velocity in the world, seen through a pinhole camera whose principal point is
+    /// the image centre: the inverse size `1/w` (∝ depth) and the offset from the centre in box
+    /// widths `(cx − ½)/w` (∝ lateral position) move at constant rates. An object coming closer
+    /// grows ever faster and moves away from the centre with its growth, where a constant-velocity
+    /// box lags behind it. Only the means follow this; the covariances propagate as for constant
+    /// velocity, scaled by the growth.
+    Perspective,
+}
+
 /// Axis order of a [`BoxState`] and of [`Measurement::variance`].
 pub const CX: usize = 0;
 pub const CY: usize = 1;
@@ -105,12 +120,42 @@ impl BoxState {
 
     /// Constant-velocity prediction; the acceleration noise of an axis is
     /// `(acceleration_fraction × extent)²` with the extent along it (width for `cx`, `w`).
-    pub fn predict(&mut self, dt_s: f64, acceleration_fraction: [f64; 2], min_size: [f64; 2]) {
+    pub fn predict(
+        &mut self,
+        dt_s: f64,
+        acceleration_fraction: [f64; 2],
+        min_size: [f64; 2],
+        motion: Motion,
+    ) {
+        let before = *self;
         let (w, h) = (self.axes[W].position, self.axes[H].position);
         let extent = [w, h, w, h];
         for (a, axis) in self.axes.iter_mut().enumerate() {
             let sigma = acceleration_fraction[a / 2] * extent[a];
             axis.predict(dt_s, sigma * sigma);
+        }
+        if motion == Motion::Perspective {
+            for (centre, size) in [(CX, W), (CY, H)] {
+                let (s, ds) = (before.axes[size].position, before.axes[size].rate);
+                // 1/size moves at a constant rate: size grows by k = 1 / (1 − (ds/s)·dt), at
+                // most doubling in one step.
+                let k = 1.0 / (1.0 - ds / s * dt_s).max(0.5);
+                let (new_s, new_ds) = (s * k, ds * k * k);
+                let offset = before.axes[centre].position - 0.5;
+                let u = offset / s;
+                let du = (before.axes[centre].rate - offset * ds / s) / s;
+                let new_u = u + du * dt_s;
+                self.axes[size].position = new_s;
+                self.axes[size].rate = new_ds;
+                self.axes[centre].position = 0.5 + new_u * new_s;
+                self.axes[centre].rate = du * new_s + new_u * new_ds;
+                for a in [centre, size] {
+                    let axis = &mut self.axes[a];
+                    axis.pp *= k * k;
+                    axis.pv *= k * k * k;
+                    axis.vv *= k * k * k * k;
+                }
+            }
         }
         self.axes[W].position = self.axes[W].position.max(min_size[0]);
         self.axes[H].position = self.axes[H].position.max(min_size[1]);
@@ -232,6 +277,68 @@ mod tests {
         assert!((a.pp - (0.01 + 0.0004 + 0.001 / 3.0)).abs() < 1e-12);
         assert!((a.pv - (0.004 + 0.005)).abs() < 1e-12);
         assert!((a.vv - 0.14).abs() < 1e-12);
+    }
+
+    /// The normalised box (and its time derivative) of a car at constant world velocity seen
+    /// by a pinhole camera with its principal point at the image centre.
+    fn pinhole(t: f64) -> ([f64; 4], [f64; 4]) {
+        let (fx, fy) = (0.6, 1.9); // focal lengths in image widths and heights
+        let (x, y, z) = (-2.0 + 0.5 * t, 1.6, 20.0 - 9.0 * t); // metres, 9 m/s closer
+        let (dx, dz) = (0.5, -9.0);
+        let (wm, hm) = (1.8, 1.5);
+        let b = [0.5 + fx * x / z, 0.5 + fy * y / z, fx * wm / z, fy * hm / z];
+        let d = [
+            fx * (dx * z - x * dz) / (z * z),
+            -fy * y * dz / (z * z),
+            -fx * wm * dz / (z * z),
+            -fy * hm * dz / (z * z),
+        ];
+        (b, d)
+    }
+
+    #[test]
+    fn perspective_motion_follows_a_car_that_comes_closer_and_constant_velocity_lags() {
+        let (b, d) = pinhole(1.0);
+        let mut state = BoxState {
+            axes: [Axis::ZERO; 4],
+        };
+        for a in 0..4 {
+            state.axes[a] = axis(b[a], d[a]);
+        }
+        let (mut cv, mut perspective) = (state, state);
+        for _ in 0..5 {
+            cv.predict(0.1, [1.0; 2], [1e-3; 2], Motion::ConstantVelocity);
+            perspective.predict(0.1, [1.0; 2], [1e-3; 2], Motion::Perspective);
+        }
+        let (truth, rates) = pinhole(1.5);
+        for a in 0..4 {
+            let p = perspective.axes[a];
+            assert!(
+                (p.position - truth[a]).abs() < 1e-9,
+                "axis {a}: {} vs {}",
+                p.position,
+                truth[a]
+            );
+            assert!((p.rate - rates[a]).abs() < 1e-9, "axis {a} rate");
+        }
+        // Half a second at 9 m/s from 11 m: the box grows from 0.098 to 0.166 image widths, and
+        // constant velocity predicts 0.139.
+        let w_error = (cv.axes[W].position - truth[W]).abs();
+        assert!(
+            w_error > 0.15 * truth[W],
+            "constant velocity is {w_error} off"
+        );
+        // With no growth, the two are the same.
+        let mut still = state;
+        still.axes[W].rate = 0.0;
+        still.axes[H].rate = 0.0;
+        let (mut a, mut b) = (still, still);
+        a.predict(0.1, [1.0; 2], [1e-3; 2], Motion::ConstantVelocity);
+        b.predict(0.1, [1.0; 2], [1e-3; 2], Motion::Perspective);
+        for i in 0..4 {
+            assert!((a.axes[i].position - b.axes[i].position).abs() < 1e-15);
+            assert!((a.axes[i].pp - b.axes[i].pp).abs() < 1e-15);
+        }
     }
 
     #[test]

@@ -45,6 +45,7 @@ use std::fmt;
 use thiserror::Error;
 
 use super::clusters::{ClusterSolver, Mask, PairTable, MAX_MEMBERS, NONE};
+pub use super::motion::Motion;
 use super::motion::{BoxState, Measurement, Moments, CX, CY, H, W};
 use crate::core::association::log_add;
 use crate::core::calibration::Calibration;
@@ -88,6 +89,7 @@ pub struct ParticleConfig {
     pub detection_sets: SetMode,
     pub weighting: Weighting,
     pub output: OutputFrame,
+    pub motion: Motion,
     /// Raw detector score → P(box is real).
     pub calibration: Calibration,
     /// p_S, per frame.
@@ -149,6 +151,7 @@ impl Default for ParticleConfig {
             detection_sets: SetMode::Stochastic,
             weighting: Weighting::PerSet,
             output: OutputFrame::MapBin,
+            motion: Motion::ConstantVelocity,
             calibration: Calibration::Sigmoid,
             survival: 0.99,
             detection: 0.9,
@@ -686,7 +689,7 @@ impl ParticleTracker {
         let accel = [c.acceleration_std_position, c.acceleration_std_size];
         let min_size = [1.0 / self.width_px, 1.0 / self.height_px];
         for m in &mut self.memory {
-            m.state.predict(dt_s, accel, min_size);
+            m.state.predict(dt_s, accel, min_size, c.motion);
             m.unseen_s += dt_s;
         }
         self.memory.retain(|m| m.unseen_s <= c.label_memory_s);
@@ -695,7 +698,7 @@ impl ParticleTracker {
             let mut alive: Mask = 0;
             for (k, comp) in bin.components.iter().take(MAX_MEMBERS).enumerate() {
                 let mut state = comp.state;
-                state.predict(dt_s, accel, min_size);
+                state.predict(dt_s, accel, min_size, c.motion);
                 let (cx, cy) = (state.axes[CX].position, state.axes[CY].position);
                 let (w, h) = (state.axes[W].position, state.axes[H].position);
                 let inside = cx + w / 2.0 > 0.0
