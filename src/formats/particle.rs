@@ -248,36 +248,52 @@ fn apply(variant: Variant, s: Section, path: &Path) -> Result<ParticleSettings, 
             "threshold applies only to detection_sets = \"threshold\"".into(),
         ));
     }
-    t.weighting = match s.weighting.as_deref() {
-        None => t.weighting,
-        Some("joint") => Weighting::Joint,
-        Some("per_set") => Weighting::PerSet,
-        Some(other) => {
-            return Err(value_error(format!(
-                "weighting must be \"joint\" or \"per_set\", got \"{other}\""
-            )))
-        }
-    };
-    t.output = match s.output.as_deref() {
-        None => t.output,
-        Some("map_bin") => OutputFrame::MapBin,
-        Some("marginal") => OutputFrame::Marginal,
-        Some(other) => {
-            return Err(value_error(format!(
-                "output must be \"map_bin\" or \"marginal\", got \"{other}\""
-            )))
-        }
-    };
-    t.motion = match s.motion.as_deref() {
-        None => t.motion,
-        Some("constant_velocity") => Motion::ConstantVelocity,
-        Some("perspective") => Motion::Perspective,
-        Some(other) => {
-            return Err(value_error(format!(
-                "motion must be \"constant_velocity\" or \"perspective\", got \"{other}\""
-            )))
-        }
-    };
+    // A key that names one of a few choices: `None` keeps the default.
+    fn choose<T: Copy>(
+        key: &str,
+        given: Option<&str>,
+        default: T,
+        options: &[(&str, T)],
+    ) -> Result<T, String> {
+        let Some(given) = given else {
+            return Ok(default);
+        };
+        options
+            .iter()
+            .find(|(name, _)| *name == given)
+            .map(|&(_, value)| value)
+            .ok_or_else(|| {
+                let names: Vec<String> = options.iter().map(|(n, _)| format!("\"{n}\"")).collect();
+                format!("{key} must be {}, got \"{given}\"", names.join(" or "))
+            })
+    }
+    t.weighting = choose(
+        "weighting",
+        s.weighting.as_deref(),
+        t.weighting,
+        &[("joint", Weighting::Joint), ("per_set", Weighting::PerSet)],
+    )
+    .map_err(value_error)?;
+    t.output = choose(
+        "output",
+        s.output.as_deref(),
+        t.output,
+        &[
+            ("map_bin", OutputFrame::MapBin),
+            ("marginal", OutputFrame::Marginal),
+        ],
+    )
+    .map_err(value_error)?;
+    t.motion = choose(
+        "motion",
+        s.motion.as_deref(),
+        t.motion,
+        &[
+            ("constant_velocity", Motion::ConstantVelocity),
+            ("perspective", Motion::Perspective),
+        ],
+    )
+    .map_err(value_error)?;
     if let Some(c) = s.calibration.as_deref() {
         t.calibration = match c {
             "sigmoid" => Calibration::Sigmoid,
@@ -495,6 +511,13 @@ mod tests {
             ),
             ("[particle]\nthreshold = 0.5\n", "threshold applies only"),
             ("[particle]\nweighting = \"best\"\n", "weighting must be"),
+            (
+                "[particle]\noutput = \"all\"\n",
+                "output must be \"map_bin\" or \"marginal\"",
+            ),
+            ("[baseline]\nmotion = \"fast\"\n", "motion must be"),
+            ("[particle]\nlabel_memory_iou = 0\n", "label_memory_iou"),
+            ("[particle]\nscore_decay = 1\n", "score_decay"),
             (
                 "[particle]\nimage_width_px = 0\n",
                 "image_width_px must be positive",
