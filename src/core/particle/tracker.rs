@@ -431,6 +431,17 @@ struct Scratch {
     key_detected_total: Vec<f64>,
     key_logit_total: Vec<f64>,
     reports: Vec<TrackReport>,
+    // Output stage (kept across frames so that it does not allocate in steady state).
+    order: Vec<usize>,
+    kept: Vec<usize>,
+    members: Vec<usize>,
+    winner_detected: Vec<(u64, f64, f64)>,
+    candidates: Vec<(Component, f64, f64)>,
+    pending: Vec<(usize, usize, f64, bool)>,
+    labelled: Vec<(u64, BoxCxcywh)>,
+    /// Bins of the frame before last, whose component lists are reused.
+    spare_bins: Vec<Bin>,
+    spare_lists: Vec<Vec<Component>>,
 }
 
 /// One class's particle filter.
@@ -945,23 +956,35 @@ impl ParticleTracker {
         s.key_logit_total.resize(key_count, 0.0);
 
         // Which slots survive: heaviest first, at most max_bins, above the floor.
-        let mut order: Vec<usize> = (0..slots).collect();
+        let mut order = std::mem::take(&mut s.order);
+        order.clear();
+        order.extend(0..slots);
         order.sort_by(|&a, &b| {
             s.slot_weight[b]
                 .total_cmp(&s.slot_weight[a])
                 .then(s.slot_cardinality[a].cmp(&s.slot_cardinality[b]))
         });
         let winner = order[0];
-        let kept: Vec<usize> = order
-            .iter()
-            .copied()
-            .take(c.max_bins)
-            .filter(|&slot| slot == winner || s.slot_weight[slot] >= c.min_bin_weight)
-            .collect();
+        let mut kept = std::mem::take(&mut s.kept);
+        kept.clear();
+        kept.extend(
+            order
+                .iter()
+                .copied()
+                .take(c.max_bins)
+                .filter(|&slot| slot == winner || s.slot_weight[slot] >= c.min_bin_weight),
+        );
+        s.order = order;
 
-        let mut new_bins: Vec<Bin> = Vec::with_capacity(kept.len());
+        let mut new_bins = std::mem::take(&mut s.spare_bins);
+        let mut spare_lists = std::mem::take(&mut s.spare_lists);
+        for bin in new_bins.drain(..) {
+            spare_lists.push(bin.components);
+        }
         // (key, detected share, mean logit of the associated boxes' probabilities).
-        let mut winner_detected: Vec<(u64, f64, f64)> = Vec::new();
+        let mut winner_detected = std::mem::take(&mut s.winner_detected);
+        winner_detected.clear();
+        let mut members = std::mem::take(&mut s.members);
         for &slot in &kept {
             s.key_moments.clear();
             s.key_moments.resize(key_count, Moments::default());
@@ -1005,9 +1028,8 @@ impl ParticleTracker {
                 }
             }
             let card = s.slot_cardinality[slot] as usize;
-            let mut members: Vec<usize> = (0..key_count)
-                .filter(|&k| s.key_moments[k].weight > 0.0)
-                .collect();
+            members.clear();
+            members.extend((0..key_count).filter(|&k| s.key_moments[k].weight > 0.0));
             members.sort_by(|&a, &b| {
                 s.key_moments[b]
                     .weight
@@ -1015,7 +1037,8 @@ impl ParticleTracker {
                     .then(s.keys[a].cmp(&s.keys[b]))
             });
             members.truncate(card);
-            let mut components = Vec::with_capacity(members.len());
+            let mut components = spare_lists.pop().unwrap_or_default();
+            components.clear();
             for &k in &members {
                 if let Some(state) = s.key_moments[k].gaussian() {
                     components.push(Component {
@@ -1076,7 +1099,11 @@ impl ParticleTracker {
         let mut reports = std::mem::take(&mut s.reports);
         reports.clear();
         // The output frame's candidates: (component, detected share, mean logit of its boxes).
-        let mut candidates: Vec<(Component, f64, f64)> = Vec::new();
+        s.members = members;
+        s.kept = kept;
+        s.spare_lists = spare_lists;
+        let mut candidates = std::mem::take(&mut s.candidates);
+        candidates.clear();
         match c.output {
             OutputFrame::MapBin => {
                 for comp in &new_bins[0].components {
@@ -1106,7 +1133,8 @@ impl ParticleTracker {
         }
         // Tracks that already have an ID are reported first, so that a new track can take over
         // the ID of a remembered one that is not reported this frame.
-        let mut pending: Vec<(usize, usize, f64, bool)> = Vec::new();
+        let mut pending = std::mem::take(&mut s.pending);
+        pending.clear();
         for (ci, &(comp, detected_share, mean_logit)) in candidates.iter().enumerate() {
             let detected = detected_share >= c.report_detected_share;
             let mi = match self.meta.iter().position(|m| m.key == comp.key) {
@@ -1146,7 +1174,7 @@ impl ParticleTracker {
             }
         }
         pending.sort_by_key(|&(_, mi, _, _)| self.meta[mi].id.is_none());
-        for (ci, mi, existence, detected) in pending {
+        for &(ci, mi, existence, detected) in &pending {
             let comp = &candidates[ci].0;
             if self.meta[mi].id.is_none() {
                 let own = pixels(&comp.state, self.width_px, self.height_px)
@@ -1207,15 +1235,18 @@ impl ParticleTracker {
         }
         reports.sort_by_key(|r| r.id);
         // Labels for the other bins: an unreported component overlapping a labelled track.
-        let labelled: Vec<(u64, BoxCxcywh)> = candidates
-            .iter()
-            .filter(|(comp, _, _)| {
-                self.meta
-                    .iter()
-                    .any(|m| m.key == comp.key && m.id.is_some())
-            })
-            .map(|(comp, _, _)| (comp.key, pixels(&comp.state, self.width_px, self.height_px)))
-            .collect();
+        let mut labelled = std::mem::take(&mut s.labelled);
+        labelled.clear();
+        labelled.extend(
+            candidates
+                .iter()
+                .filter(|(comp, _, _)| {
+                    self.meta
+                        .iter()
+                        .any(|m| m.key == comp.key && m.id.is_some())
+                })
+                .map(|(comp, _, _)| (comp.key, pixels(&comp.state, self.width_px, self.height_px))),
+        );
         let first_relabelled = if marginal { 0 } else { 1 };
         for bin in new_bins.iter_mut().skip(first_relabelled) {
             for k in 0..bin.components.len() {
@@ -1247,7 +1278,11 @@ impl ParticleTracker {
         for b in &mut new_bins {
             b.weight /= total;
         }
-        self.bins = new_bins;
+        s.spare_bins = std::mem::replace(&mut self.bins, new_bins);
+        s.winner_detected = winner_detected;
+        s.candidates = candidates;
+        s.pending = pending;
+        s.labelled = labelled;
         self.next_key += group_count;
         self.steps += 1;
         s.reports = reports;
