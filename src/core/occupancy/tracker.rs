@@ -373,14 +373,16 @@ impl OccupancyTracker {
         // shares it: objects that touch or occlude each other form one cluster, and each of
         // their tracks then explains its own part of it (the other part is far from its box and
         // scores as "no object", at no cost). Shared clusters do not guide the proposal.
-        let mut shared = vec![false; self.tracks.len()];
         for &(_, t, c) in &candidates {
             if cluster_of[t].is_none() {
                 cluster_of[t] = Some(c);
-                shared[t] = true;
             }
         }
 
+        let mut users = vec![0usize; clusters.len()];
+        for c in cluster_of.iter().flatten() {
+            users[*c] += 1;
+        }
         let predicted: Vec<PixelBox> = self
             .tracks
             .iter()
@@ -397,17 +399,13 @@ impl OccupancyTracker {
                     .filter(|&(o, _)| o != t)
                     .map(|(_, b)| *b),
             );
-            // The cluster guides the proposal only when it looks like the predicted object (not
-            // two objects merged, not a sliver of one).
-            let predicted = [track.mean[0], track.mean[1], track.mean[2], track.mean[3]];
+            // The cluster guides the proposal when this track is the only one explaining it:
+            // the part of the cluster's box within reach of the prediction (so that a neighbour
+            // that joined the cluster far from the prediction does not pull the box over it,
+            // while an object that shrank, grew or left a merged track's other half is found).
             let guide = cluster_of[t]
-                .filter(|_| !shared[t])
-                .map(|c| cluster_box(&clusters[c]))
-                .filter(|g| {
-                    let ratio = |a: f64, b: f64| (a / b.max(1.0)).max(b / a.max(1.0));
-                    ratio(g[2], predicted[2]) < GUIDE_MAX_SIZE_RATIO
-                        && ratio(g[3], predicted[3]) < GUIDE_MAX_SIZE_RATIO
-                });
+                .filter(|&c| users[c] == 1)
+                .and_then(|c| guide_box(&clusters[c], track));
             let l = draw_particles(&self.config, track, guide, &self.normal, rng, &mut scratch);
             let region = match cluster_of[t] {
                 Some(c) => cluster_measurement(
@@ -772,29 +770,20 @@ fn absence_measurement(
     }
 }
 
-/// Particle update of one track.
-///
-/// The likelihood depends on the box (cx, cy, w, h) only, so particles are drawn in box space
-/// from the predicted box marginal, and the posterior of the rates follows from the prior's
-/// Gaussian conditional p(rates | box), which the pixels do not change: with the weighted
-/// particles' box mean m and covariance S, and K = P_xb P_bb⁻¹,
-/// mean = x̂ + K (m − b̂), cov = P − K P_bx + K S Kᵀ. (Refitting all eight dimensions to the
-/// particles directly would read the rates off the one or two particles a sharp likelihood
-/// keeps, which is noise.)
-/// A cluster's bounding box as (cx, cy, w, h).
-fn cluster_box(c: &Cluster) -> [f64; 4] {
-    let (x1, y1, x2, y2) = (
-        f64::from(c.x1),
-        f64::from(c.y1),
-        f64::from(c.x2),
-        f64::from(c.y2),
-    );
-    [(x1 + x2) / 2.0, (y1 + y2) / 2.0, x2 - x1, y2 - y1]
+/// The guide of a track's proposal: its cluster's bounding box, cut to the reach of the
+/// prediction (the predicted box grown by [`REACH_SIGMAS`] standard deviations of its edges),
+/// as (cx, cy, w, h); None when they do not meet.
+fn guide_box(c: &Cluster, track: &Track) -> Option<[f64; 4]> {
+    let sd = |i: usize| track.cov[i][i].sqrt();
+    let (px1, py1, px2, py2) = corners(&track.mean);
+    let reach_x = REACH_SIGMAS * (sd(0) + sd(2) / 2.0);
+    let reach_y = REACH_SIGMAS * (sd(1) + sd(3) / 2.0);
+    let x1 = f64::from(c.x1).max(px1 - reach_x);
+    let y1 = f64::from(c.y1).max(py1 - reach_y);
+    let x2 = f64::from(c.x2).min(px2 + reach_x);
+    let y2 = f64::from(c.y2).min(py2 + reach_y);
+    (x2 - x1 >= 1.0 && y2 - y1 >= 1.0).then(|| [(x1 + x2) / 2.0, (y1 + y2) / 2.0, x2 - x1, y2 - y1])
 }
-
-/// A cluster whose box is wider or taller than the prediction by more than this factor (or
-/// narrower by its inverse) does not guide the proposal.
-const GUIDE_MAX_SIZE_RATIO: f64 = 1.25;
 
 /// Spread of the cluster-guided half of the proposal, relative to the box's width (for the
 /// centre's x and the width) or height (centre's y, height), plus 1 px.
@@ -833,6 +822,16 @@ fn lower_times(out: &mut [f64; 4], mean: &[f64; 4], l: &[[f64; 4]; 4], z: &[f64;
         out[i] = v;
     }
 }
+
+// Particle update of one track.
+//
+// The likelihood depends on the box (cx, cy, w, h) only, so particles are drawn in box space
+// from the predicted box marginal, and the posterior of the rates follows from the prior's
+// Gaussian conditional p(rates | box), which the pixels do not change: with the weighted
+// particles' box mean m and covariance S, and K = P_xb P_bb⁻¹,
+// mean = x̂ + K (m − b̂), cov = P − K P_bx + K S Kᵀ. (Refitting all eight dimensions to the
+// particles directly would read the rates off the one or two particles a sharp likelihood
+// keeps, which is noise.)
 
 /// First half of the particle update: draws the box hypotheses into `scratch` (`particles`,
 /// their snapped `boxes`, and in `gains` log prior − log proposal) and returns the Cholesky
