@@ -785,6 +785,18 @@ fn guide_box(c: &Cluster, track: &Track) -> Option<[f64; 4]> {
     (x2 - x1 >= 1.0 && y2 - y1 >= 1.0).then(|| [(x1 + x2) / 2.0, (y1 + y2) / 2.0, x2 - x1, y2 - y1])
 }
 
+/// The motion prior is heavy-tailed: with probability ε a box does not
+/// follow the constant-velocity model but lands anywhere within about [`JUMP_SPREAD`] of its
+/// size around the prediction (a track that spanned two objects that parted, an object whose
+/// visible part changed faster than the model expects). Only guided particles reach there;
+/// unguided ones lie near the prediction, where the jump's density is negligible. The refit
+/// stays the Gaussian one (treating a jump as a restart of the rates made tracks worse).
+/// ε = 0.02: ln(ε / (1 − ε)) and ln(1 − ε).
+const JUMP_LOG_ODDS: f64 = -3.891_820_298_110_627;
+const JUMP_LN_STAY: f64 = -0.020_202_707_317_519_466;
+/// Standard deviation of the jump component, as a share of the box's width or height.
+const JUMP_SPREAD: f64 = 0.5;
+
 /// Spread of the cluster-guided half of the proposal, relative to the box's width (for the
 /// centre's x and the width) or height (centre's y, height), plus 1 px.
 const GUIDE_SPREAD: f64 = 0.05;
@@ -872,6 +884,19 @@ fn draw_particles(
     scratch.particles.clear();
     scratch.gains.clear();
     scratch.boxes.clear();
+    // The jump component of the prior: centred on the prediction, each edge free to move by
+    // about JUMP_SPREAD of the box's size.
+    let jump_sd = {
+        let (w, h) = (track.mean[2].abs(), track.mean[3].abs());
+        let sizes = [w, h, w, h];
+        let mut sd = [0.0; 4];
+        for i in 0..4 {
+            sd[i] = (p_bb[i][i] + (JUMP_SPREAD * sizes[i]).powi(2)).sqrt();
+        }
+        sd
+    };
+    let jump_inv_sd = jump_sd.map(|v| 1.0 / v);
+    let log_det_jump: f64 = jump_sd.iter().map(|v| v.ln()).sum();
     for k in 0..n {
         let z = [
             zig.sample(rng),
@@ -884,7 +909,9 @@ fn draw_particles(
         // log prior − log proposal, with the proposal the even mixture of prior and guide.
         // The density of the component a particle was drawn from is −|z|²/2 − log det; the
         // other is a triangular (prior) or diagonal (guide) solve.
-        let mut log_ratio = 0.0;
+        // Unguided: every particle is near the prediction, where the jump's density is
+        // negligible, and the prior is (1 − ε) times the proposal.
+        let mut log_ratio = JUMP_LN_STAY;
         match (guide, guide_sd, guide_inv_sd) {
             (Some(g), Some(sd), Some(inv)) => {
                 let (log_prior, log_guide);
@@ -904,9 +931,23 @@ fn draw_particles(
                     }
                     log_guide = -0.5 * q - log_det_guide;
                 }
-                // log_prior − log(½ e^log_prior + ½ e^log_guide) = ln 2 − ln(1 + e^δ).
+                // The prior is the mixture (1 − ε) N(prediction) + ε N(jump): with
+                // d = ln ε + log_jump − ln(1 − ε) − log_prior,
+                // log prior = ln(1 − ε) + log_prior + ln(1 + e^d).
+                let mut q = 0.0;
+                for i in 0..4 {
+                    let y = (b4[i] - prior_mean[i]) * jump_inv_sd[i];
+                    q += y * y;
+                }
+                let d = JUMP_LOG_ODDS + (-0.5 * q - log_det_jump) - log_prior;
+                let softplus_d = if d > 0.0 {
+                    d + (-d).exp().ln_1p()
+                } else {
+                    d.exp().ln_1p()
+                };
+                // log(½ e^log_prior + ½ e^log_guide) = log_prior − ln 2 + ln(1 + e^δ).
                 let delta = log_guide - log_prior;
-                log_ratio = std::f64::consts::LN_2
+                log_ratio = JUMP_LN_STAY + softplus_d + std::f64::consts::LN_2
                     - if delta > 0.0 {
                         delta + (-delta).exp().ln_1p()
                     } else {
