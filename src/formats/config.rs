@@ -81,6 +81,7 @@ struct OccupancySection {
     absence_margin_px: Option<u32>,
     min_visible_fraction: Option<f64>,
     min_size_px: Option<f64>,
+    min_residual_side_px: Option<f64>,
 }
 
 /// Occupancy-mode settings: the tracker's parameters and the replay's time step.
@@ -140,6 +141,9 @@ fn apply(section: &OccupancySection) -> (OccupancyConfig, Option<f64>) {
             .min_visible_fraction
             .unwrap_or(d.min_visible_fraction),
         min_size_px: section.min_size_px.unwrap_or(d.min_size_px),
+        min_residual_side_px: section
+            .min_residual_side_px
+            .unwrap_or(d.min_residual_side_px),
     };
     (config, section.frame_interval_s)
 }

@@ -77,6 +77,9 @@ pub struct OccupancyConfig {
     /// A track ends when its box is narrower or lower than this (pixels): what is left is not an
     /// object but a sliver the likelihood squeezed a box into.
     pub min_size_px: f64,
+    /// A part of a taken cluster that no track's box covers starts a track when it has at least
+    /// `min_birth_pixels` and is at least this many pixels across both ways.
+    pub min_residual_side_px: f64,
 }
 
 impl Default for OccupancyConfig {
@@ -94,13 +97,14 @@ impl Default for OccupancyConfig {
             report_existence: 0.5,
             max_log_odds: 20.0,
             acceleration_std_fraction: 0.25,
-            birth_rate_std_px_s: 40.0,
+            birth_rate_std_px_s: 150.0,
             position_floor_px: 1.0,
             rate_floor_px_s: 3.0,
             duplicate_iou: 0.6,
             absence_margin_px: 3,
             min_visible_fraction: 0.3,
             min_size_px: 4.0,
+            min_residual_side_px: 16.0,
         }
     }
 }
@@ -161,6 +165,7 @@ impl OccupancyConfig {
         positive("position_floor_px", self.position_floor_px)?;
         positive("rate_floor_px_s", self.rate_floor_px_s)?;
         positive("min_size_px", self.min_size_px)?;
+        positive("min_residual_side_px", self.min_residual_side_px)?;
         if self.particles > 100_000 {
             return Err(ConfigError::Range {
                 name: "particles",
@@ -296,6 +301,8 @@ struct Scratch {
     /// A measurement region's codes, `NOT_MEMBER` outside the pixel set.
     local_codes: Vec<u16>,
     measurement: Measurement,
+    /// Occupied runs of a taken cluster that no track's box covers.
+    residual: Vec<Run>,
 }
 
 /// The occupancy tracker of one session and class.
@@ -448,6 +455,46 @@ impl OccupancyTracker {
         }
         scratch.measurement = measurement;
 
+        // Births from the part of a taken cluster that no track's updated box explains: an
+        // object that appeared touching a tracked one joined its cluster. Boxes are grown by the
+        // gap a cluster bridges and by their uncertainty; the left-over part must be at least
+        // `min_residual_side_px` across both ways and compact: the slivers a box lagging its
+        // object leaves are thinner or ragged. (Looking for these parts before the updates,
+        // around the predicted boxes, started more tracks on such slivers.)
+        let covering: Vec<PixelBox> = self
+            .tracks
+            .iter()
+            .map(|t| {
+                let grow = |i: usize| f64::from(self.config.gap_px) + t.cov[i][i].sqrt();
+                PixelBox::snap(
+                    t.mean[0],
+                    t.mean[1],
+                    t.mean[2] + 2.0 * (grow(0) + grow(2) / 2.0),
+                    t.mean[3] + 2.0 * (grow(1) + grow(3) / 2.0),
+                )
+            })
+            .collect();
+        let mut residual_births = Vec::new();
+        for (c, cluster) in clusters.iter().enumerate() {
+            if !cluster_taken[c] || cluster.pixels < self.config.min_birth_pixels {
+                continue;
+            }
+            residual_runs(cluster, &covering, &mut scratch.residual);
+            for part in cluster_runs(&scratch.residual, self.config.gap_px) {
+                let side = f64::from((part.x2 - part.x1).min(part.y2 - part.y1));
+                let area = f64::from(part.x2 - part.x1) * f64::from(part.y2 - part.y1);
+                if part.pixels >= self.config.min_birth_pixels
+                    && side >= self.config.min_residual_side_px
+                    && part.pixels as f64 >= RESIDUAL_MIN_FILL * area
+                {
+                    residual_births.push(part);
+                }
+            }
+        }
+        for part in &residual_births {
+            let track = self.birth(part);
+            self.tracks.push(track);
+        }
         for (c, cluster) in clusters.iter().enumerate() {
             if !cluster_taken[c] && cluster.pixels >= self.config.min_birth_pixels {
                 let track = self.birth(cluster);
@@ -611,6 +658,53 @@ fn predict(config: &OccupancyConfig, track: &mut Track, dt: f64) {
     track.cov = fpf;
     let p_exist = config.survival * sigmoid(track.log_odds);
     track.log_odds = logit(p_exist.clamp(1e-300, 1.0 - 1e-16)).max(-config.max_log_odds);
+}
+
+/// A left-over part of a cluster starts a track only if it fills at least this share of its
+/// bounding box: what a box lagging behind its object (or an occluded object's track) leaves
+/// is an L-shaped or ragged strip, an object that joined the cluster is compact.
+const RESIDUAL_MIN_FILL: f64 = 0.6;
+
+/// The runs of `cluster` outside every one of `boxes`, in raster order.
+fn residual_runs(cluster: &Cluster, boxes: &[PixelBox], out: &mut Vec<Run>) {
+    out.clear();
+    let mut cuts: Vec<(i64, i64)> = Vec::new();
+    for run in &cluster.runs {
+        let y = i64::from(run.y);
+        cuts.clear();
+        cuts.extend(
+            boxes
+                .iter()
+                .filter(|b| b.y1 <= y && y < b.y2)
+                .map(|b| (b.x1, b.x2)),
+        );
+        cuts.sort_unstable();
+        let mut x = i64::from(run.x1);
+        let end = i64::from(run.x2);
+        for &(a, b) in &cuts {
+            if a > x {
+                let stop = a.min(end);
+                if stop > x {
+                    out.push(Run {
+                        y: run.y,
+                        x1: x as u32,
+                        x2: stop as u32,
+                    });
+                }
+            }
+            x = x.max(b);
+            if x >= end {
+                break;
+            }
+        }
+        if x < end {
+            out.push(Run {
+                y: run.y,
+                x1: x as u32,
+                x2: end as u32,
+            });
+        }
+    }
 }
 
 /// The smallest box holding every one of `boxes` (None for none).
@@ -1188,6 +1282,51 @@ mod tests {
             }
         }
         assert_eq!(ids.len(), 1);
+    }
+
+    #[test]
+    fn an_object_that_appears_touching_a_tracked_one_gets_its_own_track() {
+        // A is tracked alone; then B appears flush against its right side, so the two form one
+        // cluster from B's first frame on. B must get a track of its own (from the part of the
+        // cluster A's box does not explain), and A's track must stay on A. (A's box still
+        // overhangs B: docs/OCCUPANCY.md, known limits.)
+        let mut t = tracker();
+        let mut rng = Rng::seed_from_u64(4);
+        let a = (40.0, 40.0, 80.0, 80.0);
+        for _ in 0..6 {
+            t.step(&scene(&[a], &[]), 0.1, &mut rng);
+        }
+        let a_id = t.step(&scene(&[a], &[]), 0.1, &mut rng).tracks[0].id;
+        let b = (80.0, 45.0, 112.0, 75.0);
+        let inside = |track: &TrackReport, (x1, y1, x2, y2): (f64, f64, f64, f64)| {
+            (x1..x2).contains(&track.cx) && (y1..y2).contains(&track.cy)
+        };
+        for k in 0..6 {
+            let out = t.step(&scene(&[a, b], &[]), 0.1, &mut rng);
+            if k == 0 {
+                continue;
+            }
+            assert_eq!(out.tracks.len(), 2, "frame {k}: {:?}", out.tracks);
+            let track_a = out
+                .tracks
+                .iter()
+                .find(|x| x.id == a_id)
+                .expect("A keeps its id");
+            let track_b = out.tracks.iter().find(|x| x.id != a_id).unwrap();
+            assert!(inside(track_a, a), "frame {k}: A {track_a:?}");
+            assert!(inside(track_b, b), "frame {k}: B {track_b:?}");
+            let (bx1, by1, bx2, by2) = b;
+            let b_iou = box_iou(
+                (
+                    track_b.cx - track_b.w / 2.0,
+                    track_b.cy - track_b.h / 2.0,
+                    track_b.cx + track_b.w / 2.0,
+                    track_b.cy + track_b.h / 2.0,
+                ),
+                (bx1, by1, bx2, by2),
+            );
+            assert!(b_iou > 0.4, "frame {k}: B IoU {b_iou}");
+        }
     }
 
     #[test]
