@@ -632,7 +632,8 @@ fn fill_dispatch(
 /// columns; `acc` is copied into the table at the kept rows. Pixel rows and columns beyond the
 /// last kept coordinate are never read.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
+// The store into the table row is fused with the addition (one pass, not a copy after it).
+#[allow(clippy::too_many_arguments, clippy::manual_memcpy)]
 fn fill_fixed<const L: usize>(
     sat: &mut [f64],
     acc: &mut [f64],
@@ -654,11 +655,15 @@ fn fill_fixed<const L: usize>(
     // cancel from every rectangle sum read (all its corners lie at or beyond them): the sums
     // start there, with exactly the same rectangle sums and fewer additions.
     let mut next_row = rows.a1;
-    for (y0, y1, at) in rows.spans() {
+    for (y0, y1, row_at) in rows.spans() {
         // Table rows y0..=y1: row Y sums the pixel rows above it.
         for y in y0..=y1 {
-            // Bring the column sums to table row y.
+            let out = &mut sat[(row_at + y - y0) * stride..(row_at + y - y0 + 1) * stride];
+            // Bring the column sums to table row y. The last pixel row's pass also stores the
+            // sums into the table row (the same values a copy of `acc` would give).
+            let mut stored = false;
             while next_row < y {
+                let last = next_row + 1 == y;
                 let row_codes = &codes[next_row * width..(next_row + 1) * width];
                 let mut running = [0.0f64; L];
                 let mut x = cols.a1;
@@ -669,25 +674,46 @@ fn fill_fixed<const L: usize>(
                             running[k] += t[k];
                         }
                     }
-                    let cells = acc[at * L..(at + b - a + 1) * L].chunks_exact_mut(L);
-                    for (i, cell) in cells.enumerate() {
-                        let cell: &mut [f64; L] = cell.try_into().unwrap();
-                        for k in 0..L {
-                            cell[k] += running[k];
-                        }
-                        if a + i < b {
-                            let t = term(row_codes[a + i]);
+                    let span = at * L..(at + b - a + 1) * L;
+                    let cells = acc[span.clone()].chunks_exact_mut(L);
+                    if last {
+                        let outs = out[span].chunks_exact_mut(L);
+                        for (i, (cell, o)) in cells.zip(outs).enumerate() {
+                            let cell: &mut [f64; L] = cell.try_into().unwrap();
+                            let o: &mut [f64; L] = o.try_into().unwrap();
                             for k in 0..L {
-                                running[k] += t[k];
+                                cell[k] += running[k];
+                                o[k] = cell[k];
+                            }
+                            if a + i < b {
+                                let t = term(row_codes[a + i]);
+                                for k in 0..L {
+                                    running[k] += t[k];
+                                }
+                            }
+                        }
+                    } else {
+                        for (i, cell) in cells.enumerate() {
+                            let cell: &mut [f64; L] = cell.try_into().unwrap();
+                            for k in 0..L {
+                                cell[k] += running[k];
+                            }
+                            if a + i < b {
+                                let t = term(row_codes[a + i]);
+                                for k in 0..L {
+                                    running[k] += t[k];
+                                }
                             }
                         }
                     }
                     x = b;
                 }
                 next_row += 1;
+                stored = last;
             }
-            let out = &mut sat[(at + y - y0) * stride..(at + y - y0 + 1) * stride];
-            out.copy_from_slice(&acc[..stride]);
+            if !stored {
+                out.copy_from_slice(&acc[..stride]);
+            }
         }
     }
     debug_assert!(next_row <= height);
