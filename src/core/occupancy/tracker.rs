@@ -13,8 +13,10 @@
 //!    to the weighted particles and multiplies its likelihood ratio by the mean weight over the
 //!    no-object likelihood; an unmatched track does the same on the unoccupied pixels around its
 //!    predicted box (evidence of absence) without moving;
-//! 6. unmatched clusters large enough start tracks; tracks whose existence falls below the kill
-//!    level, or that duplicate a more certain track, end.
+//! 6. unmatched clusters large enough start tracks, and so do large, compact parts of matched
+//!    clusters that no track's box explains (an object that appeared touching a tracked one);
+//!    tracks whose existence falls below the kill level, or that duplicate a more certain
+//!    track, end.
 //!
 //! Pixels near p = 0.5 have u ≈ 1 and likelihood ≈ ½ whatever the hypothesis, so they move the
 //! likelihood ratio by almost nothing: an uncertain region neither confirms a new track nor kills
