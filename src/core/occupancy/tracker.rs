@@ -13,8 +13,10 @@
 //!    to the weighted particles and multiplies its likelihood ratio by the mean weight over the
 //!    no-object likelihood; an unmatched track does the same on the unoccupied pixels around its
 //!    predicted box (evidence of absence) without moving;
-//! 6. unmatched clusters large enough start tracks; tracks whose existence falls below the kill
-//!    level, or that duplicate a more certain track, end.
+//! 6. unmatched clusters large enough start tracks, and so do large, compact parts of matched
+//!    clusters that no track's box explains (an object that appeared touching a tracked one);
+//!    tracks whose existence falls below the kill level, or that duplicate a more certain
+//!    track, end.
 //!
 //! Pixels near p = 0.5 have u ≈ 1 and likelihood ≈ ½ whatever the hypothesis, so they move the
 //! likelihood ratio by almost nothing: an uncertain region neither confirms a new track nor kills
@@ -77,6 +79,9 @@ pub struct OccupancyConfig {
     /// A track ends when its box is narrower or lower than this (pixels): what is left is not an
     /// object but a sliver the likelihood squeezed a box into.
     pub min_size_px: f64,
+    /// A part of a taken cluster that no track's box covers starts a track when it has at least
+    /// `min_birth_pixels` and is at least this many pixels across both ways.
+    pub min_residual_side_px: f64,
 }
 
 impl Default for OccupancyConfig {
@@ -94,13 +99,14 @@ impl Default for OccupancyConfig {
             report_existence: 0.5,
             max_log_odds: 20.0,
             acceleration_std_fraction: 0.25,
-            birth_rate_std_px_s: 40.0,
+            birth_rate_std_px_s: 150.0,
             position_floor_px: 1.0,
             rate_floor_px_s: 3.0,
             duplicate_iou: 0.6,
             absence_margin_px: 3,
             min_visible_fraction: 0.3,
             min_size_px: 4.0,
+            min_residual_side_px: 16.0,
         }
     }
 }
@@ -161,6 +167,7 @@ impl OccupancyConfig {
         positive("position_floor_px", self.position_floor_px)?;
         positive("rate_floor_px_s", self.rate_floor_px_s)?;
         positive("min_size_px", self.min_size_px)?;
+        positive("min_residual_side_px", self.min_residual_side_px)?;
         if self.particles > 100_000 {
             return Err(ConfigError::Range {
                 name: "particles",
@@ -296,6 +303,8 @@ struct Scratch {
     /// A measurement region's codes, `NOT_MEMBER` outside the pixel set.
     local_codes: Vec<u16>,
     measurement: Measurement,
+    /// Occupied runs of a taken cluster that no track's box covers.
+    residual: Vec<Run>,
 }
 
 /// The occupancy tracker of one session and class.
@@ -373,14 +382,16 @@ impl OccupancyTracker {
         // shares it: objects that touch or occlude each other form one cluster, and each of
         // their tracks then explains its own part of it (the other part is far from its box and
         // scores as "no object", at no cost). Shared clusters do not guide the proposal.
-        let mut shared = vec![false; self.tracks.len()];
         for &(_, t, c) in &candidates {
             if cluster_of[t].is_none() {
                 cluster_of[t] = Some(c);
-                shared[t] = true;
             }
         }
 
+        let mut users = vec![0usize; clusters.len()];
+        for c in cluster_of.iter().flatten() {
+            users[*c] += 1;
+        }
         let predicted: Vec<PixelBox> = self
             .tracks
             .iter()
@@ -397,17 +408,13 @@ impl OccupancyTracker {
                     .filter(|&(o, _)| o != t)
                     .map(|(_, b)| *b),
             );
-            // The cluster guides the proposal only when it looks like the predicted object (not
-            // two objects merged, not a sliver of one).
-            let predicted = [track.mean[0], track.mean[1], track.mean[2], track.mean[3]];
+            // The cluster guides the proposal when this track is the only one explaining it:
+            // the part of the cluster's box within reach of the prediction (so that a neighbour
+            // that joined the cluster far from the prediction does not pull the box over it,
+            // while an object that shrank, grew or left a merged track's other half is found).
             let guide = cluster_of[t]
-                .filter(|_| !shared[t])
-                .map(|c| cluster_box(&clusters[c]))
-                .filter(|g| {
-                    let ratio = |a: f64, b: f64| (a / b.max(1.0)).max(b / a.max(1.0));
-                    ratio(g[2], predicted[2]) < GUIDE_MAX_SIZE_RATIO
-                        && ratio(g[3], predicted[3]) < GUIDE_MAX_SIZE_RATIO
-                });
+                .filter(|&c| users[c] == 1)
+                .and_then(|c| guide_box(&clusters[c], track));
             let l = draw_particles(&self.config, track, guide, &self.normal, rng, &mut scratch);
             let region = match cluster_of[t] {
                 Some(c) => cluster_measurement(
@@ -450,6 +457,46 @@ impl OccupancyTracker {
         }
         scratch.measurement = measurement;
 
+        // Births from the part of a taken cluster that no track's updated box explains: an
+        // object that appeared touching a tracked one joined its cluster. Boxes are grown by the
+        // gap a cluster bridges and by their uncertainty; the left-over part must be at least
+        // `min_residual_side_px` across both ways and compact: the slivers a box lagging its
+        // object leaves are thinner or ragged. (Looking for these parts before the updates,
+        // around the predicted boxes, started more tracks on such slivers.)
+        let covering: Vec<PixelBox> = self
+            .tracks
+            .iter()
+            .map(|t| {
+                let grow = |i: usize| f64::from(self.config.gap_px) + t.cov[i][i].sqrt();
+                PixelBox::snap(
+                    t.mean[0],
+                    t.mean[1],
+                    t.mean[2] + 2.0 * (grow(0) + grow(2) / 2.0),
+                    t.mean[3] + 2.0 * (grow(1) + grow(3) / 2.0),
+                )
+            })
+            .collect();
+        let mut residual_births = Vec::new();
+        for (c, cluster) in clusters.iter().enumerate() {
+            if !cluster_taken[c] || cluster.pixels < self.config.min_birth_pixels {
+                continue;
+            }
+            residual_runs(cluster, &covering, &mut scratch.residual);
+            for part in cluster_runs(&scratch.residual, self.config.gap_px) {
+                let side = f64::from((part.x2 - part.x1).min(part.y2 - part.y1));
+                let area = f64::from(part.x2 - part.x1) * f64::from(part.y2 - part.y1);
+                if part.pixels >= self.config.min_birth_pixels
+                    && side >= self.config.min_residual_side_px
+                    && part.pixels as f64 >= RESIDUAL_MIN_FILL * area
+                {
+                    residual_births.push(part);
+                }
+            }
+        }
+        for part in &residual_births {
+            let track = self.birth(part);
+            self.tracks.push(track);
+        }
         for (c, cluster) in clusters.iter().enumerate() {
             if !cluster_taken[c] && cluster.pixels >= self.config.min_birth_pixels {
                 let track = self.birth(cluster);
@@ -615,6 +662,53 @@ fn predict(config: &OccupancyConfig, track: &mut Track, dt: f64) {
     track.log_odds = logit(p_exist.clamp(1e-300, 1.0 - 1e-16)).max(-config.max_log_odds);
 }
 
+/// A left-over part of a cluster starts a track only if it fills at least this share of its
+/// bounding box: what a box lagging behind its object (or an occluded object's track) leaves
+/// is an L-shaped or ragged strip, an object that joined the cluster is compact.
+const RESIDUAL_MIN_FILL: f64 = 0.6;
+
+/// The runs of `cluster` outside every one of `boxes`, in raster order.
+fn residual_runs(cluster: &Cluster, boxes: &[PixelBox], out: &mut Vec<Run>) {
+    out.clear();
+    let mut cuts: Vec<(i64, i64)> = Vec::new();
+    for run in &cluster.runs {
+        let y = i64::from(run.y);
+        cuts.clear();
+        cuts.extend(
+            boxes
+                .iter()
+                .filter(|b| b.y1 <= y && y < b.y2)
+                .map(|b| (b.x1, b.x2)),
+        );
+        cuts.sort_unstable();
+        let mut x = i64::from(run.x1);
+        let end = i64::from(run.x2);
+        for &(a, b) in &cuts {
+            if a > x {
+                let stop = a.min(end);
+                if stop > x {
+                    out.push(Run {
+                        y: run.y,
+                        x1: x as u32,
+                        x2: stop as u32,
+                    });
+                }
+            }
+            x = x.max(b);
+            if x >= end {
+                break;
+            }
+        }
+        if x < end {
+            out.push(Run {
+                y: run.y,
+                x1: x as u32,
+                x2: end as u32,
+            });
+        }
+    }
+}
+
 /// The smallest box holding every one of `boxes` (None for none).
 fn particle_extent(boxes: &[PixelBox]) -> Option<PixelBox> {
     let first = *boxes.first()?;
@@ -772,29 +866,32 @@ fn absence_measurement(
     }
 }
 
-/// Particle update of one track.
-///
-/// The likelihood depends on the box (cx, cy, w, h) only, so particles are drawn in box space
-/// from the predicted box marginal, and the posterior of the rates follows from the prior's
-/// Gaussian conditional p(rates | box), which the pixels do not change: with the weighted
-/// particles' box mean m and covariance S, and K = P_xb P_bb⁻¹,
-/// mean = x̂ + K (m − b̂), cov = P − K P_bx + K S Kᵀ. (Refitting all eight dimensions to the
-/// particles directly would read the rates off the one or two particles a sharp likelihood
-/// keeps, which is noise.)
-/// A cluster's bounding box as (cx, cy, w, h).
-fn cluster_box(c: &Cluster) -> [f64; 4] {
-    let (x1, y1, x2, y2) = (
-        f64::from(c.x1),
-        f64::from(c.y1),
-        f64::from(c.x2),
-        f64::from(c.y2),
-    );
-    [(x1 + x2) / 2.0, (y1 + y2) / 2.0, x2 - x1, y2 - y1]
+/// The guide of a track's proposal: its cluster's bounding box, cut to the reach of the
+/// prediction (the predicted box grown by [`REACH_SIGMAS`] standard deviations of its edges),
+/// as (cx, cy, w, h); None when they do not meet.
+fn guide_box(c: &Cluster, track: &Track) -> Option<[f64; 4]> {
+    let sd = |i: usize| track.cov[i][i].sqrt();
+    let (px1, py1, px2, py2) = corners(&track.mean);
+    let reach_x = REACH_SIGMAS * (sd(0) + sd(2) / 2.0);
+    let reach_y = REACH_SIGMAS * (sd(1) + sd(3) / 2.0);
+    let x1 = f64::from(c.x1).max(px1 - reach_x);
+    let y1 = f64::from(c.y1).max(py1 - reach_y);
+    let x2 = f64::from(c.x2).min(px2 + reach_x);
+    let y2 = f64::from(c.y2).min(py2 + reach_y);
+    (x2 - x1 >= 1.0 && y2 - y1 >= 1.0).then(|| [(x1 + x2) / 2.0, (y1 + y2) / 2.0, x2 - x1, y2 - y1])
 }
 
-/// A cluster whose box is wider or taller than the prediction by more than this factor (or
-/// narrower by its inverse) does not guide the proposal.
-const GUIDE_MAX_SIZE_RATIO: f64 = 1.25;
+/// The motion prior is heavy-tailed: with probability ε a box does not
+/// follow the constant-velocity model but lands anywhere within about [`JUMP_SPREAD`] of its
+/// size around the prediction (a track that spanned two objects that parted, an object whose
+/// visible part changed faster than the model expects). Only guided particles reach there;
+/// unguided ones lie near the prediction, where the jump's density is negligible. The refit
+/// stays the Gaussian one (treating a jump as a restart of the rates made tracks worse).
+/// ε = 0.02: ln(ε / (1 − ε)) and ln(1 − ε).
+const JUMP_LOG_ODDS: f64 = -3.891_820_298_110_627;
+const JUMP_LN_STAY: f64 = -0.020_202_707_317_519_466;
+/// Standard deviation of the jump component, as a share of the box's width or height.
+const JUMP_SPREAD: f64 = 0.5;
 
 /// Spread of the cluster-guided half of the proposal, relative to the box's width (for the
 /// centre's x and the width) or height (centre's y, height), plus 1 px.
@@ -833,6 +930,16 @@ fn lower_times(out: &mut [f64; 4], mean: &[f64; 4], l: &[[f64; 4]; 4], z: &[f64;
         out[i] = v;
     }
 }
+
+// Particle update of one track.
+//
+// The likelihood depends on the box (cx, cy, w, h) only, so particles are drawn in box space
+// from the predicted box marginal, and the posterior of the rates follows from the prior's
+// Gaussian conditional p(rates | box), which the pixels do not change: with the weighted
+// particles' box mean m and covariance S, and K = P_xb P_bb⁻¹,
+// mean = x̂ + K (m − b̂), cov = P − K P_bx + K S Kᵀ. (Refitting all eight dimensions to the
+// particles directly would read the rates off the one or two particles a sharp likelihood
+// keeps, which is noise.)
 
 /// First half of the particle update: draws the box hypotheses into `scratch` (`particles`,
 /// their snapped `boxes`, and in `gains` log prior − log proposal) and returns the Cholesky
@@ -873,6 +980,19 @@ fn draw_particles(
     scratch.particles.clear();
     scratch.gains.clear();
     scratch.boxes.clear();
+    // The jump component of the prior: centred on the prediction, each edge free to move by
+    // about JUMP_SPREAD of the box's size.
+    let jump_sd = {
+        let (w, h) = (track.mean[2].abs(), track.mean[3].abs());
+        let sizes = [w, h, w, h];
+        let mut sd = [0.0; 4];
+        for i in 0..4 {
+            sd[i] = (p_bb[i][i] + (JUMP_SPREAD * sizes[i]).powi(2)).sqrt();
+        }
+        sd
+    };
+    let jump_inv_sd = jump_sd.map(|v| 1.0 / v);
+    let log_det_jump: f64 = jump_sd.iter().map(|v| v.ln()).sum();
     for k in 0..n {
         let z = [
             zig.sample(rng),
@@ -885,7 +1005,9 @@ fn draw_particles(
         // log prior − log proposal, with the proposal the even mixture of prior and guide.
         // The density of the component a particle was drawn from is −|z|²/2 − log det; the
         // other is a triangular (prior) or diagonal (guide) solve.
-        let mut log_ratio = 0.0;
+        // Unguided: every particle is near the prediction, where the jump's density is
+        // negligible, and the prior is (1 − ε) times the proposal.
+        let mut log_ratio = JUMP_LN_STAY;
         match (guide, guide_sd, guide_inv_sd) {
             (Some(g), Some(sd), Some(inv)) => {
                 let (log_prior, log_guide);
@@ -905,9 +1027,23 @@ fn draw_particles(
                     }
                     log_guide = -0.5 * q - log_det_guide;
                 }
-                // log_prior − log(½ e^log_prior + ½ e^log_guide) = ln 2 − ln(1 + e^δ).
+                // The prior is the mixture (1 − ε) N(prediction) + ε N(jump): with
+                // d = ln ε + log_jump − ln(1 − ε) − log_prior,
+                // log prior = ln(1 − ε) + log_prior + ln(1 + e^d).
+                let mut q = 0.0;
+                for i in 0..4 {
+                    let y = (b4[i] - prior_mean[i]) * jump_inv_sd[i];
+                    q += y * y;
+                }
+                let d = JUMP_LOG_ODDS + (-0.5 * q - log_det_jump) - log_prior;
+                let softplus_d = if d > 0.0 {
+                    d + (-d).exp().ln_1p()
+                } else {
+                    d.exp().ln_1p()
+                };
+                // log(½ e^log_prior + ½ e^log_guide) = log_prior − ln 2 + ln(1 + e^δ).
                 let delta = log_guide - log_prior;
-                log_ratio = std::f64::consts::LN_2
+                log_ratio = JUMP_LN_STAY + softplus_d + std::f64::consts::LN_2
                     - if delta > 0.0 {
                         delta + (-delta).exp().ln_1p()
                     } else {
@@ -1148,6 +1284,51 @@ mod tests {
             }
         }
         assert_eq!(ids.len(), 1);
+    }
+
+    #[test]
+    fn an_object_that_appears_touching_a_tracked_one_gets_its_own_track() {
+        // A is tracked alone; then B appears flush against its right side, so the two form one
+        // cluster from B's first frame on. B must get a track of its own (from the part of the
+        // cluster A's box does not explain), and A's track must stay on A. (A's box still
+        // overhangs B: docs/OCCUPANCY.md, known limits.)
+        let mut t = tracker();
+        let mut rng = Rng::seed_from_u64(4);
+        let a = (40.0, 40.0, 80.0, 80.0);
+        for _ in 0..6 {
+            t.step(&scene(&[a], &[]), 0.1, &mut rng);
+        }
+        let a_id = t.step(&scene(&[a], &[]), 0.1, &mut rng).tracks[0].id;
+        let b = (80.0, 45.0, 112.0, 75.0);
+        let inside = |track: &TrackReport, (x1, y1, x2, y2): (f64, f64, f64, f64)| {
+            (x1..x2).contains(&track.cx) && (y1..y2).contains(&track.cy)
+        };
+        for k in 0..6 {
+            let out = t.step(&scene(&[a, b], &[]), 0.1, &mut rng);
+            if k == 0 {
+                continue;
+            }
+            assert_eq!(out.tracks.len(), 2, "frame {k}: {:?}", out.tracks);
+            let track_a = out
+                .tracks
+                .iter()
+                .find(|x| x.id == a_id)
+                .expect("A keeps its id");
+            let track_b = out.tracks.iter().find(|x| x.id != a_id).unwrap();
+            assert!(inside(track_a, a), "frame {k}: A {track_a:?}");
+            assert!(inside(track_b, b), "frame {k}: B {track_b:?}");
+            let (bx1, by1, bx2, by2) = b;
+            let b_iou = box_iou(
+                (
+                    track_b.cx - track_b.w / 2.0,
+                    track_b.cy - track_b.h / 2.0,
+                    track_b.cx + track_b.w / 2.0,
+                    track_b.cy + track_b.h / 2.0,
+                ),
+                (bx1, by1, bx2, by2),
+            );
+            assert!(b_iou > 0.4, "frame {k}: B IoU {b_iou}");
+        }
     }
 
     #[test]
