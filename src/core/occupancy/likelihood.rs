@@ -427,7 +427,16 @@ impl Measurement {
         self.pixels = codes.len() - outside as usize;
         let sat = &mut self.sat[..cells];
         let acc = &mut self.acc[..acc_len];
-        fill_dispatch(sat, acc, tables, width, height, codes, cols, rows, layers);
+        let input = FillInput {
+            tables,
+            width,
+            height,
+            codes,
+            cols,
+            rows,
+            layers,
+        };
+        fill_dispatch(sat, acc, input);
     }
 
     /// Σ over the measurement's pixels of log p(o,u | box) − log p(o,u | ∅).
@@ -556,29 +565,35 @@ fn corner_walk<const L: usize>(
     total
 }
 
+/// What a table fill reads: the per-code gains, the measurement's codes (`width × height`,
+/// row-major) and the kept table coordinates.
+#[derive(Clone, Copy)]
+struct FillInput<'a> {
+    tables: &'a LogTables,
+    width: usize,
+    height: usize,
+    codes: &'a [u16],
+    cols: Axis,
+    rows: Axis,
+    layers: usize,
+}
+
 /// The table fill with the layer count fixed at compile time for the usual counts (the
 /// default σ = 1 px needs 8 layers): the running row sums stay in registers and every
 /// per-pixel update is a couple of vector additions.
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
 fn fill_layers(
     sat: &mut [f64],
     acc: &mut [f64],
-    tables: &LogTables,
-    width: usize,
-    height: usize,
-    codes: &[u16],
-    cols: Axis,
-    rows: Axis,
-    layers: usize,
+    input: FillInput<'_>,
 ) {
-    match layers {
-        6 => fill_fixed::<6>(sat, acc, tables, width, height, codes, cols, rows),
-        7 => fill_fixed::<7>(sat, acc, tables, width, height, codes, cols, rows),
-        8 => fill_fixed::<8>(sat, acc, tables, width, height, codes, cols, rows),
-        9 => fill_fixed::<9>(sat, acc, tables, width, height, codes, cols, rows),
-        10 => fill_fixed::<10>(sat, acc, tables, width, height, codes, cols, rows),
-        _ => fill_any(sat, acc, tables, width, height, codes, cols, rows, layers),
+    match input.layers {
+        6 => fill_fixed::<6>(sat, acc, input),
+        7 => fill_fixed::<7>(sat, acc, input),
+        8 => fill_fixed::<8>(sat, acc, input),
+        9 => fill_fixed::<9>(sat, acc, input),
+        10 => fill_fixed::<10>(sat, acc, input),
+        _ => fill_any(sat, acc, input),
     }
 }
 
@@ -587,43 +602,27 @@ fn fill_layers(
 /// tracks do not depend on the CPU.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-#[allow(clippy::too_many_arguments)]
 unsafe fn fill_layers_avx2(
     sat: &mut [f64],
     acc: &mut [f64],
-    tables: &LogTables,
-    width: usize,
-    height: usize,
-    codes: &[u16],
-    cols: Axis,
-    rows: Axis,
-    layers: usize,
+    input: FillInput<'_>,
 ) {
-    fill_layers(sat, acc, tables, width, height, codes, cols, rows, layers)
+    fill_layers(sat, acc, input)
 }
 
-#[allow(clippy::too_many_arguments)]
 fn fill_dispatch(
     sat: &mut [f64],
     acc: &mut [f64],
-    tables: &LogTables,
-    width: usize,
-    height: usize,
-    codes: &[u16],
-    cols: Axis,
-    rows: Axis,
-    layers: usize,
+    input: FillInput<'_>,
 ) {
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU supports AVX2 (checked just above).
-            return unsafe {
-                fill_layers_avx2(sat, acc, tables, width, height, codes, cols, rows, layers)
-            };
+            return unsafe { fill_layers_avx2(sat, acc, input) };
         }
     }
-    fill_layers(sat, acc, tables, width, height, codes, cols, rows, layers)
+    fill_layers(sat, acc, input)
 }
 
 /// Fills `sat` (`rows.len × cols.len` cells of `L` layers) with the summed-area tables of
@@ -633,17 +632,21 @@ fn fill_dispatch(
 /// last kept coordinate are never read.
 #[inline(always)]
 // The store into the table row is fused with the addition (one pass, not a copy after it).
-#[allow(clippy::too_many_arguments, clippy::manual_memcpy)]
+#[allow(clippy::manual_memcpy)]
 fn fill_fixed<const L: usize>(
     sat: &mut [f64],
     acc: &mut [f64],
-    tables: &LogTables,
-    width: usize,
-    height: usize,
-    codes: &[u16],
-    cols: Axis,
-    rows: Axis,
+    input: FillInput<'_>,
 ) {
+    let FillInput {
+        tables,
+        width,
+        height,
+        codes,
+        cols,
+        rows,
+        ..
+    } = input;
     let telescoped = &tables.telescoped[..CODES * L];
     let term = |c: u16| -> &[f64; L] {
         let c = usize::from(c).min(CODES - 1);
@@ -720,18 +723,20 @@ fn fill_fixed<const L: usize>(
 }
 
 /// [`fill_fixed`] for a layer count not known at compile time.
-#[allow(clippy::too_many_arguments)]
 fn fill_any(
     sat: &mut [f64],
     acc: &mut [f64],
-    tables: &LogTables,
-    width: usize,
-    height: usize,
-    codes: &[u16],
-    cols: Axis,
-    rows: Axis,
-    layers: usize,
+    input: FillInput<'_>,
 ) {
+    let FillInput {
+        tables,
+        width,
+        height,
+        codes,
+        cols,
+        rows,
+        layers,
+    } = input;
     let stride = cols.len * layers;
     acc.fill(0.0);
     let mut running = vec![0.0f64; layers];
@@ -831,12 +836,17 @@ mod tests {
             let (mut a, mut b) = (vec![0.0; cells], vec![1.0; cells]);
             let (mut acc_a, mut acc_b) =
                 (vec![0.0; cols.len * layers], vec![0.0; cols.len * layers]);
-            fill_layers(
-                &mut a, &mut acc_a, &tables, w, h, &codes, cols, rows, layers,
-            );
-            fill_dispatch(
-                &mut b, &mut acc_b, &tables, w, h, &codes, cols, rows, layers,
-            );
+            let input = FillInput {
+                tables: &tables,
+                width: w,
+                height: h,
+                codes: &codes,
+                cols,
+                rows,
+                layers,
+            };
+            fill_layers(&mut a, &mut acc_a, input);
+            fill_dispatch(&mut b, &mut acc_b, input);
             assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()));
         }
     }
