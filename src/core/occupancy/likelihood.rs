@@ -582,11 +582,7 @@ struct FillInput<'a> {
 /// default σ = 1 px needs 8 layers): the running row sums stay in registers and every
 /// per-pixel update is a couple of vector additions.
 #[inline(always)]
-fn fill_layers(
-    sat: &mut [f64],
-    acc: &mut [f64],
-    input: FillInput<'_>,
-) {
+fn fill_layers(sat: &mut [f64], acc: &mut [f64], input: FillInput<'_>) {
     match input.layers {
         6 => fill_fixed::<6>(sat, acc, input),
         7 => fill_fixed::<7>(sat, acc, input),
@@ -602,19 +598,11 @@ fn fill_layers(
 /// tracks do not depend on the CPU.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn fill_layers_avx2(
-    sat: &mut [f64],
-    acc: &mut [f64],
-    input: FillInput<'_>,
-) {
+unsafe fn fill_layers_avx2(sat: &mut [f64], acc: &mut [f64], input: FillInput<'_>) {
     fill_layers(sat, acc, input)
 }
 
-fn fill_dispatch(
-    sat: &mut [f64],
-    acc: &mut [f64],
-    input: FillInput<'_>,
-) {
+fn fill_dispatch(sat: &mut [f64], acc: &mut [f64], input: FillInput<'_>) {
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx2") {
@@ -633,11 +621,7 @@ fn fill_dispatch(
 #[inline(always)]
 // The store into the table row is fused with the addition (one pass, not a copy after it).
 #[allow(clippy::manual_memcpy)]
-fn fill_fixed<const L: usize>(
-    sat: &mut [f64],
-    acc: &mut [f64],
-    input: FillInput<'_>,
-) {
+fn fill_fixed<const L: usize>(sat: &mut [f64], acc: &mut [f64], input: FillInput<'_>) {
     let FillInput {
         tables,
         width,
@@ -723,11 +707,7 @@ fn fill_fixed<const L: usize>(
 }
 
 /// [`fill_fixed`] for a layer count not known at compile time.
-fn fill_any(
-    sat: &mut [f64],
-    acc: &mut [f64],
-    input: FillInput<'_>,
-) {
+fn fill_any(sat: &mut [f64], acc: &mut [f64], input: FillInput<'_>) {
     let FillInput {
         tables,
         width,

@@ -1014,12 +1014,7 @@ impl ParticleTracker {
                 }
                 let k = s.key_of_source[src];
                 s.key_moments[k].add(w, &s.states[s.source_state[src] as usize]);
-                let flat = if src >= birth_base {
-                    Some(src - birth_base)
-                } else {
-                    (src % per_component).checked_sub(1)
-                };
-                if let Some(flat) = flat {
+                if let Some(flat) = source_box(src, birth_base, per_component) {
                     s.key_detected[k] += w;
                     if slot == winner {
                         let (p, j) = locate(&s.pass_base, flat);
@@ -1075,11 +1070,7 @@ impl ParticleTracker {
                 }
                 let k = s.key_of_source[src];
                 s.key_existence[k] += w;
-                let flat = if src >= birth_base {
-                    Some(src - birth_base)
-                } else {
-                    (src % per_component).checked_sub(1)
-                };
+                let flat = source_box(src, birth_base, per_component);
                 if let (true, Some(flat)) = (marginal, flat) {
                     let (p, j) = locate(&s.pass_base, flat);
                     s.key_detected_total[k] += w;
@@ -1184,6 +1175,7 @@ impl ParticleTracker {
                     .memory
                     .iter()
                     .enumerate()
+                    // Reported this frame (unseen for 0 s): its ID is taken.
                     .filter(|(_, m)| m.unseen_s > 0.0)
                     .map(|(i, m)| {
                         let theirs = pixels(&m.state, self.width_px, self.height_px);
@@ -1329,6 +1321,16 @@ fn report(
             hits: meta.hits,
             detected,
         }
+    }
+}
+
+/// The flat box index (over all passes) a posterior source associates with its object, if any:
+/// sources are, per prior component, "missed" then one per box, and then one birth per box.
+fn source_box(src: usize, birth_base: usize, per_component: usize) -> Option<usize> {
+    if src >= birth_base {
+        Some(src - birth_base)
+    } else {
+        (src % per_component).checked_sub(1)
     }
 }
 
