@@ -108,14 +108,24 @@ def toml_section(section, params, calibration):
 
 
 def run_trial(args, params, workdir, index):
-    d = os.path.join(workdir, f"t{index}")
+    """The objective averaged over the tracker seeds `args.seed .. args.seed + args.seeds - 1`, and
+    the mean combined metrics. A particle filter's output depends on its seed; scoring one seed
+    only, the search picks configurations that were lucky with it."""
+    runs = [run_seed(args, params, workdir, index, args.seed + k) for k in range(args.seeds)]
+    score = sum(r[0] for r in runs) / len(runs)
+    m = {k: sum(r[1][k] for r in runs) / len(runs) for k in ("hota", "mota", "idf1", "idsw", "fp", "fn")}
+    return score, m
+
+
+def run_seed(args, params, workdir, index, seed):
+    d = os.path.join(workdir, f"t{index}s{seed}")
     os.makedirs(d, exist_ok=True)
     cfg = os.path.join(d, "config.toml")
     with open(cfg, "w") as f:
         f.write(toml_section(args.tracker, params, os.path.abspath(args.calibration) if args.calibration else None))
     out = os.path.join(d, "out")
     cmd = [args.tracker_bin, "replay", "--input", args.input, "--format", args.format, "--tracker", args.tracker,
-           "--config", cfg, "--seed", str(args.seed), "--output", out, "--json"]
+           "--config", cfg, "--seed", str(seed), "--output", out, "--json"]
     if args.format == "kitti":
         cmd += ["--class", args.cls]
     subprocess.run(cmd, check=True, capture_output=True, timeout=args.trial_timeout)
@@ -139,7 +149,8 @@ def run_trial(args, params, workdir, index):
 def write_best(args, score, params, m):
     """The best section so far (rewritten on every improvement, so an interrupted search keeps it)."""
     with open(args.output, "w") as f:
-        f.write(f"# tuned by tools/tune_particle.py on {args.seqs or 'all sequences'}: score {score:.4f} "
+        f.write(f"# tuned by tools/tune_particle.py on {args.seqs or 'all sequences'}, tracker seeds "
+                f"{args.seed}..{args.seed + args.seeds - 1}: score {score:.4f} "
                 f"(HOTA {m['hota']:.4f} MOTA {m['mota']:.4f} IDF1 {m['idf1']:.4f})\n")
         f.write(toml_section(args.tracker, params, None))
 
@@ -161,7 +172,8 @@ def main():
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--trial-timeout", type=float, default=30.0, help="seconds; slower configs are discarded")
     ap.add_argument("--search-seed", type=int, default=1)
-    ap.add_argument("--seed", type=int, default=0, help="tracker seed")
+    ap.add_argument("--seed", type=int, default=0, help="first tracker seed")
+    ap.add_argument("--seeds", type=int, default=2, help="tracker seeds each trial is scored on (mean)")
     ap.add_argument("--start", help="a config section (TOML) to start from; its keys are the first trial")
     ap.add_argument("--output", required=True)
     args = ap.parse_args()
@@ -241,7 +253,7 @@ def main():
                 if score == best:
                     write_best(args, score, p, m)
                 print(f"trial {index:4d} score {score:.4f} HOTA {m['hota']:.4f} MOTA {m['mota']:.4f} IDF1 {m['idf1']:.4f}"
-                      f" IDSW {m['idsw']} FP {m['fp']} FN {m['fn']} best {best:.4f}", flush=True)
+                      f" IDSW {m['idsw']:.1f} FP {m['fp']:.1f} FN {m['fn']:.1f} best {best:.4f}", flush=True)
                 index += 1
     shutil.rmtree(workdir, ignore_errors=True)
     score, params, m = max(results, key=lambda r: r[0])

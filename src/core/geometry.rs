@@ -88,6 +88,19 @@ impl BoxXyxy {
         (self.x2 - self.x1) * (self.y2 - self.y1)
     }
 
+    /// The part of the box inside the image `[0, width_px] × [0, height_px]` (a box wholly
+    /// outside collapses onto the border, with no area).
+    pub fn clipped_to(&self, width_px: f64, height_px: f64) -> BoxXyxy {
+        let x1 = self.x1.clamp(0.0, width_px);
+        let y1 = self.y1.clamp(0.0, height_px);
+        BoxXyxy {
+            x1,
+            y1,
+            x2: self.x2.clamp(x1, width_px),
+            y2: self.y2.clamp(y1, height_px),
+        }
+    }
+
     /// Area of the overlap of two boxes, zero when they are disjoint.
     pub fn intersection_area(&self, other: &BoxXyxy) -> f64 {
         let w = (self.x2.min(other.x2) - self.x1.max(other.x1)).max(0.0);

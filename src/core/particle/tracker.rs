@@ -49,7 +49,7 @@ pub use super::motion::Motion;
 use super::motion::{BoxState, Measurement, Moments, CX, CY, H, W};
 use crate::core::association::log_add;
 use crate::core::calibration::Calibration;
-use crate::core::geometry::{iou, BoxCxcywh, BoxXywh};
+use crate::core::geometry::{iou, BoxCxcywh, BoxXywh, BoxXyxy};
 use crate::core::rng::Rng;
 
 /// How each particle's detection set is drawn.
@@ -379,6 +379,10 @@ struct Remembered {
     id: u64,
     /// Its state at the last report, predicted to the current frame.
     state: BoxState,
+    /// Its box at the last report, in pixels, clipped to the image. A new track is matched
+    /// against this box too: a young track's velocity, or a box cut by the border, can send the
+    /// prediction far off, and an object that stopped while unseen is where it was last seen.
+    last_px: BoxXyxy,
     /// Seconds since the last report.
     unseen_s: f64,
     born_step: u64,
@@ -1168,18 +1172,23 @@ impl ParticleTracker {
         for &(ci, mi, existence, detected) in &pending {
             let comp = &candidates[ci].0;
             if self.meta[mi].id.is_none() {
-                let own = pixels(&comp.state, self.width_px, self.height_px)
-                    .to_xywh()
-                    .to_xyxy();
+                let (sw, sh) = (self.width_px, self.height_px);
+                let own = pixels(&comp.state, sw, sh).to_xywh().to_xyxy();
                 let heir = self
                     .memory
                     .iter()
                     .enumerate()
                     // Reported this frame (unseen for 0 s): its ID is taken.
                     .filter(|(_, m)| m.unseen_s > 0.0)
+                    // An object whose prediction has mostly left the image is gone: its ID
+                    // must not pass to the next car that reaches the same border.
+                    .filter(|(_, m)| {
+                        let predicted = pixels(&m.state, sw, sh).to_xywh().to_xyxy();
+                        predicted.clipped_to(sw, sh).area() >= 0.5 * predicted.area()
+                    })
                     .map(|(i, m)| {
-                        let theirs = pixels(&m.state, self.width_px, self.height_px);
-                        (iou(&own, &theirs.to_xywh().to_xyxy()), i)
+                        let predicted = pixels(&m.state, sw, sh).to_xywh().to_xyxy();
+                        (iou(&own, &predicted).max(iou(&own, &m.last_px)), i)
                     })
                     .filter(|(o, _)| *o >= c.label_memory_iou)
                     .max_by(|a, b| a.0.total_cmp(&b.0).then(b.1.cmp(&a.1)));
@@ -1215,6 +1224,10 @@ impl ParticleTracker {
             let remembered = Remembered {
                 id,
                 state: comp.state,
+                last_px: pixels(&comp.state, self.width_px, self.height_px)
+                    .to_xywh()
+                    .to_xyxy()
+                    .clipped_to(self.width_px, self.height_px),
                 unseen_s: 0.0,
                 born_step: meta.born_step,
                 hits: meta.hits,
@@ -1572,6 +1585,64 @@ mod tests {
                 ..config.clone()
             };
             assert_eq!(distinct_ids(&run(&short, &frames, 1)).len(), 2);
+        }
+    }
+
+    #[test]
+    fn an_object_that_stops_while_unseen_gets_its_id_back_where_it_was_last_seen() {
+        // 20 px a frame, unseen for frames 10–13, then standing where it was last seen: its
+        // predicted box has moved on by 100 px (no overlap), its last box has not.
+        let frames: Vec<Vec<Detection>> = (0..20)
+            .map(|k| match k {
+                0..10 => vec![detection(100.0 + 20.0 * k as f64, 180.0, 80.0, 50.0, 4.0)],
+                10..14 => Vec::new(),
+                _ => vec![detection(280.0, 180.0, 80.0, 50.0, 4.0)],
+            })
+            .collect();
+        for config in modes() {
+            // Four misses kill the object in every particle.
+            let config = ParticleConfig {
+                survival: 0.9,
+                detection: 0.98,
+                ..config
+            };
+            let out = run(&config, &frames, 2);
+            assert!(out[12].is_empty(), "lost in the gap: {out:?}");
+            assert_eq!(out[16].len(), 1, "tracked again: {out:?}");
+            assert_eq!(
+                distinct_ids(&out),
+                vec![1],
+                "{:?}: {out:?}",
+                config.detection_sets
+            );
+        }
+    }
+
+    #[test]
+    fn an_object_that_left_the_image_does_not_pass_its_id_to_the_next_one_there() {
+        // A car leaves through the left border; half a second later another enters there.
+        let frames: Vec<Vec<Detection>> = (0..16)
+            .map(|k| match k {
+                0..6 => vec![detection(150.0 - 30.0 * k as f64, 180.0, 80.0, 50.0, 4.0)],
+                6..10 => Vec::new(),
+                _ => vec![detection(0.0, 182.0, 75.0, 50.0, 4.0)],
+            })
+            .collect();
+        for config in modes() {
+            let config = ParticleConfig {
+                survival: 0.9,
+                detection: 0.98,
+                label_memory_s: 2.0,
+                ..config
+            };
+            let out = run(&config, &frames, 2);
+            assert_eq!(out[12].len(), 1, "the second car is tracked: {out:?}");
+            assert_eq!(
+                distinct_ids(&out).len(),
+                2,
+                "{:?}: two cars, two IDs: {out:?}",
+                config.detection_sets
+            );
         }
     }
 
