@@ -410,6 +410,12 @@ struct Scratch {
     tables: Vec<PairTable>,
     solver: ClusterSolver,
     assigned: Vec<u32>,
+    /// Birth grouping of Monte-Carlo passes: (IoU, box, pass-0 box) pairs, and which are taken.
+    group_pairs: Vec<(f64, usize, usize)>,
+    /// IDs held by the keys reported this frame.
+    holding: Vec<u64>,
+    taken_ref: Vec<bool>,
+    grouped: Vec<bool>,
     // Per particle.
     log_weight: Vec<f64>,
     cardinality: Vec<u32>,
@@ -637,7 +643,8 @@ impl ParticleTracker {
             let (head, tail) = passes_out.split_at_mut(p);
             let reference = &head[0];
             let pass = &mut tail[0];
-            let mut candidates: Vec<(f64, usize, usize)> = Vec::new();
+            let candidates = &mut self.scratch.group_pairs;
+            candidates.clear();
             for (k, b) in pass.iter().enumerate() {
                 for (r, a) in reference.iter().enumerate() {
                     let o = iou(&b.pixels.to_xyxy(), &a.pixels.to_xyxy());
@@ -646,10 +653,18 @@ impl ParticleTracker {
                     }
                 }
             }
-            candidates.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
-            let mut taken_ref = vec![false; reference.len()];
-            let mut grouped = vec![false; pass.len()];
-            for (_, k, r) in candidates {
+            // A total order (pairs are distinct), so the unstable sort, which does not allocate,
+            // gives the same order as a stable one.
+            candidates.sort_unstable_by(|a, b| {
+                b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2))
+            });
+            let taken_ref = &mut self.scratch.taken_ref;
+            taken_ref.clear();
+            taken_ref.resize(reference.len(), false);
+            let grouped = &mut self.scratch.grouped;
+            grouped.clear();
+            grouped.resize(pass.len(), false);
+            for &(_, k, r) in candidates.iter() {
                 if !taken_ref[r] && !grouped[k] {
                     taken_ref[r] = true;
                     grouped[k] = true;
@@ -1169,17 +1184,20 @@ impl ParticleTracker {
             }
         }
         pending.sort_by_key(|&(_, mi, _, _)| self.meta[mi].id.is_none());
+        // The IDs that keys reported this frame hold already: not to be handed to another.
+        let mut holding = std::mem::take(&mut s.holding);
+        holding.clear();
+        holding.extend(pending.iter().filter_map(|&(_, mi, _, _)| self.meta[mi].id));
         for &(ci, mi, existence, detected) in &pending {
             let comp = &candidates[ci].0;
-            if self.meta[mi].id.is_none() {
-                let (sw, sh) = (self.width_px, self.height_px);
-                let own = pixels(&comp.state, sw, sh).to_xywh().to_xyxy();
-                let heir = self
-                    .memory
+            let (sw, sh) = (self.width_px, self.height_px);
+            let own = pixels(&comp.state, sw, sh).to_xywh().to_xyxy();
+            // The remembered track this one takes the place of, if any, among those `eligible`.
+            let heir = |memory: &[Remembered], eligible: &dyn Fn(&Remembered) -> bool| {
+                memory
                     .iter()
                     .enumerate()
-                    // Reported this frame (unseen for 0 s): its ID is taken.
-                    .filter(|(_, m)| m.unseen_s > 0.0)
+                    .filter(|(_, m)| eligible(m) && !holding.contains(&m.id))
                     // An object whose prediction has mostly left the image is gone: its ID
                     // must not pass to the next car that reaches the same border.
                     .filter(|(_, m)| {
@@ -1191,23 +1209,53 @@ impl ParticleTracker {
                         (iou(&own, &predicted).max(iou(&own, &m.last_px)), i)
                     })
                     .filter(|(o, _)| *o >= c.label_memory_iou)
-                    .max_by(|a, b| a.0.total_cmp(&b.0).then(b.1.cmp(&a.1)));
-                let id = match heir {
-                    Some((_, i)) => {
-                        let m = self.memory[i];
-                        // The key that held the ID gives it up; it may take it back later.
-                        for other in self.meta.iter_mut().filter(|o| o.id == Some(m.id)) {
-                            other.id = None;
-                        }
-                        let meta = &mut self.meta[mi];
-                        meta.born_step = meta.born_step.min(m.born_step);
-                        meta.hits += m.hits;
-                        meta.score = meta.score.max(m.score);
-                        m.id
+                    .max_by(|a, b| a.0.total_cmp(&b.0).then(b.1.cmp(&a.1)))
+                    .map(|(_, i)| i)
+            };
+            let successor = match self.meta[mi].id {
+                // A new track: any remembered one not reported this frame.
+                None => heir(&self.memory, &|m| m.unseen_s > 0.0),
+                // A key that comes back where a track reported more recently is not reported
+                // now: two keys of one object, the heaviest bin switching between them. The
+                // track keeps the ID it was reported under last.
+                Some(own_id) => {
+                    let own_unseen_s = self
+                        .memory
+                        .iter()
+                        .find(|m| m.id == own_id)
+                        .map_or(f64::INFINITY, |m| m.unseen_s);
+                    if own_unseen_s > 0.0 {
+                        heir(&self.memory, &|m| {
+                            m.unseen_s > 0.0 && m.unseen_s < own_unseen_s
+                        })
+                    } else {
+                        None
                     }
-                    None => ids.take(),
-                };
-                self.meta[mi].id = Some(id);
+                }
+            };
+            match successor {
+                Some(i) => {
+                    let m = self.memory[i];
+                    // The key that held the ID gives it up; it may take it back later.
+                    for other in self.meta.iter_mut().filter(|o| o.id == Some(m.id)) {
+                        other.id = None;
+                    }
+                    let meta = &mut self.meta[mi];
+                    if let Some(given_up) = meta.id {
+                        holding.retain(|&h| h != given_up);
+                    }
+                    meta.born_step = meta.born_step.min(m.born_step);
+                    meta.hits += m.hits;
+                    meta.score = meta.score.max(m.score);
+                    meta.id = Some(m.id);
+                    holding.push(m.id);
+                }
+                None if self.meta[mi].id.is_none() => {
+                    let id = ids.take();
+                    self.meta[mi].id = Some(id);
+                    holding.push(id);
+                }
+                None => {}
             }
             let meta = &self.meta[mi];
             let id = meta.id.expect("assigned above");
@@ -1287,6 +1335,7 @@ impl ParticleTracker {
         s.winner_detected = winner_detected;
         s.candidates = candidates;
         s.pending = pending;
+        s.holding = holding;
         s.labelled = labelled;
         self.next_key += group_count;
         self.steps += 1;
@@ -1612,6 +1661,49 @@ mod tests {
             assert_eq!(
                 distinct_ids(&out),
                 vec![1],
+                "{:?}: {out:?}",
+                config.detection_sets
+            );
+        }
+    }
+
+    #[test]
+    fn a_key_that_comes_back_takes_the_id_reported_in_its_place() {
+        // A near car cut by the image border: the detector's box top jumps by 50 px from frame
+        // to frame, far beyond the measurement noise, so each shape gets a key of its own and
+        // the heaviest bin switches between the two.
+        // For two frames the detector gives both boxes, and both are reported.
+        let frames: Vec<Vec<Detection>> = (0..30)
+            .map(|k| {
+                let x = 1000.0 + 2.0 * k as f64;
+                let w = 242.0 - 2.0 * k as f64;
+                let tall = detection(x, 126.0, w, 249.0, 6.0);
+                let short = detection(x, 180.0, w, 195.0, 6.0);
+                match k {
+                    0..6 => vec![short],
+                    6..10 => vec![short, tall],
+                    _ if (k / 2) % 2 == 1 => vec![tall],
+                    _ => vec![short],
+                }
+            })
+            .collect();
+        for config in modes() {
+            let config = ParticleConfig {
+                measurement_std_position: 0.01,
+                measurement_std_size: 0.02,
+                acceleration_std_position: 0.5,
+                acceleration_std_size: 0.5,
+                ..config
+            };
+            let out = run(&config, &frames, 4);
+            // Both shapes are followed, a key each, one at a time after the double frames.
+            assert!(out[10..].iter().all(|f| f.len() == 1), "{out:?}");
+            let top = |k: usize| out[k][0].bbox.to_xywh().y;
+            assert!(top(11) < 130.0 && top(12) > 175.0, "{out:?}");
+            // When the short key comes back (frame 12), the track keeps the ID it was
+            // reported under in frame 11, the tall key's, not the short key's own from before.
+            assert_eq!(
+                out[12][0].id, out[11][0].id,
                 "{:?}: {out:?}",
                 config.detection_sets
             );
