@@ -1224,13 +1224,9 @@ impl ParticleTracker {
                         .iter()
                         .find(|m| m.id == own_id)
                         .map_or(f64::INFINITY, |m| m.unseen_s);
-                    if own_unseen_s > 0.0 {
-                        heir(&self.memory, &|m| {
-                            m.unseen_s > 0.0 && m.unseen_s < own_unseen_s
-                        })
-                    } else {
-                        None
-                    }
+                    heir(&self.memory, &|m| {
+                        m.unseen_s > 0.0 && m.unseen_s < own_unseen_s
+                    })
                 }
             };
             match successor {
