@@ -17,7 +17,9 @@
 //!
 //! A particle's log-likelihood over a measurement (a set of pixels) is
 //! `Σ_pixels log p(o,u|∅) + Σ_d Σ_{ring d} [log p(o,u|d) − log p(o,u|∅)]`; the first sum is
-//! shared by all particles, the second is `rings + 1` rectangle sums.
+//! shared by all particles ([`LogTables::absent_sum`]; the tracker never needs it, as it
+//! cancels from the weights and the likelihood ratio), the second, the gain, is `rings + 1`
+//! rectangle sums.
 
 use thiserror::Error;
 
@@ -171,6 +173,33 @@ impl LogTables {
     pub fn absent(&self, code: u16) -> f64 {
         self.absent[code as usize]
     }
+
+    /// Σ log p(o,u|∅) over the pixels of a measurement's codes ([`NOT_MEMBER`] adds nothing):
+    /// its log-likelihood under "no object", so that a box's log-likelihood is this plus
+    /// [`Measurement::gain`]. The tracker does not need it (it cancels from the weights and
+    /// the likelihood ratio, which use the gains only). From a histogram of the codes: integer
+    /// counting per pixel (four interleaved histograms, so runs of one code do not queue on
+    /// one counter), one multiply-add per code.
+    pub fn absent_sum(&self, codes: &[u16]) -> f64 {
+        let mut counts = [[0u32; CODES]; 4];
+        let mut quads = codes.chunks_exact(4);
+        for q in &mut quads {
+            for (h, &c) in counts.iter_mut().zip(q) {
+                h[usize::from(c).min(CODES - 1)] += 1;
+            }
+        }
+        for &c in quads.remainder() {
+            counts[0][usize::from(c).min(CODES - 1)] += 1;
+        }
+        let mut total = 0.0;
+        for (c, &absent) in self.absent[..NOT_MEMBER as usize].iter().enumerate() {
+            let n = counts[0][c] + counts[1][c] + counts[2][c] + counts[3][c];
+            if n > 0 {
+                total += f64::from(n) * absent;
+            }
+        }
+        total
+    }
 }
 
 /// `v.round() as i64` (halves away from zero) for |v| ≤ 2⁵², NaN → 0, without the library call
@@ -289,10 +318,6 @@ pub struct Measurement {
     pub y0: i64,
     width: usize,
     height: usize,
-    /// Σ over the pixels of log p(o,u|∅).
-    pub absent_total: f64,
-    /// Number of pixels in the set.
-    pub pixels: usize,
     layers: usize,
     cols: Axis,
     rows: Axis,
@@ -402,29 +427,6 @@ impl Measurement {
         if self.acc.len() < acc_len {
             self.acc.resize(acc_len, 0.0);
         }
-        // Σ log p(o,u|∅) from a histogram of the codes: integer counting per pixel (four
-        // interleaved histograms, so runs of one code do not queue on one counter), one
-        // multiply-add per code.
-        let mut counts = [[0u32; CODES]; 4];
-        let mut quads = codes.chunks_exact(4);
-        for q in &mut quads {
-            for (h, &c) in counts.iter_mut().zip(q) {
-                h[usize::from(c).min(CODES - 1)] += 1;
-            }
-        }
-        for &c in quads.remainder() {
-            counts[0][usize::from(c).min(CODES - 1)] += 1;
-        }
-        let mut absent_total = 0.0;
-        for (c, &absent) in tables.absent[..NOT_MEMBER as usize].iter().enumerate() {
-            let n = counts[0][c] + counts[1][c] + counts[2][c] + counts[3][c];
-            if n > 0 {
-                absent_total += f64::from(n) * absent;
-            }
-        }
-        let outside: u32 = counts.iter().map(|h| h[NOT_MEMBER as usize]).sum();
-        self.absent_total = absent_total;
-        self.pixels = codes.len() - outside as usize;
         let sat = &mut self.sat[..cells];
         let acc = &mut self.acc[..acc_len];
         let input = FillInput {
@@ -518,11 +520,6 @@ impl Measurement {
             total += (sat[d + bx] - sat[d + a]) - (sat[c + bx] - sat[c + a]);
         }
         total
-    }
-
-    /// Log-likelihood of the measurement given the box.
-    pub fn log_likelihood(&self, b: &PixelBox) -> f64 {
-        self.absent_total + self.gain(b)
     }
 }
 
@@ -941,6 +938,7 @@ mod tests {
                     .map(|(&c, &m)| if m { c } else { NOT_MEMBER })
                     .collect();
                 m.build(&tables, x0, y0, w, h, &local);
+                let absent = tables.absent_sum(&local);
                 let boxes: Vec<PixelBox> = (0..30)
                     .map(|j| {
                         // Every third box well inside the region (the tables' fast path),
@@ -983,13 +981,13 @@ mod tests {
                         y2: b.y2 - y0,
                     };
                     let naive = naive_log_likelihood(&model, &codes, w, &member, &local);
-                    let fast = m.log_likelihood(&b);
+                    let fast = absent + m.gain(&b);
                     assert!(
                         (fast - naive).abs() <= 1e-9 * naive.abs(),
                         "sigma {sigma}: fast {fast} naive {naive}"
                     );
                     if subset.contains(&b) {
-                        let kept = few.log_likelihood(&b);
+                        let kept = absent + few.gain(&b);
                         assert!(
                             (kept - naive).abs() <= 1e-9 * naive.abs(),
                             "sigma {sigma}, box {j}: kept tables {kept} naive {naive}"
