@@ -109,6 +109,12 @@ impl PixelModel {
 /// Number of pixel codes: o (1 bit) × u (8 bits), plus [`NOT_MEMBER`].
 pub const CODES: usize = 513;
 
+/// Rows of the telescoped-gain table: the codes padded to a power of two with zero rows, so
+/// that the table fill looks a code up as `code & CODE_MASK` with no bounds check. Codes are
+/// below [`CODES`]; any code from [`NOT_MEMBER`] to 1023 adds nothing, larger ones wrap.
+const TERM_ROWS: usize = 1024;
+const CODE_MASK: u16 = (TERM_ROWS - 1) as u16;
+
 /// The code of a pixel that is not part of a measurement: contributes nothing.
 pub const NOT_MEMBER: u16 = 512;
 
@@ -136,7 +142,7 @@ impl LogTables {
         let layers = rings + 1;
         let mut absent = vec![0.0; CODES];
         // NOT_MEMBER keeps its zero row: it contributes nothing.
-        let mut telescoped = vec![0.0; CODES * layers];
+        let mut telescoped = vec![0.0; TERM_ROWS * layers];
         let mut gain = vec![0.0; layers];
         for code in (0..CODES as u16).filter(|&c| c != NOT_MEMBER) {
             let (o, u) = decode(code);
@@ -163,7 +169,8 @@ impl LogTables {
 
     fn telescoped(&self, code: u16) -> &[f64] {
         let layers = self.rings + 1;
-        &self.telescoped[code as usize * layers..(code as usize + 1) * layers]
+        let i = usize::from(code & CODE_MASK) * layers;
+        &self.telescoped[i..i + layers]
     }
 
     pub fn rings(&self) -> usize {
@@ -423,7 +430,8 @@ impl Measurement {
         if self.sat.len() < cells {
             self.sat.resize(cells, 0.0);
         }
-        let acc_len = cols.len * layers;
+        // The column sums, and `layers` more for `fill_any`'s running sums.
+        let acc_len = (cols.len + 1) * layers;
         if self.acc.len() < acc_len {
             self.acc.resize(acc_len, 0.0);
         }
@@ -612,12 +620,13 @@ fn fill_dispatch(sat: &mut [f64], acc: &mut [f64], input: FillInput<'_>) {
 
 /// Fills `sat` (`rows.len × cols.len` cells of `L` layers) with the summed-area tables of
 /// the codes' telescoped gains at the kept coordinates. Per pixel row: the running row sums
-/// over the pixels up to the last kept column, added into `acc` (the column sums) at the kept
-/// columns; `acc` is copied into the table at the kept rows. Pixel rows and columns beyond the
-/// last kept coordinate are never read.
+/// over the pixels up to the last kept column, added at the kept columns into the column sums
+/// of the rows above. The column sums live in `acc` through the rows no table row is kept
+/// at; from a kept table row on they are that row itself, so the next kept row is the one
+/// before it plus the row sums (the same additions in the same order as keeping them all in
+/// `acc`, so the same bits, without storing every kept row twice). Pixel rows and columns
+/// beyond the last kept coordinate are never read.
 #[inline(always)]
-// The store into the table row is fused with the addition (one pass, not a copy after it).
-#[allow(clippy::manual_memcpy)]
 fn fill_fixed<const L: usize>(sat: &mut [f64], acc: &mut [f64], input: FillInput<'_>) {
     let FillInput {
         tables,
@@ -628,82 +637,116 @@ fn fill_fixed<const L: usize>(sat: &mut [f64], acc: &mut [f64], input: FillInput
         rows,
         ..
     } = input;
-    let telescoped = &tables.telescoped[..CODES * L];
+    // The mask keeps every index inside the padded table, so the lookups need no other check.
+    let telescoped = &tables.telescoped[..TERM_ROWS * L];
     let term = |c: u16| -> &[f64; L] {
-        let c = usize::from(c).min(CODES - 1);
-        telescoped[c * L..(c + 1) * L].try_into().unwrap()
+        let i = usize::from(c & CODE_MASK) * L;
+        telescoped[i..i + L].try_into().unwrap()
     };
     let stride = cols.len * L;
+    let acc = &mut acc[..stride];
     acc.fill(0.0);
     // Pixel rows above the first kept row and columns left of the first kept column would
     // cancel from every rectangle sum read (all its corners lie at or beyond them): the sums
     // start there, with exactly the same rectangle sums and fewer additions.
     let mut next_row = rows.a1;
+    // The table row that holds the column sums of the pixel rows above `next_row`, or None
+    // while `acc` does.
+    let mut sums_at: Option<usize> = None;
     for (y0, y1, row_at) in rows.spans() {
         // Table rows y0..=y1: row Y sums the pixel rows above it.
         for y in y0..=y1 {
-            let out = &mut sat[(row_at + y - y0) * stride..(row_at + y - y0 + 1) * stride];
-            // Bring the column sums to table row y. The last pixel row's pass also stores the
-            // sums into the table row (the same values a copy of `acc` would give).
-            let mut stored = false;
-            while next_row < y {
-                let last = next_row + 1 == y;
+            let r = row_at + y - y0;
+            // Pixel rows that no kept table row ends at only add to the column sums.
+            while next_row + 1 < y {
+                if let Some(at) = sums_at.take() {
+                    acc.copy_from_slice(&sat[at * stride..(at + 1) * stride]);
+                }
                 let row_codes = &codes[next_row * width..(next_row + 1) * width];
                 let mut running = [0.0f64; L];
                 let mut x = cols.a1;
                 for (a, b, at) in cols.spans() {
                     for &c in &row_codes[x..a] {
-                        let t = term(c);
-                        for k in 0..L {
-                            running[k] += t[k];
-                        }
+                        add(&mut running, term(c));
                     }
-                    let span = at * L..(at + b - a + 1) * L;
-                    let cells = acc[span.clone()].chunks_exact_mut(L);
-                    if last {
-                        let outs = out[span].chunks_exact_mut(L);
-                        for (i, (cell, o)) in cells.zip(outs).enumerate() {
-                            let cell: &mut [f64; L] = cell.try_into().unwrap();
-                            let o: &mut [f64; L] = o.try_into().unwrap();
-                            for k in 0..L {
-                                cell[k] += running[k];
-                                o[k] = cell[k];
-                            }
-                            if a + i < b {
-                                let t = term(row_codes[a + i]);
-                                for k in 0..L {
-                                    running[k] += t[k];
-                                }
-                            }
-                        }
-                    } else {
-                        for (i, cell) in cells.enumerate() {
-                            let cell: &mut [f64; L] = cell.try_into().unwrap();
-                            for k in 0..L {
-                                cell[k] += running[k];
-                            }
-                            if a + i < b {
-                                let t = term(row_codes[a + i]);
-                                for k in 0..L {
-                                    running[k] += t[k];
-                                }
-                            }
-                        }
+                    let (body, tail) = acc[at * L..(at + b - a + 1) * L].split_at_mut((b - a) * L);
+                    for (cell, &c) in body.chunks_exact_mut(L).zip(&row_codes[a..b]) {
+                        add(cell.try_into().unwrap(), &running);
+                        add(&mut running, term(c));
                     }
+                    add(tail.try_into().unwrap(), &running);
                     x = b;
                 }
                 next_row += 1;
-                stored = last;
             }
-            if !stored {
-                out.copy_from_slice(&acc[..stride]);
+            let (above, rest) = sat.split_at_mut(r * stride);
+            let out = &mut rest[..stride];
+            let sums: &[f64] = match sums_at {
+                Some(at) => &above[at * stride..(at + 1) * stride],
+                None => acc,
+            };
+            if next_row < y {
+                // The last pixel row above table row y: the row is the sums so far plus it.
+                let row_codes = &codes[next_row * width..(next_row + 1) * width];
+                let mut running = [0.0f64; L];
+                let mut x = cols.a1;
+                for (a, b, at) in cols.spans() {
+                    for &c in &row_codes[x..a] {
+                        add(&mut running, term(c));
+                    }
+                    let span = at * L..(at + b - a + 1) * L;
+                    let (body, tail) = out[span.clone()].split_at_mut((b - a) * L);
+                    let (sums_body, sums_tail) = sums[span].split_at((b - a) * L);
+                    for ((cell, before), &c) in body
+                        .chunks_exact_mut(L)
+                        .zip(sums_body.chunks_exact(L))
+                        .zip(&row_codes[a..b])
+                    {
+                        sum_into(
+                            cell.try_into().unwrap(),
+                            before.try_into().unwrap(),
+                            &running,
+                        );
+                        add(&mut running, term(c));
+                    }
+                    sum_into(
+                        tail.try_into().unwrap(),
+                        sums_tail.try_into().unwrap(),
+                        &running,
+                    );
+                    x = b;
+                }
+                next_row += 1;
+            } else {
+                out.copy_from_slice(sums);
             }
+            sums_at = Some(r);
         }
     }
     debug_assert!(next_row <= height);
 }
 
-/// [`fill_fixed`] for a layer count not known at compile time.
+/// `to += v`, element by element.
+#[inline(always)]
+fn add<const L: usize>(to: &mut [f64; L], v: &[f64; L]) {
+    for k in 0..L {
+        to[k] += v[k];
+    }
+}
+
+/// `out = a + b`, element by element. (Through a copy: `out` and `a` are cells of one table,
+/// and the compiler, unable to tell they do not overlap, would otherwise go one by one.)
+#[inline(always)]
+fn sum_into<const L: usize>(out: &mut [f64; L], a: &[f64; L], b: &[f64; L]) {
+    let mut v = *a;
+    for k in 0..L {
+        v[k] += b[k];
+    }
+    *out = v;
+}
+
+/// [`fill_fixed`] for a layer count not known at compile time (the same additions in the
+/// same order). `acc` holds `layers` more values than the column sums: the running sums.
 fn fill_any(sat: &mut [f64], acc: &mut [f64], input: FillInput<'_>) {
     let FillInput {
         tables,
@@ -715,40 +758,76 @@ fn fill_any(sat: &mut [f64], acc: &mut [f64], input: FillInput<'_>) {
         layers,
     } = input;
     let stride = cols.len * layers;
+    let (acc, running) = acc.split_at_mut(stride);
+    let running = &mut running[..layers];
     acc.fill(0.0);
-    let mut running = vec![0.0f64; layers];
+    let add = |to: &mut [f64], v: &[f64]| {
+        for (t, v) in to.iter_mut().zip(v) {
+            *t += v;
+        }
+    };
     let mut next_row = rows.a1;
-    for (y0, y1, at) in rows.spans() {
+    let mut sums_at: Option<usize> = None;
+    for (y0, y1, row_at) in rows.spans() {
         for y in y0..=y1 {
+            let r = row_at + y - y0;
             while next_row < y {
+                let last = next_row + 1 == y;
+                // The column sums this pixel row adds to, and where the result goes.
+                let (sums, out): (&[f64], &mut [f64]) = if last {
+                    let (above, rest) = sat.split_at_mut(r * stride);
+                    let sums: &[f64] = match sums_at {
+                        Some(at) => &above[at * stride..(at + 1) * stride],
+                        None => acc,
+                    };
+                    (sums, &mut rest[..stride])
+                } else {
+                    if let Some(at) = sums_at.take() {
+                        acc.copy_from_slice(&sat[at * stride..(at + 1) * stride]);
+                    }
+                    let acc: &mut [f64] = acc;
+                    // In place: `out` is `acc` itself (read before written, cell by cell).
+                    let sums: &[f64] = &[];
+                    (sums, acc)
+                };
                 let row_codes = &codes[next_row * width..(next_row + 1) * width];
                 running.fill(0.0);
                 let mut x = cols.a1;
                 for (a, b, at) in cols.spans() {
                     for &c in &row_codes[x..a] {
-                        for (r, t) in running.iter_mut().zip(tables.telescoped(c)) {
-                            *r += t;
-                        }
+                        add(running, tables.telescoped(c));
                     }
                     for i in 0..=b - a {
-                        let cell = &mut acc[(at + i) * layers..(at + i + 1) * layers];
-                        for (v, r) in cell.iter_mut().zip(&running) {
-                            *v += r;
+                        let cell = &mut out[(at + i) * layers..(at + i + 1) * layers];
+                        if sums.is_empty() {
+                            add(cell, running);
+                        } else {
+                            let before = &sums[(at + i) * layers..(at + i + 1) * layers];
+                            for ((o, s), v) in cell.iter_mut().zip(before).zip(running.iter()) {
+                                *o = s + v;
+                            }
                         }
                         if a + i < b {
-                            for (r, t) in
-                                running.iter_mut().zip(tables.telescoped(row_codes[a + i]))
-                            {
-                                *r += t;
-                            }
+                            add(running, tables.telescoped(row_codes[a + i]));
                         }
                     }
                     x = b;
                 }
                 next_row += 1;
+                if last {
+                    sums_at = Some(r);
+                }
             }
-            let out = &mut sat[(at + y - y0) * stride..(at + y - y0 + 1) * stride];
-            out.copy_from_slice(&acc[..stride]);
+            if sums_at != Some(r) {
+                // No pixel row above this table row (the first kept row): the sums so far.
+                let (above, rest) = sat.split_at_mut(r * stride);
+                let sums: &[f64] = match sums_at {
+                    Some(at) => &above[at * stride..(at + 1) * stride],
+                    None => acc,
+                };
+                rest[..stride].copy_from_slice(sums);
+                sums_at = Some(r);
+            }
         }
     }
     debug_assert!(next_row <= height);
@@ -787,12 +866,68 @@ mod tests {
         assert!(PixelModel { sigma_px: 0.0, ..m }.validate().is_err());
     }
 
+    type Fill = fn(&mut [f64], &mut [f64], FillInput<'_>);
+
+    /// The table fill as first written: the column sums of every pixel row in `acc`, copied
+    /// into the table at each kept row.
+    fn reference_fill(
+        tables: &LogTables,
+        width: usize,
+        codes: &[u16],
+        cols: Axis,
+        rows: Axis,
+    ) -> Vec<f64> {
+        let layers = tables.rings() + 1;
+        let stride = cols.len * layers;
+        let mut sat = vec![f64::NAN; rows.len * stride];
+        let mut acc = vec![0.0; stride];
+        let mut running = vec![0.0; layers];
+        let mut next_row = rows.a1;
+        for (y0, y1, row_at) in rows.spans() {
+            for y in y0..=y1 {
+                while next_row < y {
+                    let row_codes = &codes[next_row * width..(next_row + 1) * width];
+                    running.fill(0.0);
+                    let mut x = cols.a1;
+                    for (a, b, at) in cols.spans() {
+                        for &c in &row_codes[x..a] {
+                            for (r, t) in running.iter_mut().zip(tables.telescoped(c)) {
+                                *r += t;
+                            }
+                        }
+                        for i in 0..=b - a {
+                            for (v, r) in acc[(at + i) * layers..(at + i + 1) * layers]
+                                .iter_mut()
+                                .zip(&running)
+                            {
+                                *v += r;
+                            }
+                            if a + i < b {
+                                for (r, t) in
+                                    running.iter_mut().zip(tables.telescoped(row_codes[a + i]))
+                                {
+                                    *r += t;
+                                }
+                            }
+                        }
+                        x = b;
+                    }
+                    next_row += 1;
+                }
+                let r = row_at + y - y0;
+                sat[r * stride..(r + 1) * stride].copy_from_slice(&acc);
+            }
+        }
+        sat
+    }
+
     #[test]
-    fn the_vector_builds_agree_bit_for_bit() {
-        // The AVX2 fill (when this CPU has it) and the baseline one give the same tables, so
-        // a replay's tracks do not depend on the machine.
+    fn the_table_fills_agree_bit_for_bit() {
+        // The AVX2 fill (when this CPU has it), the baseline one and the one for any layer
+        // count give the same tables as the fill first written (every pixel row's column sums
+        // kept apart), so a replay's tracks do not depend on the machine.
         let mut rng = Rng::seed_from_u64(21);
-        for sigma in [1.0, 2.5] {
+        for sigma in [0.7, 1.0, 2.5] {
             let tables = LogTables::new(&PixelModel {
                 sigma_px: sigma,
                 ..PixelModel::default()
@@ -808,23 +943,38 @@ mod tests {
                     }
                 })
                 .collect();
-            let (cols, rows) = (Axis::new((0, 20), (35, 57)), Axis::full(h));
-            let cells = cols.len * rows.len * layers;
-            let (mut a, mut b) = (vec![0.0; cells], vec![1.0; cells]);
-            let (mut acc_a, mut acc_b) =
-                (vec![0.0; cols.len * layers], vec![0.0; cols.len * layers]);
-            let input = FillInput {
-                tables: &tables,
-                width: w,
-                height: h,
-                codes: &codes,
-                cols,
-                rows,
-                layers,
-            };
-            fill_layers(&mut a, &mut acc_a, input);
-            fill_dispatch(&mut b, &mut acc_b, input);
-            assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()));
+            let axes = [
+                (Axis::new((0, 20), (35, 57)), Axis::full(h)),
+                (Axis::new((4, 20), (35, 50)), Axis::new((3, 12), (25, 38))),
+                (Axis::new((9, 30), (25, 40)), Axis::new((0, 0), (2, 41))),
+                (Axis::full(w), Axis::new((5, 6), (8, 9))),
+            ];
+            for (cols, rows) in axes {
+                let cells = cols.len * rows.len * layers;
+                let expected = reference_fill(&tables, w, &codes, cols, rows);
+                let input = FillInput {
+                    tables: &tables,
+                    width: w,
+                    height: h,
+                    codes: &codes,
+                    cols,
+                    rows,
+                    layers,
+                };
+                let fills: [Fill; 3] = [fill_layers, fill_dispatch, fill_any];
+                for (f, fill) in fills.iter().enumerate() {
+                    // Stale values everywhere: every cell must be written.
+                    let mut sat = vec![f64::NAN; cells];
+                    let mut acc = vec![f64::NAN; (cols.len + 1) * layers];
+                    fill(&mut sat, &mut acc, input);
+                    assert!(
+                        sat.iter()
+                            .zip(&expected)
+                            .all(|(x, y)| x.to_bits() == y.to_bits()),
+                        "sigma {sigma}, fill {f}, {cols:?} {rows:?}"
+                    );
+                }
+            }
         }
     }
 
