@@ -124,6 +124,27 @@ pub fn pixel_code(p: f32) -> u16 {
     (u16::from(occupied) << 8) | u
 }
 
+/// The code of an unoccupied pixel (p < 0.5), 512 for an occupied one: [`pixel_code`] with
+/// occupied pixels left out of a measurement (the code `NOT_MEMBER` of `likelihood`). Below
+/// 0.5, min(p, 1 − p) is p, so this is the same formula without the select (tested).
+#[inline]
+pub fn unoccupied_code(p: f32) -> u16 {
+    #[allow(clippy::manual_clamp)]
+    let rounded = (p * 510.0 + 0.5).max(0.0).min(255.0);
+    // SAFETY: `rounded` is finite and in [0, 255], so the conversion is exact (truncation).
+    let u = unsafe { rounded.to_int_unchecked::<i32>() } as u16;
+    if p >= 0.5 {
+        512
+    } else {
+        u
+    }
+}
+
+/// [`unoccupied_code`] of every probability of `p` appended to `out`.
+pub fn extend_unoccupied_codes(p: &[f32], out: &mut Vec<u16>) {
+    out.extend(p.iter().map(|&p| unoccupied_code(p)));
+}
+
 /// [`pixel_code`] of every probability of `p` into `out` (same length).
 pub fn pixel_codes(p: &[f32], out: &mut [u16]) {
     for (o, &p) in out.iter_mut().zip(p) {
@@ -189,10 +210,16 @@ mod tests {
         values.extend((0..=200_000).map(|i| i as f32 / 200_000.0));
         let mut out = vec![0u16; values.len()];
         pixel_codes(&values, &mut out);
-        for (&p, &c) in values.iter().zip(&out) {
+        let mut unoccupied = vec![7u16];
+        extend_unoccupied_codes(&values, &mut unoccupied);
+        for ((&p, &c), &u) in values.iter().zip(&out).zip(&unoccupied[1..]) {
             assert_eq!(c, reference_code(p), "p = {p} ({:#x})", p.to_bits());
             assert_eq!(pixel_code(p), c);
+            let expected = if c < 256 { c } else { 512 };
+            assert_eq!(u, expected, "p = {p} ({:#x})", p.to_bits());
+            assert_eq!(unoccupied_code(p), u);
         }
+        assert_eq!(unoccupied[0], 7);
     }
 
     #[test]

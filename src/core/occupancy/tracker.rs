@@ -29,7 +29,7 @@ use thiserror::Error;
 
 use super::cluster::{cluster_runs, find_runs, Cluster, Run};
 use super::likelihood::{LogTables, Measurement, ModelError, PixelBox, PixelModel, NOT_MEMBER};
-use super::map::{pixel_codes, OccupancyMap};
+use super::map::{extend_unoccupied_codes, pixel_codes, OccupancyMap};
 use super::normal::Ziggurat;
 use crate::core::rng::Rng;
 
@@ -298,8 +298,6 @@ struct Scratch {
     /// The same, snapped to pixels.
     boxes: Vec<PixelBox>,
     gains: Vec<f64>,
-    /// Which pixels of a measurement region belong to a cluster or its margin.
-    membership: Vec<u8>,
     /// A measurement region's codes, `NOT_MEMBER` outside the pixel set.
     local_codes: Vec<u16>,
     measurement: Measurement,
@@ -425,7 +423,6 @@ impl OccupancyTracker {
                     probability,
                     width,
                     height,
-                    &mut scratch.membership,
                     &mut scratch.local_codes,
                     &others,
                     particle_extent(&scratch.boxes),
@@ -746,7 +743,6 @@ fn cluster_measurement(
     probability: &[f32],
     width: usize,
     height: usize,
-    membership: &mut Vec<u8>,
     local: &mut Vec<u16>,
     others: &[PixelBox],
     particles: Option<PixelBox>,
@@ -777,14 +773,17 @@ fn cluster_measurement(
         None => (x0, y0, x1, y1),
     };
     let (rw, rh) = ((x1 - x0) as usize, (y1 - y0) as usize);
-    membership.clear();
-    membership.resize(rw * rh, 0);
+    // The region's unoccupied pixels (the occupied ones of other clusters are left out)...
+    unoccupied_codes(probability, width, x0, y0, rw, rh, local);
+    // ... and the cluster's own occupied pixels: after this, the codes of 256..512 in the
+    // region are exactly the cluster's pixels.
     for run in &cluster.runs {
-        let ry = (i64::from(run.y) - y0) as usize;
-        let row = &mut membership[ry * rw..(ry + 1) * rw];
-        for v in &mut row[(i64::from(run.x1) - x0) as usize..(i64::from(run.x2) - x0) as usize] {
-            *v = 1;
-        }
+        let (y, a, b) = (run.y as usize, run.x1 as usize, run.x2 as usize);
+        let at = (y - y0 as usize) * rw + (a - x0 as usize);
+        pixel_codes(
+            &probability[y * width + a..y * width + b],
+            &mut local[at..at + b - a],
+        );
     }
     // Occupied pixels inside another track's predicted box (and not inside this one's) are
     // that track's to explain: without this, a box grows over a touching neighbour, whose
@@ -803,24 +802,11 @@ fn cluster_measurement(
             for rx in ax..bx {
                 let (x, y) = (x0 + rx as i64, y0 + ry as i64);
                 let inside_own = x >= own.x1 && x < own.x2 && y >= own.y1 && y < own.y2;
-                let v = &mut membership[ry * rw + rx];
-                if *v == 1 && !inside_own {
-                    *v = 2;
+                let c = &mut local[ry * rw + rx];
+                if (256..NOT_MEMBER).contains(c) && !inside_own {
+                    *c = NOT_MEMBER;
                 }
             }
-        }
-    }
-    local.clear();
-    for ry in 0..rh {
-        let image_row = &probability[(y0 as usize + ry) * width + x0 as usize..][..rw];
-        let member_row = &membership[ry * rw..(ry + 1) * rw];
-        // Two simple passes (codes, then membership) that the compiler vectorises.
-        let start = local.len();
-        local.resize(start + rw, 0);
-        pixel_codes(image_row, &mut local[start..]);
-        for (c, &m) in local[start..].iter_mut().zip(member_row) {
-            let keep = (m == 1) | ((m == 0) & (*c < 256));
-            *c = if keep { *c } else { NOT_MEMBER };
         }
     }
     Region {
@@ -828,6 +814,29 @@ fn cluster_measurement(
         y0,
         width: rw,
         height: rh,
+    }
+}
+
+// `extend_unoccupied_codes` leaves occupied pixels out with 512.
+const _: () = assert!(NOT_MEMBER == 512);
+
+/// The codes of the image rectangle `x0..x0+rw, y0..y0+rh` into `out` (row-major), with
+/// [`NOT_MEMBER`] for its occupied pixels. One pass, written without branches so that it
+/// vectorises; `out` is written, not first cleared.
+fn unoccupied_codes(
+    probability: &[f32],
+    width: usize,
+    x0: i64,
+    y0: i64,
+    rw: usize,
+    rh: usize,
+    out: &mut Vec<u16>,
+) {
+    out.clear();
+    out.reserve(rw * rh);
+    for ry in 0..rh {
+        let image_row = &probability[(y0 as usize + ry) * width + x0 as usize..][..rw];
+        extend_unoccupied_codes(image_row, out);
     }
 }
 
@@ -848,16 +857,7 @@ fn absence_measurement(
     let x1 = (b.x2 + m).clamp(0, width as i64);
     let y1 = (b.y2 + m).clamp(0, height as i64);
     let (rw, rh) = ((x1 - x0) as usize, (y1 - y0) as usize);
-    local.clear();
-    for ry in 0..rh {
-        let image_row = &probability[(y0 as usize + ry) * width + x0 as usize..][..rw];
-        let start = local.len();
-        local.resize(start + rw, 0);
-        pixel_codes(image_row, &mut local[start..]);
-        for c in &mut local[start..] {
-            *c = if *c < 256 { *c } else { NOT_MEMBER };
-        }
-    }
+    unoccupied_codes(probability, width, x0, y0, rw, rh, local);
     Region {
         x0,
         y0,
