@@ -29,15 +29,32 @@ pub struct Cluster {
 }
 
 /// Appends the runs of occupied pixels (p ≥ 0.5) of a row-major probability map to `out`.
-/// Skips unoccupied stretches, and runs through occupied ones, sixteen pixels at a time (a
-/// branch-free test that vectorises).
+/// Skips unoccupied stretches 64 pixels at a time (the OR of their bit patterns: below that
+/// of 0.5, no pixel is ≥ 0.5; a negative or NaN value only sends the stretch to the finer
+/// test), then sixteen at a time (a branch-free comparison), and runs through occupied
+/// stretches sixteen at a time. All of these vectorise. NaN reads as unoccupied.
 pub fn find_runs(probability: &[f32], width: usize, out: &mut Vec<Run>) {
     const CHUNK: usize = 16;
+    const WIDE: usize = 64;
+    // The bits of every f32 from 0.5 up (to +∞) are at least these, as unsigned integers,
+    // so an OR of bit patterns below them has no such value.
+    const HALF_BITS: u32 = 0x3F00_0000;
+    debug_assert_eq!(0.5f32.to_bits(), HALF_BITS);
+    // NaN is unoccupied (and does not stop the scan).
+    let occupied = |p: f32| p >= 0.5;
     out.clear();
     for (y, row) in probability.chunks_exact(width).enumerate() {
         let mut x = 0;
         while x < width {
-            if row[x] < 0.5 {
+            if !occupied(row[x]) {
+                while x + WIDE <= width
+                    && row[x..x + WIDE]
+                        .iter()
+                        .fold(0u32, |acc, &p| acc | p.to_bits())
+                        < HALF_BITS
+                {
+                    x += WIDE;
+                }
                 while x + CHUNK <= width
                     && !row[x..x + CHUNK]
                         .iter()
@@ -45,7 +62,7 @@ pub fn find_runs(probability: &[f32], width: usize, out: &mut Vec<Run>) {
                 {
                     x += CHUNK;
                 }
-                while x < width && row[x] < 0.5 {
+                while x < width && !occupied(row[x]) {
                     x += 1;
                 }
                 if x == width {
@@ -60,7 +77,7 @@ pub fn find_runs(probability: &[f32], width: usize, out: &mut Vec<Run>) {
             {
                 x += CHUNK;
             }
-            while x < width && row[x] >= 0.5 {
+            while x < width && occupied(row[x]) {
                 x += 1;
             }
             out.push(Run {
@@ -231,6 +248,57 @@ mod tests {
                     reference.iter().flatten().max().map_or(0, |m| m + 1)
                 );
             }
+        }
+    }
+
+    #[test]
+    fn runs_match_a_pixel_by_pixel_scan() {
+        let mut rng = Rng::seed_from_u64(17);
+        let odd = [
+            0.5,
+            0.499_999_97,
+            -0.0,
+            1.0,
+            f32::NAN,
+            -1.0,
+            0.0,
+            f32::INFINITY,
+        ];
+        for (width, density) in [(1, 0.5), (63, 0.01), (64, 0.0), (200, 0.002), (333, 0.3)] {
+            let height = 7;
+            let p: Vec<f32> = (0..width * height)
+                .map(|_| {
+                    if rng.chance(0.01) {
+                        odd[rng.below(odd.len() as u64) as usize]
+                    } else if rng.chance(density) {
+                        rng.uniform_in(0.5, 1.0) as f32
+                    } else {
+                        rng.uniform_in(0.0, 0.5) as f32
+                    }
+                })
+                .collect();
+            let mut expected = Vec::new();
+            for y in 0..height {
+                let mut x = 0;
+                while x < width {
+                    if p[y * width + x] >= 0.5 {
+                        let start = x;
+                        while x < width && p[y * width + x] >= 0.5 {
+                            x += 1;
+                        }
+                        expected.push(Run {
+                            y: y as u32,
+                            x1: start as u32,
+                            x2: x as u32,
+                        });
+                    } else {
+                        x += 1;
+                    }
+                }
+            }
+            let mut runs = vec![Run { y: 9, x1: 9, x2: 9 }];
+            find_runs(&p, width, &mut runs);
+            assert_eq!(runs, expected, "width {width}");
         }
     }
 
