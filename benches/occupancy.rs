@@ -1,8 +1,9 @@
 //! Occupancy tracker speed: `cargo bench --bench occupancy`.
 //!
 //! A 1242 × 375 map (KITTI's image size) with ten moving objects, tracked with 500 particles
-//! per track, against two plain passes over the same map for scale: summing the probabilities,
-//! and computing the 8-bit uncertainty map.
+//! per track (forty maps in turn, 75 MB: each comes from memory, not the cache; and the same
+//! with the map just read), against two plain passes over the same map for scale: summing the
+//! probabilities, and computing the 8-bit uncertainty map.
 
 use divan::{black_box, Bencher};
 use tracker::core::occupancy::map::OccupancyMap;
@@ -85,4 +86,33 @@ fn plain_pass_uncertainty_map(bencher: Bencher) {
     bencher
         .counter(divan::counter::ItemsCount::new(1usize))
         .bench(|| black_box(map).uncertainty_u8());
+}
+
+/// The same, with each map read once just before the step (as after decoding it or receiving
+/// it): the first one reads every map from memory, as a map that arrives while the cache
+/// holds other work would be.
+#[divan::bench(args = [500])]
+fn track_1242x375_ten_objects_map_in_cache(bencher: Bencher, particles: usize) {
+    let maps = frames(40);
+    let config = OccupancyConfig {
+        particles,
+        ..OccupancyConfig::default()
+    };
+    let mut tracker = OccupancyTracker::new(config).unwrap();
+    let mut rng = Rng::seed_from_u64(1);
+    for map in &maps[..10] {
+        tracker.step(map, 0.1, &mut rng);
+    }
+    let mut k = 10;
+    bencher
+        .with_inputs(|| {
+            k += 1;
+            let m = &maps[k % maps.len()];
+            black_box(m.probabilities().iter().map(|&p| f64::from(p)).sum::<f64>());
+            m
+        })
+        .bench_local_values(|m| {
+            let out = tracker.step(black_box(m), 0.1, &mut rng);
+            out.tracks.len()
+        });
 }

@@ -9,6 +9,7 @@ pub mod assignment;
 pub mod association;
 pub mod calibration;
 pub mod geometry;
+pub mod logexp;
 pub mod matrix;
 pub mod occupancy;
 pub mod particle;

@@ -31,6 +31,7 @@ use super::cluster::{cluster_runs, find_runs, Cluster, Run};
 use super::likelihood::{LogTables, Measurement, ModelError, PixelBox, PixelModel, NOT_MEMBER};
 use super::map::{extend_unoccupied_codes, pixel_codes, OccupancyMap};
 use super::normal::Ziggurat;
+use crate::core::logexp::{exp_nonpositive_in_place, softplus_difference_in_place};
 use crate::core::rng::Rng;
 
 /// State dimension: centre x, centre y, width, height (pixels) and their rates (pixels/s).
@@ -298,6 +299,8 @@ struct Scratch {
     /// The same, snapped to pixels.
     boxes: Vec<PixelBox>,
     gains: Vec<f64>,
+    /// Per guided hypothesis, log guide density − log prior density (see `draw_particles`).
+    deltas: Vec<f64>,
     /// A measurement region's codes, `NOT_MEMBER` outside the pixel set.
     local_codes: Vec<u16>,
     measurement: Measurement,
@@ -834,10 +837,36 @@ fn unoccupied_codes(
 ) {
     out.clear();
     out.reserve(rw * rh);
+    let row_start = |ry: usize| (y0 as usize + ry) * width + x0 as usize;
     for ry in 0..rh {
-        let image_row = &probability[(y0 as usize + ry) * width + x0 as usize..][..rw];
-        extend_unoccupied_codes(image_row, out);
+        if ry + PREFETCH_ROWS < rh {
+            prefetch(&probability[row_start(ry + PREFETCH_ROWS)..][..rw]);
+        }
+        extend_unoccupied_codes(&probability[row_start(ry)..][..rw], out);
     }
+}
+
+/// How many rows ahead [`unoccupied_codes`] asks for the map's cache lines: a region's rows
+/// lie a map row apart, too far for the hardware prefetchers, and the map has usually left
+/// the cache since the pass that found its runs.
+const PREFETCH_ROWS: usize = 8;
+
+/// Asks the CPU to bring the cache lines of `values` into the cache (a hint only: no effect
+/// on any result).
+#[inline]
+fn prefetch(values: &[f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        const PER_LINE: usize = 64 / std::mem::size_of::<f32>();
+        for chunk in values.chunks(PER_LINE) {
+            // SAFETY: SSE is part of x86-64, and a prefetch reads nothing (any address is
+            // allowed; these are inside `values`).
+            unsafe { _mm_prefetch::<_MM_HINT_T0>(chunk.as_ptr().cast()) };
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = values;
 }
 
 /// The unoccupied pixels around a track's predicted box: evidence that it is not there.
@@ -979,6 +1008,7 @@ fn draw_particles(
     let prior_mean = [track.mean[0], track.mean[1], track.mean[2], track.mean[3]];
     scratch.particles.clear();
     scratch.gains.clear();
+    scratch.deltas.clear();
     scratch.boxes.clear();
     // The jump component of the prior: centred on the prediction, each edge free to move by
     // about JUMP_SPREAD of the box's size.
@@ -1029,26 +1059,17 @@ fn draw_particles(
                 }
                 // The prior is the mixture (1 − ε) N(prediction) + ε N(jump): with
                 // d = ln ε + log_jump − ln(1 − ε) − log_prior,
-                // log prior = ln(1 − ε) + log_prior + ln(1 + e^d).
+                // log prior = ln(1 − ε) + log_prior + ln(1 + e^d); and the proposal
+                // log(½ e^log_prior + ½ e^log_guide) = log_prior − ln 2 + ln(1 + e^δ), with
+                // δ = log_guide − log_prior. The log ratio is then ln(1 − ε) + ln 2 +
+                // softplus(d) − softplus(δ), computed for all particles at once below.
                 let mut q = 0.0;
                 for i in 0..4 {
                     let y = (b4[i] - prior_mean[i]) * jump_inv_sd[i];
                     q += y * y;
                 }
-                let d = JUMP_LOG_ODDS + (-0.5 * q - log_det_jump) - log_prior;
-                let softplus_d = if d > 0.0 {
-                    d + (-d).exp().ln_1p()
-                } else {
-                    d.exp().ln_1p()
-                };
-                // log(½ e^log_prior + ½ e^log_guide) = log_prior − ln 2 + ln(1 + e^δ).
-                let delta = log_guide - log_prior;
-                log_ratio = JUMP_LN_STAY + softplus_d + std::f64::consts::LN_2
-                    - if delta > 0.0 {
-                        delta + (-delta).exp().ln_1p()
-                    } else {
-                        delta.exp().ln_1p()
-                    };
+                log_ratio = JUMP_LOG_ODDS + (-0.5 * q - log_det_jump) - log_prior;
+                scratch.deltas.push(log_guide - log_prior);
             }
             _ => lower_times(&mut b4, &prior_mean, &l, &z),
         }
@@ -1057,6 +1078,13 @@ fn draw_particles(
             .push(PixelBox::snap(b4[0], b4[1], b4[2].max(1.0), b4[3].max(1.0)));
         scratch.gains.push(log_ratio);
         scratch.particles.push(b4);
+    }
+    if guide.is_some() {
+        softplus_difference_in_place(
+            JUMP_LN_STAY + std::f64::consts::LN_2,
+            &mut scratch.gains,
+            &scratch.deltas,
+        );
     }
     l
 }
@@ -1096,8 +1124,9 @@ fn score_and_refit(
         .fold(f64::NEG_INFINITY, f64::max);
     // Turn the log-weights into weights in place (the gains are not needed after this).
     for g in &mut scratch.gains {
-        *g = (*g - max_gain).exp();
+        *g -= max_gain;
     }
+    exp_nonpositive_in_place(&mut scratch.gains);
     let weights = &scratch.gains;
     let weight_sum: f64 = weights.iter().sum();
     // Log of the mean weight over the no-object likelihood: the likelihood-ratio factor.
