@@ -188,24 +188,15 @@ pub fn decode_png(bytes: &[u8]) -> Result<OccupancyMap, DecodeError> {
     let image = DynamicImage::from_decoder(decoder).map_err(DecodeError::Corrupt)?;
     // Both sides are at most MAX_PIXELS, which fits in usize on every supported target.
     let (width, height) = (width as usize, height as usize);
-    let probability: Vec<f32> = match image {
-        DynamicImage::ImageLuma8(buffer) => buffer
-            .into_raw()
-            .into_iter()
-            .map(|v| f32::from(v) / 255.0)
-            .collect(),
-        DynamicImage::ImageLuma16(buffer) => buffer
-            .into_raw()
-            .into_iter()
-            .map(|v| f32::from(v) / 65535.0)
-            .collect(),
+    Ok(match image {
+        DynamicImage::ImageLuma8(buffer) => OccupancyMap::from_u8_levels(width, height, &buffer)?,
+        DynamicImage::ImageLuma16(buffer) => OccupancyMap::from_u16_levels(width, height, &buffer)?,
         other => {
             return Err(DecodeError::UnsupportedColor {
                 color: describe_color(header.as_ref(), other.color()),
             })
         }
-    };
-    Ok(OccupancyMap::new(width, height, probability)?)
+    })
 }
 
 /// Reads a grayscale PNG map (see [`decode_png`]); errors name the file.

@@ -27,21 +27,41 @@ pub enum MapError {
     OutOfRange { x: usize, y: usize, value: f32 },
 }
 
+/// A non-empty `width × height` map has exactly `width · height` values.
+fn check_size(width: usize, height: usize, len: usize) -> Result<(), MapError> {
+    if width == 0 || height == 0 {
+        return Err(MapError::Empty { width, height });
+    }
+    let expected = width
+        .checked_mul(height)
+        .ok_or(MapError::Empty { width, height })?;
+    if len != expected {
+        return Err(MapError::Size {
+            width,
+            height,
+            expected,
+            got: len,
+        });
+    }
+    Ok(())
+}
+
 impl OccupancyMap {
     /// Checks the size and that every value is a probability.
     pub fn new(width: usize, height: usize, probability: Vec<f32>) -> Result<Self, MapError> {
-        if width == 0 || height == 0 {
-            return Err(MapError::Empty { width, height });
-        }
-        let expected = width
-            .checked_mul(height)
-            .ok_or(MapError::Empty { width, height })?;
-        if probability.len() != expected {
-            return Err(MapError::Size {
+        check_size(width, height, probability.len())?;
+        // A branch-free test over blocks first (it vectorises: one pass over a valid map
+        // costs a fraction of the per-pixel loop below, which only runs to name the first
+        // bad pixel). NaN fails both comparisons.
+        let in_range = |p: f32| (p >= 0.0) & (p <= 1.0);
+        let all_valid = probability
+            .chunks(256)
+            .all(|block| block.iter().fold(true, |ok, &p| ok & in_range(p)));
+        if all_valid {
+            return Ok(OccupancyMap {
                 width,
                 height,
-                expected,
-                got: probability.len(),
+                probability,
             });
         }
         for (i, &p) in probability.iter().enumerate() {
@@ -59,6 +79,30 @@ impl OccupancyMap {
                 });
             }
         }
+        // Unreachable (the block test found a value outside [0, 1]), kept total.
+        Ok(OccupancyMap {
+            width,
+            height,
+            probability,
+        })
+    }
+
+    /// A map from 8-bit grey levels, probability = level / 255 (as in an 8-bit PNG map):
+    /// every level is a probability, so only the size is checked.
+    pub fn from_u8_levels(width: usize, height: usize, levels: &[u8]) -> Result<Self, MapError> {
+        check_size(width, height, levels.len())?;
+        let probability = levels.iter().map(|&v| f32::from(v) / 255.0).collect();
+        Ok(OccupancyMap {
+            width,
+            height,
+            probability,
+        })
+    }
+
+    /// A map from 16-bit grey levels, probability = level / 65535.
+    pub fn from_u16_levels(width: usize, height: usize, levels: &[u16]) -> Result<Self, MapError> {
+        check_size(width, height, levels.len())?;
+        let probability = levels.iter().map(|&v| f32::from(v) / 65535.0).collect();
         Ok(OccupancyMap {
             width,
             height,
@@ -253,5 +297,45 @@ mod tests {
         ));
         let map = OccupancyMap::new(2, 1, vec![0.1, 0.9]).unwrap();
         assert_eq!(map.get(1, 0), 0.9);
+        let levels = OccupancyMap::from_u8_levels(3, 1, &[0, 128, 255]).unwrap();
+        assert_eq!(levels.probabilities(), &[0.0, 128.0 / 255.0, 1.0]);
+        let levels = OccupancyMap::from_u16_levels(2, 1, &[65535, 1]).unwrap();
+        assert_eq!(levels.probabilities(), &[1.0, 1.0 / 65535.0]);
+        assert!(matches!(
+            OccupancyMap::from_u8_levels(2, 2, &[0; 3]),
+            Err(MapError::Size { got: 3, .. })
+        ));
+        assert!(matches!(
+            OccupancyMap::from_u16_levels(0, 2, &[]),
+            Err(MapError::Empty { .. })
+        ));
+        // Anywhere in a large map, the first bad pixel is named; −0 and both ends pass.
+        let (w, h) = (1242, 375);
+        let with = |at: usize, v: f32| {
+            let mut p = vec![0.5f32; w * h];
+            p[at] = v;
+            p
+        };
+        for v in [-0.0, 0.0, 1.0] {
+            assert!(OccupancyMap::new(w, h, with(w * h - 1, v)).is_ok());
+        }
+        assert_eq!(
+            OccupancyMap::new(w, h, with(300 * w + 7, f32::NAN)),
+            Err(MapError::NotFinite { x: 7, y: 300 })
+        );
+        assert!(matches!(
+            OccupancyMap::new(w, h, with(w * h - 1, 1.000_000_1)),
+            Err(MapError::OutOfRange { x, y, .. }) if (x, y) == (w - 1, h - 1)
+        ));
+        assert!(matches!(
+            OccupancyMap::new(w, h, with(0, -1e-7)),
+            Err(MapError::OutOfRange { x: 0, y: 0, .. })
+        ));
+        let mut two = with(900, f32::NAN);
+        two[w * h - 3] = 2.0;
+        assert_eq!(
+            OccupancyMap::new(w, h, two),
+            Err(MapError::NotFinite { x: 900, y: 0 })
+        );
     }
 }
