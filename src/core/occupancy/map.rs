@@ -53,6 +53,8 @@ impl OccupancyMap {
         // A branch-free test over blocks first (it vectorises: one pass over a valid map
         // costs a fraction of the per-pixel loop below, which only runs to name the first
         // bad pixel). NaN fails both comparisons.
+        // (`&`, not `contains`' short-circuit `&&`, so the fold stays a vector AND.)
+        #[allow(clippy::manual_range_contains)]
         let in_range = |p: f32| (p >= 0.0) & (p <= 1.0);
         let all_valid = probability
             .chunks(256)
