@@ -1198,16 +1198,20 @@ impl ParticleTracker {
                     .iter()
                     .enumerate()
                     .filter(|(_, m)| eligible(m) && !holding.contains(&m.id))
-                    // An object whose prediction has mostly left the image is gone: its ID
-                    // must not pass to the next car that reaches the same border.
-                    .filter(|(_, m)| {
-                        let predicted = pixels(&m.state, sw, sh).to_xywh().to_xyxy();
-                        predicted.clipped_to(sw, sh).area() >= 0.5 * predicted.area()
-                    })
+                    // Only the part of the predicted box inside the image can be seen: a near
+                    // car leaving through a border shows a shrinking part of a growing box.
                     .map(|(i, m)| {
-                        let predicted = pixels(&m.state, sw, sh).to_xywh().to_xyxy();
-                        (iou(&own, &predicted).max(iou(&own, &m.last_px)), i)
+                        let visible = pixels(&m.state, sw, sh)
+                            .to_xywh()
+                            .to_xyxy()
+                            .clipped_to(sw, sh);
+                        (i, m, visible)
                     })
+                    // An object whose visible part is less than half what was last seen of it
+                    // has left: its ID must not pass to the next car that reaches the same
+                    // border.
+                    .filter(|(_, m, visible)| visible.area() >= 0.5 * m.last_px.area())
+                    .map(|(i, m, visible)| (iou(&own, &visible).max(iou(&own, &m.last_px)), i))
                     .filter(|(o, _)| *o >= c.label_memory_iou)
                     .max_by(|a, b| a.0.total_cmp(&b.0).then(b.1.cmp(&a.1)))
                     .map(|(_, i)| i)
@@ -1654,6 +1658,48 @@ mod tests {
             let out = run(&config, &frames, 2);
             assert!(out[12].is_empty(), "lost in the gap: {out:?}");
             assert_eq!(out[16].len(), 1, "tracked again: {out:?}");
+            assert_eq!(
+                distinct_ids(&out),
+                vec![1],
+                "{:?}: {out:?}",
+                config.detection_sets
+            );
+        }
+    }
+
+    #[test]
+    fn a_near_car_that_leaves_through_the_border_keeps_its_id_after_a_gap() {
+        // A car 2 m to the left, 10 m ahead, coming closer at 2.5 m/s, through a pinhole
+        // (f = 700 px): it grows and drifts out of the left border. Unseen in frames 27–30,
+        // while it starts to leave, it comes back as the last half, then 37 %, 25 % and 13 % of
+        // its box: its predicted box has mostly left the image, but what is visible of it is
+        // more than was last seen.
+        let frames: Vec<Vec<Detection>> = (0..35)
+            .map(|k| {
+                let depth_m = 10.0 - 0.25 * k as f64;
+                let (cx, w) = (621.0 - 700.0 * 2.0 / depth_m, 700.0 * 1.8 / depth_m);
+                let h = 420.0 / depth_m;
+                let (x1, x2) = ((cx - w / 2.0).max(0.0), (cx + w / 2.0).min(1242.0));
+                let (y1, y2) = ((187.5 - h / 2.0).max(0.0), (187.5 + h / 2.0).min(375.0));
+                match k {
+                    27..31 => Vec::new(),
+                    _ => vec![detection(x1, y1, x2 - x1, y2 - y1, 4.0)],
+                }
+            })
+            .collect();
+        for config in modes() {
+            let config = ParticleConfig {
+                survival: 0.9,
+                detection: 0.98,
+                motion: Motion::Perspective,
+                ..config
+            };
+            let out = run(&config, &frames, 2);
+            assert!(out[30].is_empty(), "lost in the gap: {out:?}");
+            assert!(
+                out[32..].iter().any(|f| f.len() == 1),
+                "tracked again: {out:?}"
+            );
             assert_eq!(
                 distinct_ids(&out),
                 vec![1],
