@@ -175,6 +175,9 @@ def main():
     ap.add_argument("--seed", type=int, default=0, help="first tracker seed")
     ap.add_argument("--seeds", type=int, default=2, help="tracker seeds each trial is scored on (mean)")
     ap.add_argument("--start", help="a config section (TOML) to start from; its keys are the first trial")
+    ap.add_argument("--fix", default="", help="comma-separated keys held at their starting values (not"
+                    " searched): e.g. the ones that set how many boxes each track is gated against, to keep"
+                    " a speed budget")
     ap.add_argument("--output", required=True)
     args = ap.parse_args()
 
@@ -184,6 +187,12 @@ def main():
     if args.tracker == "baseline":
         space.update(BASELINE_SPACE)
         del choices["weighting"]
+    fixed = [k for k in args.fix.split(",") if k]
+    unknown = [k for k in fixed if k not in space]
+    if unknown:
+        ap.error(f"--fix: not searched keys: {', '.join(unknown)}")
+    for k in fixed:
+        del space[k]
     rng = random.Random(args.search_seed)
     n_random = args.random if args.random is not None else max(1, args.trials // 3)
     # Only the sequences being tuned on are replayed.
@@ -203,11 +212,13 @@ def main():
         import tomllib
         with open(args.start, "rb") as f:
             data = tomllib.load(f)
-        start = {k: v for k, v in data.get(args.tracker, data).items() if k in space or k in choices}
+        start = {k: v for k, v in data.get(args.tracker, data).items()
+                 if k in space or k in choices or k in fixed}
 
     def random_params():
         p = {k: sample(rng, k, s) for k, s in space.items()}
         p.update({k: rng.choice(v) for k, v in choices.items()})
+        p.update({k: start.get(k, DEFAULTS[k]) for k in fixed})
         return p
 
 
