@@ -41,22 +41,35 @@ fn frames(n: usize) -> Vec<OccupancyMap> {
     (0..n).map(|k| frame(k, &mut rng)).collect()
 }
 
-#[divan::bench(args = [500])]
-fn track_1242x375_ten_objects(bencher: Bencher, particles: usize) {
-    let maps = frames(40);
-    // Warm up so all ten tracks exist and are confirmed before timing.
+/// A tracker that has seen the first ten maps, so that all ten tracks exist and are
+/// confirmed before timing, and its generator.
+fn warmed_up(maps: &[OccupancyMap], particles: usize) -> (OccupancyTracker, Rng) {
     let config = OccupancyConfig {
         particles,
         ..OccupancyConfig::default()
     };
     let mut tracker = OccupancyTracker::new(config).unwrap();
     let mut rng = Rng::seed_from_u64(1);
-    for map in &maps[..10] {
+    for map in &maps[..WARM_UP] {
         tracker.step(map, 0.1, &mut rng);
     }
     let live = tracker.existence().len();
     assert!(live >= OBJECTS, "{live} tracks after warm-up");
-    let mut k = 10;
+    (tracker, rng)
+}
+
+const WARM_UP: usize = 10;
+
+/// The plain pass for scale: the sum of the probabilities.
+fn sum(map: &OccupancyMap) -> f64 {
+    map.probabilities().iter().map(|&p| f64::from(p)).sum()
+}
+
+#[divan::bench(args = [500])]
+fn track_1242x375_ten_objects(bencher: Bencher, particles: usize) {
+    let maps = frames(40);
+    let (mut tracker, mut rng) = warmed_up(&maps, particles);
+    let mut k = WARM_UP;
     bencher
         .counter(divan::counter::ItemsCount::new(1usize))
         .bench_local(|| {
@@ -71,13 +84,7 @@ fn plain_pass_sum(bencher: Bencher) {
     let map = &frames(1)[0];
     bencher
         .counter(divan::counter::ItemsCount::new(1usize))
-        .bench(|| {
-            black_box(map)
-                .probabilities()
-                .iter()
-                .map(|&p| f64::from(p))
-                .sum::<f64>()
-        });
+        .bench(|| sum(black_box(map)));
 }
 
 #[divan::bench]
@@ -94,25 +101,14 @@ fn plain_pass_uncertainty_map(bencher: Bencher) {
 #[divan::bench(args = [500])]
 fn track_1242x375_ten_objects_map_in_cache(bencher: Bencher, particles: usize) {
     let maps = frames(40);
-    let config = OccupancyConfig {
-        particles,
-        ..OccupancyConfig::default()
-    };
-    let mut tracker = OccupancyTracker::new(config).unwrap();
-    let mut rng = Rng::seed_from_u64(1);
-    for map in &maps[..10] {
-        tracker.step(map, 0.1, &mut rng);
-    }
-    let mut k = 10;
+    let (mut tracker, mut rng) = warmed_up(&maps, particles);
+    let mut k = WARM_UP;
     bencher
         .with_inputs(|| {
+            let map = &maps[k % maps.len()];
             k += 1;
-            let m = &maps[k % maps.len()];
-            black_box(m.probabilities().iter().map(|&p| f64::from(p)).sum::<f64>());
-            m
+            black_box(sum(map));
+            map
         })
-        .bench_local_values(|m| {
-            let out = tracker.step(black_box(m), 0.1, &mut rng);
-            out.tracks.len()
-        });
+        .bench_local_values(|map| tracker.step(black_box(map), 0.1, &mut rng).tracks.len());
 }

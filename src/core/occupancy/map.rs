@@ -50,38 +50,30 @@ impl OccupancyMap {
     /// Checks the size and that every value is a probability.
     pub fn new(width: usize, height: usize, probability: Vec<f32>) -> Result<Self, MapError> {
         check_size(width, height, probability.len())?;
-        // A branch-free test over blocks first (it vectorises: one pass over a valid map
-        // costs a fraction of the per-pixel loop below, which only runs to name the first
-        // bad pixel). NaN fails both comparisons.
-        // (`&`, not `contains`' short-circuit `&&`, so the fold stays a vector AND.)
+        // A branch-free test per block (it vectorises), then pixel by pixel only in the first
+        // block that fails, to name its bad pixel. NaN fails both comparisons. (`&`, not
+        // `contains`' short-circuit `&&`, so the fold stays a vector AND.)
+        const BLOCK: usize = 256;
         #[allow(clippy::manual_range_contains)]
         let in_range = |p: f32| (p >= 0.0) & (p <= 1.0);
-        let all_valid = probability
-            .chunks(256)
-            .all(|block| block.iter().fold(true, |ok, &p| ok & in_range(p)));
-        if all_valid {
-            return Ok(OccupancyMap {
-                width,
-                height,
-                probability,
+        let bad_block = probability
+            .chunks(BLOCK)
+            .position(|block| !block.iter().fold(true, |ok, &p| ok & in_range(p)));
+        if let Some(block) = bad_block {
+            let start = block * BLOCK;
+            let (i, p) = probability[start..]
+                .iter()
+                .enumerate()
+                .find(|&(_, &p)| !in_range(p))
+                .map(|(k, &p)| (start + k, p))
+                .expect("the block holds a value outside [0, 1]");
+            let (x, y) = (i % width, i / width);
+            return Err(if p.is_nan() {
+                MapError::NotFinite { x, y }
+            } else {
+                MapError::OutOfRange { x, y, value: p }
             });
         }
-        for (i, &p) in probability.iter().enumerate() {
-            if p.is_nan() {
-                return Err(MapError::NotFinite {
-                    x: i % width,
-                    y: i / width,
-                });
-            }
-            if !(0.0..=1.0).contains(&p) {
-                return Err(MapError::OutOfRange {
-                    x: i % width,
-                    y: i / width,
-                    value: p,
-                });
-            }
-        }
-        // Unreachable (the block test found a value outside [0, 1]), kept total.
         Ok(OccupancyMap {
             width,
             height,
@@ -92,19 +84,23 @@ impl OccupancyMap {
     /// A map from 8-bit grey levels, probability = level / 255 (as in an 8-bit PNG map):
     /// every level is a probability, so only the size is checked.
     pub fn from_u8_levels(width: usize, height: usize, levels: &[u8]) -> Result<Self, MapError> {
-        check_size(width, height, levels.len())?;
-        let probability = levels.iter().map(|&v| f32::from(v) / 255.0).collect();
-        Ok(OccupancyMap {
-            width,
-            height,
-            probability,
-        })
+        Self::from_levels(width, height, levels, 255.0)
     }
 
     /// A map from 16-bit grey levels, probability = level / 65535.
     pub fn from_u16_levels(width: usize, height: usize, levels: &[u16]) -> Result<Self, MapError> {
+        Self::from_levels(width, height, levels, 65535.0)
+    }
+
+    /// Levels up to `max` (the type's largest value), probability = level / max.
+    fn from_levels<T: Copy + Into<f32>>(
+        width: usize,
+        height: usize,
+        levels: &[T],
+        max: f32,
+    ) -> Result<Self, MapError> {
         check_size(width, height, levels.len())?;
-        let probability = levels.iter().map(|&v| f32::from(v) / 65535.0).collect();
+        let probability = levels.iter().map(|&v| v.into() / max).collect();
         Ok(OccupancyMap {
             width,
             height,

@@ -1272,10 +1272,7 @@ impl ParticleTracker {
             let remembered = Remembered {
                 id,
                 state: comp.state,
-                last_px: pixels(&comp.state, self.width_px, self.height_px)
-                    .to_xywh()
-                    .to_xyxy()
-                    .clipped_to(self.width_px, self.height_px),
+                last_px: own.clipped_to(sw, sh),
                 unseen_s: 0.0,
                 born_step: meta.born_step,
                 hits: meta.hits,
@@ -1431,6 +1428,19 @@ mod tests {
                 t.step(0.1, Frame::Boxes(f), &mut rng, &mut ids)
                     .unwrap()
                     .to_vec()
+            })
+            .collect()
+    }
+
+    /// [`modes`] with p_S and p_D under which four misses in a row kill an object in every
+    /// particle (the label memory's tests).
+    fn forgetting_modes() -> Vec<ParticleConfig> {
+        modes()
+            .into_iter()
+            .map(|config| ParticleConfig {
+                survival: 0.9,
+                detection: 0.98,
+                ..config
             })
             .collect()
     }
@@ -1594,13 +1604,7 @@ mod tests {
     #[test]
     fn an_object_lost_by_every_particle_gets_its_id_back_within_label_memory() {
         let frames = occlusion_scene();
-        for config in modes() {
-            // p_S and p_D under which four misses in a row kill the object in every particle.
-            let config = ParticleConfig {
-                survival: 0.9,
-                detection: 0.98,
-                ..config
-            };
+        for config in forgetting_modes() {
             let forgetful = ParticleConfig {
                 label_memory_s: 0.0,
                 ..config.clone()
@@ -1648,13 +1652,7 @@ mod tests {
                 _ => vec![detection(280.0, 180.0, 80.0, 50.0, 4.0)],
             })
             .collect();
-        for config in modes() {
-            // Four misses kill the object in every particle.
-            let config = ParticleConfig {
-                survival: 0.9,
-                detection: 0.98,
-                ..config
-            };
+        for config in forgetting_modes() {
             let out = run(&config, &frames, 2);
             assert!(out[12].is_empty(), "lost in the gap: {out:?}");
             assert_eq!(out[16].len(), 1, "tracked again: {out:?}");
@@ -1687,10 +1685,8 @@ mod tests {
                 }
             })
             .collect();
-        for config in modes() {
+        for config in forgetting_modes() {
             let config = ParticleConfig {
-                survival: 0.9,
-                detection: 0.98,
                 motion: Motion::Perspective,
                 ..config
             };
@@ -1762,10 +1758,8 @@ mod tests {
                 _ => vec![detection(0.0, 182.0, 75.0, 50.0, 4.0)],
             })
             .collect();
-        for config in modes() {
+        for config in forgetting_modes() {
             let config = ParticleConfig {
-                survival: 0.9,
-                detection: 0.98,
                 label_memory_s: 2.0,
                 ..config
             };
