@@ -242,6 +242,8 @@ struct Solved {
     /// `large × small` ratios.
     ratio: Vec<f64>,
     neighbours: Vec<Mask>,
+    /// Per subset member, the walked members still to be ordered that neighbour it.
+    need: Vec<u32>,
     order: Vec<usize>,
     domain: Vec<Mask>,
     offsets: Vec<usize>,
@@ -250,9 +252,6 @@ struct Solved {
     scale: Vec<f64>,
     /// Index buffers of a programme step (see [`Solved::frontier`]).
     next_of: Vec<usize>,
-    /// A neighbour of the step's member: its index, its offset in the next step's states, and
-    /// its bit in the step's state index (0 when it is not open, so never used).
-    nb: Vec<(usize, usize, usize)>,
     remaining: Vec<usize>,
     log_sum: f64,
     /// Beyond the exact limit: the best assignment, (large index, small index), is the sample.
@@ -278,6 +277,34 @@ fn bits(mask: Mask, members: &[u32]) -> impl Iterator<Item = u32> + '_ {
     members.iter().copied().filter(move |&m| mask >> m & 1 == 1)
 }
 
+/// A walk order over members with subset neighbourhoods `neighbours`: next is the member that
+/// reaches the fewest subset members not reached yet (the first such in index order), so few
+/// subset members are open at once.
+fn greedy_order(neighbours: &[Mask], order: &mut Vec<usize>, remaining: &mut Vec<usize>) {
+    order.clear();
+    remaining.clear();
+    remaining.extend(0..neighbours.len());
+    let mut reached: Mask = 0;
+    while !remaining.is_empty() {
+        let mut best = 0;
+        let mut best_new = u32::MAX;
+        for (q, &k) in remaining.iter().enumerate() {
+            let fresh = neighbours[k] & !reached;
+            let new = if fresh == 0 { 0 } else { fresh.count_ones() };
+            if new < best_new {
+                best_new = new;
+                best = q;
+                if new == 0 {
+                    break; // nothing can reach fewer
+                }
+            }
+        }
+        let k = remaining.remove(best);
+        reached |= neighbours[k];
+        order.push(k);
+    }
+}
+
 impl Solved {
     fn value(&self, step: usize, used: Mask) -> f64 {
         self.table[self.offsets[step] + compress(used & self.domain[step], self.domain[step])]
@@ -300,48 +327,7 @@ impl Solved {
             }
             self.neighbours.push(n);
         }
-        // Greedy order: next is the member that opens the fewest new subset members (the first
-        // such in index order; `remaining` is kept in index order).
-        self.order.clear();
-        self.remaining.clear();
-        self.remaining.extend(0..l);
-        let mut reached: Mask = 0;
-        for _ in 0..l {
-            let mut best = 0;
-            let mut best_new = u32::MAX;
-            for (q, &k) in self.remaining.iter().enumerate() {
-                let fresh = self.neighbours[k] & !reached;
-                let new = if fresh == 0 { 0 } else { fresh.count_ones() };
-                if new < best_new {
-                    best_new = new;
-                    best = q;
-                    if new == 0 {
-                        break; // nothing can open fewer
-                    }
-                }
-            }
-            let k = self.remaining.remove(best);
-            reached |= self.neighbours[k];
-            self.order.push(k);
-        }
-        // Open members at step k: reached before it and needed at or after it.
-        self.domain.clear();
-        self.domain.resize(l + 1, 0);
-        let mut after: Mask = 0;
-        for k in (0..l).rev() {
-            after |= self.neighbours[self.order[k]];
-            self.domain[k] = after;
-        }
-        let mut before: Mask = 0;
-        for k in 0..l {
-            self.domain[k] &= before;
-            before |= self.neighbours[self.order[k]];
-        }
-        if self
-            .domain
-            .iter()
-            .any(|d| d.count_ones() as usize > EXACT_LIMIT)
-        {
+        if !self.plan() {
             return false;
         }
         self.offsets.clear();
@@ -360,8 +346,8 @@ impl Solved {
         // Index arithmetic of a step, without per-state `compress`/`expand`: the state index
         // `ci` of step k (bit b = the b-th open member is used) maps to the index of its used
         // members in step k + 1's domain (`next_of`), built from `ci` with its lowest bit
-        // cleared; a free neighbour `t` adds its image to that index. The sums are the same
-        // floating-point operations in the same order as with `compress`/`expand`.
+        // cleared; a free neighbour `t` adds its image to that index. Each state's sum adds the
+        // neighbours' terms in neighbour order, neighbour by neighbour over all states.
         if self.next_of.len() < 1 << EXACT_LIMIT {
             self.next_of.resize(1 << EXACT_LIMIT, 0);
         }
@@ -371,12 +357,13 @@ impl Solved {
             let member = self.order[k];
             let (d, next) = (self.domain[k], self.domain[k + 1]);
             let (here, there) = (self.offsets[k], self.offsets[k + 1]);
-            let image = |t: u32| -> usize {
-                if next >> t & 1 == 1 {
+            // Bit of subset member `t` in a state index over `domain` (0 when not in it).
+            let position = |domain: Mask, t: u32| -> usize {
+                if domain >> t & 1 == 1 {
                     let below = if t == 0 {
                         0
                     } else {
-                        next & (Mask::MAX >> (128 - t))
+                        domain & (Mask::MAX >> (128 - t))
                     };
                     1usize << below.count_ones()
                 } else {
@@ -389,54 +376,90 @@ impl Solved {
             while rest != 0 {
                 let t = rest.trailing_zeros();
                 rest &= rest - 1;
-                pos_image[nd] = image(t);
+                pos_image[nd] = position(next, t);
                 nd += 1;
             }
-            self.nb.clear();
+            let n = 1usize << nd;
+            for ci in 1..n {
+                let low = ci & (ci - 1);
+                next_of[ci] = next_of[low] | pos_image[ci.trailing_zeros() as usize];
+            }
+            let (done, later) = self.table.split_at_mut(there);
+            let states = &mut done[here..here + n];
+            let next_of = &next_of[..n];
+            for (v, &q) in states.iter_mut().zip(next_of) {
+                *v = later[q];
+            }
+            let row = &self.ratio[member * s..member * s + s];
             let mut rest = self.neighbours[member];
             while rest != 0 {
                 let t = rest.trailing_zeros();
                 rest &= rest - 1;
-                let open = if d >> t & 1 == 1 {
-                    let below = if t == 0 {
-                        0
-                    } else {
-                        d & (Mask::MAX >> (128 - t))
-                    };
-                    1usize << below.count_ones()
+                let (r, step, open) = (row[t as usize], position(next, t), position(d, t));
+                if open == 0 {
+                    for (v, &q) in states.iter_mut().zip(next_of) {
+                        *v += r * later[q + step];
+                    }
                 } else {
-                    0
-                };
-                self.nb.push((t as usize, image(t), open));
-            }
-            let row = &self.ratio[member * s..member * s + s];
-            for ci in 0..1usize << nd {
-                if ci > 0 {
-                    let low = ci & (ci - 1);
-                    next_of[ci] = next_of[low] | pos_image[ci.trailing_zeros() as usize];
-                }
-                let base = there + next_of[ci];
-                let mut v = self.table[base];
-                for &(t, step, open) in &self.nb {
-                    if ci & open == 0 {
-                        v += row[t] * self.table[base + step];
+                    // States with the neighbour's bit clear: runs of `open` every `2 · open`.
+                    for start in (0..n).step_by(2 * open) {
+                        let run = start..start + open;
+                        for (v, &q) in states[run.clone()].iter_mut().zip(&next_of[run]) {
+                            *v += r * later[q + step];
+                        }
                     }
                 }
-                self.table[here + ci] = v;
             }
-            let n = 1usize << d.count_ones();
-            let max = self.table[here..here + n]
-                .iter()
-                .copied()
-                .fold(0.0, f64::max);
+            let max = states.iter().copied().fold(0.0, f64::max);
             self.scale[k] = self.scale[k + 1];
             if max > 0.0 && max.is_finite() {
-                for v in &mut self.table[here..here + n] {
+                for v in states.iter_mut() {
                     *v /= max;
                 }
                 self.scale[k] += max.ln();
             }
         }
+        true
+    }
+
+    /// Orders the walked members ([`greedy_order`]) and finds each step's open members: those
+    /// reached before it and needed at or after it. False, early, when a step would have more
+    /// than [`EXACT_LIMIT`].
+    fn plan(&mut self) -> bool {
+        let s = self.small.len();
+        // `need` counts, per subset member, the walked members still to come that neighbour it.
+        self.need.clear();
+        self.need.resize(s, 0);
+        let mut after: Mask = 0;
+        for &n in &self.neighbours {
+            after |= n;
+            let mut rest = n;
+            while rest != 0 {
+                self.need[rest.trailing_zeros() as usize] += 1;
+                rest &= rest - 1;
+            }
+        }
+        greedy_order(&self.neighbours, &mut self.order, &mut self.remaining);
+        self.domain.clear();
+        let mut reached: Mask = 0;
+        for &k in &self.order {
+            let open = reached & after;
+            if open.count_ones() as usize > EXACT_LIMIT {
+                return false;
+            }
+            self.domain.push(open);
+            reached |= self.neighbours[k];
+            let mut rest = self.neighbours[k];
+            while rest != 0 {
+                let t = rest.trailing_zeros() as usize;
+                rest &= rest - 1;
+                self.need[t] -= 1;
+                if self.need[t] == 0 {
+                    after &= !(1 << t);
+                }
+            }
+        }
+        self.domain.push(0);
         true
     }
 
@@ -519,8 +542,12 @@ impl Solved {
 #[derive(Debug, Default)]
 pub struct ClusterSolver {
     assignment: AssignmentSolver,
-    log_r: Vec<f64>,
     cost: Vec<f64>,
+    parent: Vec<usize>,
+    rows: Vec<usize>,
+    cols: Vec<usize>,
+    link: Vec<usize>,
+    tail: Vec<usize>,
     pairs: Vec<(usize, usize)>,
     /// Cluster problems too large to sum exactly, since creation.
     pub approximate: u64,
@@ -640,46 +667,117 @@ impl ClusterSolver {
         // `crate::core::association`'s approximation.
         self.approximate += 1;
         let (l, s) = (st.large.len(), st.small.len());
-        self.log_r.clear();
-        self.log_r.extend(st.ratio.iter().map(|r| r.ln()));
-        let width = s + l;
-        self.cost.clear();
-        for k in 0..l {
-            for col in 0..width {
-                self.cost.push(if col < s {
-                    let v = self.log_r[k * s + col];
-                    if v > 0.0 {
-                        -v
-                    } else {
-                        FORBIDDEN
-                    }
-                } else if col - s == k {
-                    0.0
-                } else {
-                    FORBIDDEN
-                });
-            }
-        }
         let mut best = Vec::new();
-        // Every walked member can stay unmatched at cost 0: a complete assignment exists.
-        if self
-            .assignment
-            .solve(l, width, &self.cost, &mut self.pairs)
-            .is_ok()
-        {
-            for &(k, col) in &self.pairs {
-                if col < s && self.cost[k * width + col] < FORBIDDEN {
-                    best.push((k, col));
-                }
-            }
-        }
-        let log_best: f64 = best.iter().map(|&(k, t)| self.log_r[k * s + t]).sum();
+        self.best_assignment(&st.ratio, l, s, &mut best);
+        let log_best: f64 = best.iter().map(|&(k, t)| st.ratio[k * s + t].ln()).sum();
         let drops: f64 = best
             .iter()
-            .map(|&(k, t)| (-self.log_r[k * s + t]).exp())
+            .map(|&(k, t)| (-st.ratio[k * s + t].ln()).exp())
             .sum();
         st.log_sum = log_best + drops.ln_1p();
         st.approximate = Some(best);
+    }
+
+    /// The best assignment of the walked members (`l`) to the subset members (`s`) over the
+    /// pairs of the `l × s` ratios worth more than leaving both unmatched (`r > 1`), as
+    /// (walked, subset) pairs sorted by walked member. The best assignment factorises over the
+    /// connected components of those pairs, so each component is solved on its own, with its
+    /// smaller side as rows and one "unmatched" column per row.
+    fn best_assignment(
+        &mut self,
+        ratio: &[f64],
+        l: usize,
+        s: usize,
+        best: &mut Vec<(usize, usize)>,
+    ) {
+        best.clear();
+        // Union-find over walked members then subset members, joined by worthwhile pairs.
+        let parent = &mut self.parent;
+        parent.clear();
+        parent.extend(0..l + s);
+        fn find(parent: &mut [usize], mut i: usize) -> usize {
+            while parent[i] != i {
+                parent[i] = parent[parent[i]];
+                i = parent[i];
+            }
+            i
+        }
+        for k in 0..l {
+            for t in 0..s {
+                if ratio[k * s + t] > 1.0 {
+                    let (a, b) = (find(parent, k), find(parent, l + t));
+                    if a != b {
+                        parent[a.max(b)] = a.min(b);
+                    }
+                }
+            }
+        }
+        // Components in order of their smallest walked member (the root is the smallest node),
+        // each listed in node order: `link` chains a component's nodes from its root.
+        self.link.clear();
+        self.link.resize(l + s, usize::MAX);
+        self.tail.clear();
+        self.tail.resize(l + s, usize::MAX);
+        for node in 0..l + s {
+            let root = find(parent, node);
+            if root != node {
+                self.link[self.tail[root]] = node;
+            }
+            self.tail[root] = node;
+        }
+        for (root, _) in parent.iter().enumerate().take(l).filter(|&(k, &p)| k == p) {
+            self.rows.clear();
+            self.cols.clear();
+            let mut node = root;
+            while node != usize::MAX {
+                if node < l {
+                    self.rows.push(node);
+                } else {
+                    self.cols.push(node - l);
+                }
+                node = self.link[node];
+            }
+            if self.cols.is_empty() {
+                continue; // no worthwhile pair
+            }
+            // Rows are the smaller side; `walked_rows` says which side that is.
+            let walked_rows = self.rows.len() <= self.cols.len();
+            let (rows, cols) = if walked_rows {
+                (&self.rows, &self.cols)
+            } else {
+                (&self.cols, &self.rows)
+            };
+            let (nr, nc) = (rows.len(), cols.len());
+            let width = nc + nr;
+            self.cost.clear();
+            for (q, &row) in rows.iter().enumerate() {
+                for &col in cols {
+                    let (k, t) = if walked_rows { (row, col) } else { (col, row) };
+                    let r = ratio[k * s + t];
+                    self.cost.push(if r > 1.0 { -r.ln() } else { FORBIDDEN });
+                }
+                // The row's own "unmatched" column.
+                self.cost
+                    .extend((0..nr).map(|d| if d == q { 0.0 } else { FORBIDDEN }));
+            }
+            // Every row can stay unmatched at cost 0: a complete assignment exists.
+            if self
+                .assignment
+                .solve(nr, width, &self.cost, &mut self.pairs)
+                .is_ok()
+            {
+                for &(q, col) in &self.pairs {
+                    if col < nc && self.cost[q * width + col] < FORBIDDEN {
+                        best.push(if walked_rows {
+                            (rows[q], cols[col])
+                        } else {
+                            (cols[col], rows[q])
+                        });
+                    }
+                }
+            }
+        }
+        best.sort_unstable();
     }
 }
 
@@ -795,6 +893,75 @@ mod tests {
                 expected.ln()
             );
         }
+    }
+
+    #[test]
+    fn beyond_the_exact_limit_the_sample_is_the_best_assignment_of_the_whole_cluster() {
+        // The component-by-component solve against one assignment over the whole cluster.
+        let mut rng = Rng::seed_from_u64(5);
+        let mut solver = ClusterSolver::new();
+        let mut tested = 0;
+        for case in 0..60 {
+            let (objects, detections) = (20 + rng.below(10) as usize, 20 + rng.below(10) as usize);
+            let table = random_table(&mut rng, objects, detections, 0.15, 0.0);
+            if table.clusters() != 1 {
+                continue; // the expected sum below is the whole table's
+            }
+            tested += 1;
+            let (alive, included) = ((1 << objects) - 1, (1 << detections) - 1);
+            let mut assigned = vec![NONE; objects];
+            let before = solver.approximate;
+            let mut draw = Rng::seed_from_u64(case);
+            let mut uniform = || draw.uniform();
+            let got = solver.log_sum(
+                &table,
+                alive,
+                included,
+                0,
+                Some((&mut uniform, &mut assigned)),
+            );
+            assert!(solver.approximate > before, "case {case}: summed exactly");
+            // Whole problem: objects as rows, detections then one "unmatched" column per object.
+            let width = detections + objects;
+            let mut cost = vec![FORBIDDEN; objects * width];
+            for i in 0..objects {
+                for j in 0..detections {
+                    if table.log_pair(i, j) > 0.0 {
+                        cost[i * width + j] = -table.log_pair(i, j);
+                    }
+                }
+                cost[i * width + detections + i] = 0.0;
+            }
+            let best: Vec<(usize, usize)> =
+                crate::core::assignment::solve_min(objects, width, &cost)
+                    .unwrap()
+                    .into_iter()
+                    .filter(|&(i, j)| j < detections && cost[i * width + j] < FORBIDDEN)
+                    .collect();
+            let mut sampled: Vec<(usize, usize)> = (0..objects)
+                .filter(|&i| assigned[i] != NONE)
+                .map(|i| (i, assigned[i] as usize))
+                .collect();
+            sampled.sort_unstable();
+            let value = |pairs: &[(usize, usize)]| -> f64 {
+                pairs.iter().map(|&(i, j)| table.log_pair(i, j)).sum()
+            };
+            assert!(
+                (value(&sampled) - value(&best)).abs() < 1e-9,
+                "case {case}: {sampled:?} vs {best:?}"
+            );
+            // The sum: the best term and the terms dropping one of its pairs (a lower bound).
+            let drops: f64 = best
+                .iter()
+                .map(|&(i, j)| (-table.log_pair(i, j)).exp())
+                .sum();
+            let expected = value(&best) + drops.ln_1p();
+            assert!(
+                (got - expected).abs() < 1e-9,
+                "case {case}: {got} vs {expected}"
+            );
+        }
+        assert!(tested >= 20, "{tested} single-cluster cases");
     }
 
     #[test]
