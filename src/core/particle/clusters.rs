@@ -11,8 +11,12 @@
 //! best assignment (counted in [`ClusterSolver::approximate`]).
 //!
 //! Ratios are handled in linear space with `log r` clamped to [−700, [`MAX_LOG_RATIO`]] (a
-//! ratio of e^50 is decisive anyway), and every step of the dynamic programme is renormalised,
-//! so a long chain of strong pairs cannot overflow.
+//! ratio of e^50 is decisive anyway), and a step of the dynamic programme whose values grow
+//! large is scaled down by a power of two (exact), so a long chain of strong pairs cannot
+//! overflow.
+//!
+//! Beyond the exact limit the best assignment factorises over the components of the pairs worth
+//! more than leaving both members unmatched (`r > 1`), and each component is solved on its own.
 
 use std::cell::RefCell;
 use std::collections::HashMap;
@@ -242,20 +246,37 @@ struct Solved {
     /// `large × small` ratios.
     ratio: Vec<f64>,
     neighbours: Vec<Mask>,
-    /// Per subset member, the walked members still to be ordered that neighbour it.
-    need: Vec<u32>,
+    /// Scratch of [`Solved::plan`]: per subset member its walked neighbours, per walked member
+    /// its neighbours not reached yet.
+    columns: Vec<Mask>,
+    fresh: Vec<u32>,
     order: Vec<usize>,
     domain: Vec<Mask>,
     offsets: Vec<usize>,
     table: Vec<f64>,
-    /// `f_k = table_k · e^{scale_k}`: each step is renormalised so long chains cannot overflow.
-    scale: Vec<f64>,
+    /// `f_k = table_k · 2^{scale_k}`: a step whose values pass [`RESCALE_ABOVE`] is scaled down
+    /// by a power of two (exactly), so long chains of strong pairs cannot overflow.
+    scale: Vec<i32>,
     /// Index buffers of a programme step (see [`Solved::frontier`]).
     next_of: Vec<usize>,
-    remaining: Vec<usize>,
     log_sum: f64,
     /// Beyond the exact limit: the best assignment, (large index, small index), is the sample.
     approximate: Option<Vec<(usize, usize)>>,
+}
+
+/// A step of the frontier programme whose largest value passes this is scaled down. A step
+/// multiplies values by at most `1 + MAX_MEMBERS · e^MAX_LOG_RATIO < 2^80`, so nothing
+/// overflows, and values never shrink going back (each includes the "unmatched" term).
+const RESCALE_ABOVE: f64 = 1e150;
+
+/// `2^e` for the exponents of [`Solved::scale`] differences (0 below the normal range).
+#[inline]
+fn pow2(e: i32) -> f64 {
+    if e < -1022 {
+        0.0
+    } else {
+        f64::from_bits(((e + 1023) as u64) << 52)
+    }
 }
 
 /// Index of `mask`'s bits within `domain`'s set bits (a software `pext`).
@@ -275,34 +296,6 @@ fn compress(mask: Mask, domain: Mask) -> usize {
 
 fn bits(mask: Mask, members: &[u32]) -> impl Iterator<Item = u32> + '_ {
     members.iter().copied().filter(move |&m| mask >> m & 1 == 1)
-}
-
-/// A walk order over members with subset neighbourhoods `neighbours`: next is the member that
-/// reaches the fewest subset members not reached yet (the first such in index order), so few
-/// subset members are open at once.
-fn greedy_order(neighbours: &[Mask], order: &mut Vec<usize>, remaining: &mut Vec<usize>) {
-    order.clear();
-    remaining.clear();
-    remaining.extend(0..neighbours.len());
-    let mut reached: Mask = 0;
-    while !remaining.is_empty() {
-        let mut best = 0;
-        let mut best_new = u32::MAX;
-        for (q, &k) in remaining.iter().enumerate() {
-            let fresh = neighbours[k] & !reached;
-            let new = if fresh == 0 { 0 } else { fresh.count_ones() };
-            if new < best_new {
-                best_new = new;
-                best = q;
-                if new == 0 {
-                    break; // nothing can reach fewer
-                }
-            }
-        }
-        let k = remaining.remove(best);
-        reached |= neighbours[k];
-        order.push(k);
-    }
 }
 
 impl Solved {
@@ -342,7 +335,7 @@ impl Solved {
         }
         self.table[self.offsets[l]] = 1.0;
         self.scale.clear();
-        self.scale.resize(l + 1, 0.0);
+        self.scale.resize(l + 1, 0);
         // Index arithmetic of a step, without per-state `compress`/`expand`: the state index
         // `ci` of step k (bit b = the b-th open member is used) maps to the index of its used
         // members in step k + 1's domain (`next_of`), built from `ci` with its lowest bit
@@ -412,49 +405,86 @@ impl Solved {
             }
             let max = states.iter().copied().fold(0.0, f64::max);
             self.scale[k] = self.scale[k + 1];
-            if max > 0.0 && max.is_finite() {
+            if max > RESCALE_ABOVE && max.is_finite() {
+                // max = m · 2^e with m in [1, 2): divide by 2^e, exactly.
+                let e = ((max.to_bits() >> 52) & 0x7ff) as i32 - 1023;
+                let down = pow2(-e);
                 for v in states.iter_mut() {
-                    *v /= max;
+                    *v *= down;
                 }
-                self.scale[k] += max.ln();
+                self.scale[k] += e;
             }
         }
         true
     }
 
-    /// Orders the walked members ([`greedy_order`]) and finds each step's open members: those
-    /// reached before it and needed at or after it. False, early, when a step would have more
-    /// than [`EXACT_LIMIT`].
+    /// Orders the walked members and finds each step's open members: those reached before it
+    /// and needed at or after it. Greedy: next is the member that reaches the fewest subset
+    /// members not reached yet (the first such in index order), so few are open at once. False,
+    /// early, when a step would have more than [`EXACT_LIMIT`] open members.
     fn plan(&mut self) -> bool {
-        let s = self.small.len();
-        // `need` counts, per subset member, the walked members still to come that neighbour it.
-        self.need.clear();
-        self.need.resize(s, 0);
+        let (l, s) = (self.large.len(), self.small.len());
+        // Per subset member, its walked neighbours; per walked member, its neighbours not
+        // reached yet (kept up to date as members are taken).
+        self.columns.clear();
+        self.columns.resize(s, 0);
+        self.fresh.clear();
         let mut after: Mask = 0;
-        for &n in &self.neighbours {
+        for (k, &n) in self.neighbours.iter().enumerate() {
             after |= n;
+            self.fresh.push(n.count_ones());
             let mut rest = n;
             while rest != 0 {
-                self.need[rest.trailing_zeros() as usize] += 1;
+                self.columns[rest.trailing_zeros() as usize] |= 1 << k;
                 rest &= rest - 1;
             }
         }
-        greedy_order(&self.neighbours, &mut self.order, &mut self.remaining);
+        let mut remaining: Mask = if l == MAX_MEMBERS {
+            Mask::MAX
+        } else {
+            (1 << l) - 1
+        };
+        self.order.clear();
         self.domain.clear();
         let mut reached: Mask = 0;
-        for &k in &self.order {
+        while remaining != 0 {
             let open = reached & after;
             if open.count_ones() as usize > EXACT_LIMIT {
                 return false;
             }
             self.domain.push(open);
-            reached |= self.neighbours[k];
-            let mut rest = self.neighbours[k];
+            let (mut best, mut best_new) = (0, u32::MAX);
+            let mut rest = remaining;
+            while rest != 0 {
+                let k = rest.trailing_zeros() as usize;
+                rest &= rest - 1;
+                if self.fresh[k] < best_new {
+                    (best, best_new) = (k, self.fresh[k]);
+                    if best_new == 0 {
+                        break; // nothing can reach fewer
+                    }
+                }
+            }
+            remaining &= !(1 << best);
+            self.order.push(best);
+            let n = self.neighbours[best];
+            let mut newly = n & !reached;
+            reached |= n;
+            while newly != 0 {
+                let t = newly.trailing_zeros() as usize;
+                newly &= newly - 1;
+                let mut users = self.columns[t] & remaining;
+                while users != 0 {
+                    self.fresh[users.trailing_zeros() as usize] -= 1;
+                    users &= users - 1;
+                }
+            }
+            // Subset members no walked member still needs are closed.
+            let mut rest = n;
             while rest != 0 {
                 let t = rest.trailing_zeros() as usize;
                 rest &= rest - 1;
-                self.need[t] -= 1;
-                if self.need[t] == 0 {
+                if self.columns[t] & remaining == 0 {
                     after &= !(1 << t);
                 }
             }
@@ -510,7 +540,7 @@ impl Solved {
         for k in 0..self.large.len() {
             let member = self.order[k];
             // Values of step k + 1 in the units of step k.
-            let step = (self.scale[k + 1] - self.scale[k]).exp();
+            let step = pow2(self.scale[k + 1] - self.scale[k]);
             let here = self.value(k, used);
             let mut u = uniform() * here - step * self.value(k + 1, used);
             if u < 0.0 {
@@ -658,7 +688,7 @@ impl ClusterSolver {
             return;
         }
         if st.frontier() {
-            st.log_sum = st.table[st.offsets[0]].ln() + st.scale[0];
+            st.log_sum = st.table[st.offsets[0]].ln() + st.scale[0] as f64 * std::f64::consts::LN_2;
             return;
         }
         // Beyond the exact limit: the best assignment (pairs worth more than leaving both
@@ -962,6 +992,40 @@ mod tests {
             );
         }
         assert!(tested >= 20, "{tested} single-cluster cases");
+    }
+
+    #[test]
+    fn a_long_chain_of_strong_pairs_sums_without_overflow() {
+        // Object i pairs with detections i and i + 1, every ratio e^45: the sum is near e^1350,
+        // far past f64, so the programme's rescaling must carry it. Expected: a two-state
+        // recursion in log space (state: detection i + 1 taken by object i).
+        let (n, log_r) = (30, 45.0);
+        let mut table = PairTable::default();
+        table.rebuild(n, n + 1, &[0.0], |i, j| {
+            if j == i || j == i + 1 {
+                log_r
+            } else {
+                f64::NEG_INFINITY
+            }
+        });
+        let log_add = |a: f64, b: f64| a.max(b) + (-(a - b).abs()).exp().ln_1p();
+        let ln_1_plus_r = log_add(0.0, log_r);
+        let (mut free, mut taken) = (ln_1_plus_r, log_r);
+        for _ in 1..n {
+            (free, taken) = (
+                log_add(free + ln_1_plus_r, taken),
+                log_add(free, taken) + log_r,
+            );
+        }
+        let expected = log_add(free, taken);
+        let mut solver = ClusterSolver::new();
+        let got = solver.log_sum(&table, (1 << n) - 1, (1 << (n + 1)) - 1, 0, None);
+        assert_eq!(solver.approximate, 0);
+        assert!(expected > 1300.0);
+        assert!(
+            (got - expected).abs() < 1e-9 * expected,
+            "{got} vs {expected}"
+        );
     }
 
     #[test]
