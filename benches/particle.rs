@@ -5,7 +5,8 @@
 //! - `kitti_car`: the PointRCNN car detections of the shared KITTI sequences 0006 0008 0010 0012
 //!   0013 (≈ 5 boxes a frame), read from `../shared/data` (skipped with a note when absent);
 //! - `dense30`: a generated scene with 30 objects in view, clutter and misses
-//!   (`tracker::synth::boxes`, seed 1 — the scene is defined by the committed generator).
+//!   (`tracker::synth::boxes`, seed 1 — the scene is defined by the committed generator), run
+//!   three times with tracker seeds 0, 1 and 2.
 //!
 //! Trackers: the particle tracker (N = 50, stochastic sets, the shipped KITTI config when it
 //! exists), its threshold baseline, and `trackforge` 0.5.1's SORT and OC-SORT with the
@@ -70,7 +71,10 @@ fn dense30() -> Vec<Vec<Vec<Detection>>> {
         clutter_per_frame: 3.0,
         ..BoxSceneConfig::default()
     };
-    vec![generate(&config, 1).frames]
+    // Three runs over the scene, tracker seeds 0, 1 and 2: a particle filter's cost follows its
+    // trajectory (how many of its association problems are too large to sum exactly), which
+    // its seed changes: up to 30 % between single runs.
+    vec![generate(&config, 1).frames; 3]
 }
 
 fn settings(variant: Variant) -> ParticleSettings {
