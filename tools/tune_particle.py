@@ -38,6 +38,8 @@ SPACE = {
     "gate_mahalanobis2": (9.0, 60.0, "log"),
     "measurement_std_position": (0.01, 0.2, "log"),
     "measurement_std_size": (0.01, 0.3, "log"),
+    "measurement_outlier_share": (0.0, 0.5, "lin"),
+    "measurement_outlier_scale": (1.5, 10.0, "log"),
     "acceleration_std_position": (0.05, 10.0, "log"),
     "acceleration_std_size": (0.05, 10.0, "log"),
     "birth_rate_std": (0.1, 5.0, "log"),
@@ -60,6 +62,7 @@ CHOICES = {
 DEFAULTS = {
     "survival": 0.99, "detection": 0.9, "clutter_per_frame": 1.0, "birth_per_frame": 0.2,
     "gate_mahalanobis2": 25.0, "measurement_std_position": 0.05, "measurement_std_size": 0.08,
+    "measurement_outlier_share": 0.0, "measurement_outlier_scale": 3.0,
     "acceleration_std_position": 1.0, "acceleration_std_size": 1.0, "birth_rate_std": 1.0,
     "report_existence": 0.5, "report_max_missed": 0, "report_min_hits": 1, "report_detected_share": 0.5,
     "label_memory_s": 1.0, "label_memory_iou": 0.5, "score_decay": 0.8, "score_miss": -1.0,

@@ -178,7 +178,21 @@ impl BoxState {
     /// `gate`, else `-inf`; the logarithms are skipped for gated-out pairs (same arithmetic,
     /// same result bit for bit).
     #[inline]
-    pub fn gated_log_likelihood(&self, m: &Measurement, gate: f64) -> f64 {
+    /// `log g(z | x)` under `outliers` (the plain Gaussian when their share is 0), or `-inf`
+    /// when the box lies beyond the squared Mahalanobis distance `gate` of the inlier (plain)
+    /// component: the heavy tail changes how much a gated box counts and how far it pulls the
+    /// track, not which boxes are gated.
+    pub fn gated_log_likelihood(&self, m: &Measurement, gate: f64, outliers: Outliers) -> f64 {
+        if outliers.share > 0.0 {
+            let narrow = self.innovation_terms(m, 1.0);
+            if narrow.0 > gate {
+                return f64::NEG_INFINITY;
+            }
+            let wide = self.innovation_terms(m, outliers.scale * outliers.scale);
+            let (inlier, outlier) = outliers.log_components(narrow, wide);
+            let max = inlier.max(outlier);
+            return max + ((inlier - max).exp() + (outlier - max).exp()).ln();
+        }
         let mut d2 = 0.0;
         let mut s = [0.0; 4];
         for (a, sa) in s.iter_mut().enumerate() {
@@ -197,10 +211,73 @@ impl BoxState {
         }
     }
 
+    /// Squared Mahalanobis distance and `log det S` of the innovation, with the measurement
+    /// variance scaled by `variance_scale`.
+    fn innovation_terms(&self, m: &Measurement, variance_scale: f64) -> (f64, f64) {
+        let (mut d2, mut log_det) = (0.0, 0.0);
+        for a in 0..4 {
+            let (y, v) = self.axes[a].innovation(m.z[a], variance_scale * m.variance[a]);
+            d2 += y * y / v;
+            log_det += v.ln();
+        }
+        (d2, log_det)
+    }
+
     pub fn update(&mut self, m: &Measurement) {
         for a in 0..4 {
             self.axes[a].update(m.z[a], m.variance[a]);
         }
+    }
+
+    /// The update under `outliers`: the Kalman updates of the inlier and the outlier component,
+    /// weighted by how well each explains the box, moment-matched to one Gaussian per axis.
+    pub fn update_with(&mut self, m: &Measurement, outliers: Outliers) {
+        if outliers.share <= 0.0 {
+            self.update(m);
+            return;
+        }
+        let k2 = outliers.scale * outliers.scale;
+        let (inlier, outlier) =
+            outliers.log_components(self.innovation_terms(m, 1.0), self.innovation_terms(m, k2));
+        let outlier_weight = 1.0 / (1.0 + (inlier - outlier).exp());
+        let mut narrow = *self;
+        narrow.update(m);
+        let mut wide = *self;
+        wide.update(&Measurement {
+            z: m.z,
+            variance: m.variance.map(|v| k2 * v),
+        });
+        let mut moments = Moments::default();
+        moments.add(1.0 - outlier_weight, &narrow);
+        moments.add(outlier_weight, &wide);
+        if let Some(state) = moments.gaussian() {
+            *self = state;
+        }
+    }
+}
+
+/// Heavy tails of the box measurement: a share of boxes are outliers, their noise `scale` times
+/// the model's in standard deviation (an edge placed on the wrong feature, a box around part of
+/// the object). Share 0 is the plain Gaussian model.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Outliers {
+    pub share: f64,
+    pub scale: f64,
+}
+
+impl Outliers {
+    pub const NONE: Outliers = Outliers {
+        share: 0.0,
+        scale: 1.0,
+    };
+
+    /// Log densities of the two components, `ln(1 − share) + ln N₁` and `ln share + ln N_k`,
+    /// from the innovation terms of [`BoxState::innovation_terms`].
+    fn log_components(&self, narrow: (f64, f64), wide: (f64, f64)) -> (f64, f64) {
+        (
+            (1.0 - self.share).ln() - 0.5 * (narrow.0 + narrow.1 + 4.0 * LN_2PI),
+            self.share.ln() - 0.5 * (wide.0 + wide.1 + 4.0 * LN_2PI),
+        )
     }
 }
 
@@ -257,6 +334,7 @@ impl Moments {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::f64::consts::PI;
 
     fn axis(position: f64, rate: f64) -> Axis {
         Axis {
@@ -381,6 +459,75 @@ mod tests {
         // S = 2e-4 on every axis.
         let expected = -0.5 * (4.0 * (2e-4f64).ln() + 4.0 * (2.0 * std::f64::consts::PI).ln());
         assert!((log_l - expected).abs() < 1e-9);
+    }
+
+    #[test]
+    fn heavy_tails_are_the_two_component_density_and_pull_less_on_an_outlying_box() {
+        let prior = BoxState::born(
+            &Measurement {
+                z: [0.5, 0.5, 0.1, 0.2],
+                variance: [1e-4; 4],
+            },
+            1.0,
+        );
+        let outliers = Outliers {
+            share: 0.1,
+            scale: 3.0,
+        };
+        // S = 2e-4 per axis for the inlier, 1e-4 + 9e-4 for the outlier component.
+        let density = |y: f64, s: f64| (-0.5 * y * y / s).exp() / (2.0 * PI * s).sqrt();
+        for offset in [0.0, 0.01, 0.03] {
+            let box_at = Measurement {
+                z: [0.5 + offset, 0.5, 0.1, 0.2],
+                variance: [1e-4; 4],
+            };
+            let mixture = |s: f64| density(offset, s) * density(0.0, s).powi(3);
+            let expected = (0.9 * mixture(2e-4) + 0.1 * mixture(1e-3)).ln();
+            let got = prior.gated_log_likelihood(&box_at, 1e6, outliers);
+            assert!(
+                (got - expected).abs() < 1e-9,
+                "{offset}: {got} vs {expected}"
+            );
+        }
+        // The gate is the plain model's: d² = 0.05² / 2e-4 = 12.5.
+        let far = Measurement {
+            z: [0.55, 0.5, 0.1, 0.2],
+            variance: [1e-4; 4],
+        };
+        assert_eq!(
+            prior.gated_log_likelihood(&far, 12.0, outliers),
+            f64::NEG_INFINITY
+        );
+        assert!(prior.gated_log_likelihood(&far, 13.0, outliers).is_finite());
+        // Share 0 is the plain model, bit for bit.
+        let (mut plain, mut none) = (prior, prior);
+        plain.update(&far);
+        none.update_with(&far, Outliers::NONE);
+        assert_eq!(plain, none);
+        assert_eq!(
+            prior.gated_log_likelihood(&far, 13.0, Outliers::NONE),
+            prior.log_likelihood(&far).1
+        );
+        // A box 3.5σ out on one axis is an outlier with weight 0.4: the track moves less towards
+        // it, and its variance stays larger, than under the plain model.
+        let mut robust = prior;
+        robust.update_with(&far, outliers);
+        let moved = |s: &BoxState| s.axes[CX].position - 0.5;
+        assert!(moved(&robust) > 0.0 && moved(&robust) < 0.8 * moved(&plain));
+        assert!(robust.axes[CX].pp > plain.axes[CX].pp);
+        // A box on the prediction is an inlier: almost the plain update.
+        let mut near = prior;
+        near.update_with(&prior_measurement(&prior), outliers);
+        let mut near_plain = prior;
+        near_plain.update(&prior_measurement(&prior));
+        assert!((near.axes[W].pp - near_plain.axes[W].pp).abs() < 0.05 * near_plain.axes[W].pp);
+    }
+
+    fn prior_measurement(state: &BoxState) -> Measurement {
+        Measurement {
+            z: state.axes.map(|a| a.position),
+            variance: [1e-4; 4],
+        }
     }
 
     #[test]

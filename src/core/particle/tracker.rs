@@ -46,6 +46,7 @@ use thiserror::Error;
 
 use super::clusters::{ClusterSolver, Mask, PairTable, MAX_MEMBERS, NONE};
 pub use super::motion::Motion;
+pub use super::motion::Outliers;
 use super::motion::{BoxState, Measurement, Moments, CX, CY, H, W};
 use crate::core::association::log_add;
 use crate::core::calibration::Calibration;
@@ -106,6 +107,10 @@ pub struct ParticleConfig {
     pub measurement_std_position: f64,
     /// Box size noise likewise.
     pub measurement_std_size: f64,
+    /// Share of boxes whose noise is `measurement_outlier_scale` times the above (heavy tails:
+    /// [`Outliers`]); 0 is the plain Gaussian model. The gate stays that of the plain model.
+    pub measurement_outlier_share: f64,
+    pub measurement_outlier_scale: f64,
     /// Floor on the measurement noise, pixels.
     pub measurement_std_floor_px: f64,
     /// Acceleration noise of centre and size, fraction of the box extent per s².
@@ -160,6 +165,8 @@ impl Default for ParticleConfig {
             gate_mahalanobis2: 25.0,
             measurement_std_position: 0.05,
             measurement_std_size: 0.08,
+            measurement_outlier_share: 0.0,
+            measurement_outlier_scale: 3.0,
             measurement_std_floor_px: 1.0,
             acceleration_std_position: 1.0,
             acceleration_std_size: 1.0,
@@ -191,6 +198,18 @@ pub enum ConfigError {
 }
 
 impl ParticleConfig {
+    /// The measurement's heavy tails ([`Outliers::NONE`] at share 0).
+    pub fn outliers(&self) -> Outliers {
+        if self.measurement_outlier_share > 0.0 {
+            Outliers {
+                share: self.measurement_outlier_share,
+                scale: self.measurement_outlier_scale,
+            }
+        } else {
+            Outliers::NONE
+        }
+    }
+
     pub fn validate(&self) -> Result<(), ConfigError> {
         let check = |name, value: f64, ok: bool, expected| {
             if ok && !value.is_nan() {
@@ -230,6 +249,20 @@ impl ParticleConfig {
         positive("measurement_std_position", self.measurement_std_position)?;
         positive("measurement_std_size", self.measurement_std_size)?;
         positive("measurement_std_floor_px", self.measurement_std_floor_px)?;
+        let share = self.measurement_outlier_share;
+        check(
+            "measurement_outlier_share",
+            share,
+            (0.0..1.0).contains(&share),
+            "in [0, 1)",
+        )?;
+        let scale = self.measurement_outlier_scale;
+        check(
+            "measurement_outlier_scale",
+            scale,
+            scale >= 1.0 && scale.is_finite(),
+            "at least 1 and finite",
+        )?;
         let non_negative = |name, v: f64| {
             check(
                 name,
@@ -752,6 +785,7 @@ impl ParticleTracker {
         let ln_miss = (1.0 - c.detection).ln();
         let offset = c.detection.ln() - ln_miss - ln_unassociated;
         let pd_eff = c.survival * c.detection;
+        let outliers = c.outliers();
         let ln_miss_eff = (1.0 - pd_eff).ln();
         let offset_eff = pd_eff.ln() - ln_miss_eff - ln_unassociated;
         // 2. Pair tables per (bin, pass), with the ratios of the particles' own likelihood
@@ -766,9 +800,11 @@ impl ParticleTracker {
                     boxes.len(),
                     &[offset, offset_eff],
                     |i, j| {
-                        comps[i]
-                            .state
-                            .gated_log_likelihood(&boxes[j].measurement, c.gate_mahalanobis2)
+                        comps[i].state.gated_log_likelihood(
+                            &boxes[j].measurement,
+                            c.gate_mahalanobis2,
+                            outliers,
+                        )
                     },
                 );
             }
@@ -1023,7 +1059,7 @@ impl ParticleTracker {
                         let mut state = s.predicted[ci].state;
                         if rest > 0 {
                             let (p, j) = locate(&s.pass_base, rest - 1);
-                            state.update(&s.passes[p][j].measurement);
+                            state.update_with(&s.passes[p][j].measurement, outliers);
                         }
                         state
                     } else {
