@@ -174,14 +174,12 @@ impl BoxState {
         (d2, -0.5 * (d2 + log_det + 4.0 * LN_2PI))
     }
 
-    /// [`BoxState::log_likelihood`]'s `log N` when its squared Mahalanobis distance is at most
-    /// `gate`, else `-inf`; the logarithms are skipped for gated-out pairs (same arithmetic,
-    /// same result bit for bit).
+    /// `log g(z | x)` under `outliers`, or `-inf` when the box lies beyond the squared
+    /// Mahalanobis distance `gate` of the inlier (plain) component: the heavy tail changes how
+    /// much a gated box counts and how far it pulls the track, not which boxes are gated. With
+    /// no outliers this is [`BoxState::log_likelihood`]'s `log N`, the logarithms skipped for
+    /// gated-out pairs (same arithmetic, same result bit for bit).
     #[inline]
-    /// `log g(z | x)` under `outliers` (the plain Gaussian when their share is 0), or `-inf`
-    /// when the box lies beyond the squared Mahalanobis distance `gate` of the inlier (plain)
-    /// component: the heavy tail changes how much a gated box counts and how far it pulls the
-    /// track, not which boxes are gated.
     pub fn gated_log_likelihood(&self, m: &Measurement, gate: f64, outliers: Outliers) -> f64 {
         if outliers.share > 0.0 {
             let narrow = self.innovation_terms(m, 1.0);
