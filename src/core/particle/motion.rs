@@ -135,8 +135,16 @@ impl BoxState {
             axis.predict(dt_s, sigma * sigma);
         }
         if motion == Motion::Perspective {
-            for (centre, size) in [(CX, W), (CY, H)] {
+            for (pair, (centre, size)) in [(CX, W), (CY, H)].into_iter().enumerate() {
                 let (s, ds) = (before.axes[size].position, before.axes[size].rate);
+                // A box cut by the image border is not the object's whole projection: it shrinks
+                // as the object leaves, which the pinhole reading takes for an object moving
+                // away, and so towards the centre. Such an axis pair keeps the
+                // constant-velocity prediction (`min_size` is one pixel).
+                let (c, pixel) = (before.axes[centre].position, min_size[pair]);
+                if c - s / 2.0 <= pixel || c + s / 2.0 >= 1.0 - pixel {
+                    continue;
+                }
                 // 1/size moves at a constant rate: size grows by k = 1 / (1 − (ds/s)·dt), at
                 // most doubling in one step.
                 let k = 1.0 / (1.0 - ds / s * dt_s).max(0.5);
@@ -359,7 +367,9 @@ mod tests {
     /// by a pinhole camera with its principal point at the image centre.
     fn pinhole(t: f64) -> ([f64; 4], [f64; 4]) {
         let (fx, fy) = (0.6, 1.9); // focal lengths in image widths and heights
-        let (x, y, z) = (-2.0 + 0.5 * t, 1.6, 20.0 - 9.0 * t); // metres, 9 m/s closer
+        // metres, 9 m/s closer; the box stays inside the image (a cut box predicts as constant
+        // velocity)
+        let (x, y, z) = (-2.0 + 0.5 * t, 0.6, 20.0 - 9.0 * t);
         let (dx, dz) = (0.5, -9.0);
         let (wm, hm) = (1.8, 1.5);
         let b = [0.5 + fx * x / z, 0.5 + fy * y / z, fx * wm / z, fy * hm / z];
@@ -415,6 +425,32 @@ mod tests {
             assert!((a.axes[i].position - b.axes[i].position).abs() < 1e-15);
             assert!((a.axes[i].pp - b.axes[i].pp).abs() < 1e-15);
         }
+    }
+
+    #[test]
+    fn a_box_cut_by_the_border_keeps_the_constant_velocity_prediction() {
+        // A car leaving through the left border: its visible box (left edge on the border)
+        // shrinks and its centre moves left. The pinhole reading of the shrinking would move it
+        // right, towards the centre.
+        let mut state = BoxState {
+            axes: [Axis::ZERO; 4],
+        };
+        state.axes[CX] = axis(0.05, -0.2);
+        state.axes[W] = axis(0.1, -0.4);
+        state.axes[CY] = axis(0.5, 0.0);
+        state.axes[H] = axis(0.3, 0.0);
+        let (mut cv, mut perspective) = (state, state);
+        cv.predict(0.1, [1.0; 2], [1e-3; 2], Motion::ConstantVelocity);
+        perspective.predict(0.1, [1.0; 2], [1e-3; 2], Motion::Perspective);
+        assert_eq!(cv.axes[CX], perspective.axes[CX]);
+        assert_eq!(cv.axes[W], perspective.axes[W]);
+        assert!(perspective.axes[CX].position < 0.05);
+        // The same box away from the border: the pinhole reading applies.
+        state.axes[CX] = axis(0.3, -0.2);
+        let (mut cv, mut perspective) = (state, state);
+        cv.predict(0.1, [1.0; 2], [1e-3; 2], Motion::ConstantVelocity);
+        perspective.predict(0.1, [1.0; 2], [1e-3; 2], Motion::Perspective);
+        assert!((cv.axes[W].position - perspective.axes[W].position).abs() > 1e-3);
     }
 
     #[test]
