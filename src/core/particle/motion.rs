@@ -366,9 +366,9 @@ mod tests {
     /// The normalised box (and its time derivative) of a car at constant world velocity seen
     /// by a pinhole camera with its principal point at the image centre.
     fn pinhole(t: f64) -> ([f64; 4], [f64; 4]) {
-        let (fx, fy) = (0.6, 1.9); // focal lengths in image widths and heights
-        // metres, 9 m/s closer; the box stays inside the image (a cut box predicts as constant
-        // velocity)
+        // Focal lengths in image widths and heights; position in metres, 9 m/s closer. The box
+        // stays inside the image (a box cut by the border predicts as constant velocity).
+        let (fx, fy) = (0.6, 1.9);
         let (x, y, z) = (-2.0 + 0.5 * t, 0.6, 20.0 - 9.0 * t);
         let (dx, dz) = (0.5, -9.0);
         let (wm, hm) = (1.8, 1.5);
