@@ -260,8 +260,10 @@ struct Solved {
     /// Index buffers of a programme step (see [`Solved::frontier`]).
     next_of: Vec<usize>,
     log_sum: f64,
-    /// Beyond the exact limit: the best assignment, (large index, small index), is the sample.
-    approximate: Option<Vec<(usize, usize)>>,
+    /// Beyond the exact limit, the sum is approximated and the sample is the best assignment,
+    /// `best`: (large index, small index) pairs.
+    approximate: bool,
+    best: Vec<(usize, usize)>,
 }
 
 /// A step of the frontier programme whose largest value passes this is scaled down. A step
@@ -513,8 +515,8 @@ impl Solved {
                 assigned[x as usize] = y;
             }
         };
-        if let Some(best) = &self.approximate {
-            for &(k, t) in best {
+        if self.approximate {
+            for &(k, t) in &self.best {
                 pair(k, t);
             }
             return;
@@ -661,7 +663,7 @@ impl ClusterSolver {
         z: Mask,
         c: &Cluster,
     ) {
-        st.approximate = None;
+        st.approximate = false;
         let (na, nz) = (a.count_ones(), z.count_ones());
         // The smaller side is enumerated by subsets; the larger is walked.
         st.transposed = na < nz;
@@ -697,15 +699,15 @@ impl ClusterSolver {
         // `crate::core::association`'s approximation.
         self.approximate += 1;
         let (l, s) = (st.large.len(), st.small.len());
-        let mut best = Vec::new();
-        self.best_assignment(&st.ratio, l, s, &mut best);
-        let log_best: f64 = best.iter().map(|&(k, t)| st.ratio[k * s + t].ln()).sum();
-        let drops: f64 = best
+        self.best_assignment(&st.ratio, l, s, &mut st.best);
+        let log_best: f64 = st.best.iter().map(|&(k, t)| st.ratio[k * s + t].ln()).sum();
+        let drops: f64 = st
+            .best
             .iter()
             .map(|&(k, t)| (-st.ratio[k * s + t].ln()).exp())
             .sum();
         st.log_sum = log_best + drops.ln_1p();
-        st.approximate = Some(best);
+        st.approximate = true;
     }
 
     /// The best assignment of the walked members (`l`) to the subset members (`s`) over the

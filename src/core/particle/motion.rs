@@ -96,6 +96,8 @@ pub struct Measurement {
     pub variance: [f64; 4],
 }
 
+use crate::core::association::log_add;
+
 /// `ln(2π)`.
 const LN_2PI: f64 = 1.837_877_066_409_345_5;
 
@@ -189,16 +191,6 @@ impl BoxState {
     /// gated-out pairs (same arithmetic, same result bit for bit).
     #[inline]
     pub fn gated_log_likelihood(&self, m: &Measurement, gate: f64, outliers: Outliers) -> f64 {
-        if outliers.share > 0.0 {
-            let narrow = self.innovation_terms(m, 1.0);
-            if narrow.0 > gate {
-                return f64::NEG_INFINITY;
-            }
-            let wide = self.innovation_terms(m, outliers.scale * outliers.scale);
-            let (inlier, outlier) = outliers.log_components(narrow, wide);
-            let max = inlier.max(outlier);
-            return max + ((inlier - max).exp() + (outlier - max).exp()).ln();
-        }
         let mut d2 = 0.0;
         let mut s = [0.0; 4];
         for (a, sa) in s.iter_mut().enumerate() {
@@ -206,15 +198,19 @@ impl BoxState {
             d2 += y * y / v;
             *sa = v;
         }
-        if d2 <= gate {
-            let mut log_det = 0.0;
-            for sa in s {
-                log_det += sa.ln();
-            }
-            -0.5 * (d2 + log_det + 4.0 * LN_2PI)
-        } else {
-            f64::NEG_INFINITY
+        if !(d2 <= gate) {
+            return f64::NEG_INFINITY;
         }
+        let mut log_det = 0.0;
+        for sa in s {
+            log_det += sa.ln();
+        }
+        if outliers.share <= 0.0 {
+            return -0.5 * (d2 + log_det + 4.0 * LN_2PI);
+        }
+        let wide = self.innovation_terms(m, outliers.scale * outliers.scale);
+        let (inlier, outlier) = outliers.log_components((d2, log_det), wide);
+        log_add(inlier, outlier)
     }
 
     /// Squared Mahalanobis distance and `log det S` of the innovation, with the measurement

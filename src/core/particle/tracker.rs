@@ -198,15 +198,11 @@ pub enum ConfigError {
 }
 
 impl ParticleConfig {
-    /// The measurement's heavy tails ([`Outliers::NONE`] at share 0).
+    /// The measurement's heavy tails (none at share 0).
     pub fn outliers(&self) -> Outliers {
-        if self.measurement_outlier_share > 0.0 {
-            Outliers {
-                share: self.measurement_outlier_share,
-                scale: self.measurement_outlier_scale,
-            }
-        } else {
-            Outliers::NONE
+        Outliers {
+            share: self.measurement_outlier_share,
+            scale: self.measurement_outlier_scale,
         }
     }
 
