@@ -198,7 +198,7 @@ impl BoxState {
             d2 += y * y / v;
             *sa = v;
         }
-        if !(d2 <= gate) {
+        if d2 > gate || d2.is_nan() {
             return f64::NEG_INFINITY;
         }
         let mut log_det = 0.0;
