@@ -57,6 +57,7 @@ CHOICES = {
     "weighting": ["joint", "per_set"],
     "output": ["map_bin", "marginal"],
     "motion": ["constant_velocity", "perspective"],
+    "cut_boxes": ["measured", "censored"],
 }
 # The tracker's built-in defaults (src/core/particle/tracker.rs), where the search starts.
 DEFAULTS = {
@@ -180,7 +181,7 @@ def main():
     ap.add_argument("--start", help="a config section (TOML) to start from; its keys are the first trial")
     ap.add_argument("--fix", default="", help="comma-separated keys held at their starting values (not"
                     " searched): e.g. the ones that set how many boxes each track is gated against, to keep"
-                    " a speed budget")
+                    " a speed budget, or a choice such as cut_boxes")
     ap.add_argument("--output", required=True)
     args = ap.parse_args()
 
@@ -191,11 +192,12 @@ def main():
         space.update(BASELINE_SPACE)
         del choices["weighting"]
     fixed = [k for k in args.fix.split(",") if k]
-    unknown = [k for k in fixed if k not in space]
+    unknown = [k for k in fixed if k not in space and k not in choices]
     if unknown:
         ap.error(f"--fix: not searched keys: {', '.join(unknown)}")
     for k in fixed:
-        del space[k]
+        space.pop(k, None)
+        choices.pop(k, None)
     rng = random.Random(args.search_seed)
     n_random = args.random if args.random is not None else max(1, args.trials // 3)
     # Only the sequences being tuned on are replayed.
@@ -221,7 +223,7 @@ def main():
     def random_params():
         p = {k: sample(rng, k, s) for k, s in space.items()}
         p.update({k: rng.choice(v) for k, v in choices.items()})
-        p.update({k: start.get(k, DEFAULTS[k]) for k in fixed})
+        p.update({k: start.get(k, DEFAULTS[k] if k in DEFAULTS else CHOICES[k][0]) for k in fixed})
         return p
 
 

@@ -8,6 +8,7 @@
 //! weighting = "per_set"           # or "joint"
 //! output = "map_bin"              # or "marginal"
 //! motion = "constant_velocity"    # or "perspective"
+//! cut_boxes = "measured"          # or "censored": a box's edge on the image border is censored
 //! calibration = "kitti_car_calibration.toml"   # a `tracker calibrate` file, or "sigmoid" / "identity"
 //! frame_interval_s = 0.1
 //! image_width_px = 1242
@@ -37,7 +38,7 @@ use super::calibration::{self as calibration_file, CalibrationFileError};
 use super::{parse_toml, TomlFileError};
 use crate::core::calibration::Calibration;
 use crate::core::particle::tracker::{
-    ConfigError, Motion, OutputFrame, ParticleConfig, SetMode, Weighting,
+    ConfigError, CutBoxes, Motion, OutputFrame, ParticleConfig, SetMode, Weighting,
 };
 
 /// Which section a tracker reads.
@@ -101,6 +102,7 @@ struct Section {
     weighting: Option<String>,
     output: Option<String>,
     motion: Option<String>,
+    cut_boxes: Option<String>,
     calibration: Option<String>,
     survival: Option<f64>,
     detection: Option<f64>,
@@ -293,6 +295,16 @@ fn apply(variant: Variant, s: Section, path: &Path) -> Result<ParticleSettings, 
         &[
             ("constant_velocity", Motion::ConstantVelocity),
             ("perspective", Motion::Perspective),
+        ],
+    )
+    .map_err(value_error)?;
+    t.cut_boxes = choose(
+        "cut_boxes",
+        s.cut_boxes.as_deref(),
+        t.cut_boxes,
+        &[
+            ("measured", CutBoxes::Measured),
+            ("censored", CutBoxes::Censored),
         ],
     )
     .map_err(value_error)?;

@@ -94,6 +94,127 @@ pub struct BoxState {
 pub struct Measurement {
     pub z: [f64; 4],
     pub variance: [f64; 4],
+    /// Per axis pair `[x, y]`: which edge, if any, the image border cuts off. `z` is then the
+    /// visible part of the box, and the cut edge is censored (see [`Cut`]).
+    pub cut: [Cut; 2],
+}
+
+/// The edge of an axis pair that the image border cuts off a box.
+///
+/// A detector reports only the visible part of an object that reaches past the border: its cut
+/// edge says "at or beyond the border", not where the object ends. A censored pair is one scalar
+/// measurement, its seen edge `centre ± size/2`, and the probability that the object's other edge
+/// lies beyond the border; a box cut on both sides of a pair (rare: wider than the image) is
+/// taken as measured.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Cut {
+    /// Both edges seen.
+    #[default]
+    None,
+    /// The low edge (left, top) is at the border, 0 in normalised units.
+    Low,
+    /// The high edge (right, bottom) is at the border, 1.
+    High,
+}
+
+/// No edge cut on either pair.
+pub const UNCUT: [Cut; 2] = [Cut::None, Cut::None];
+
+impl Measurement {
+    /// A box with both edges of each pair seen.
+    pub const fn uncut(z: [f64; 4], variance: [f64; 4]) -> Self {
+        Measurement {
+            z,
+            variance,
+            cut: UNCUT,
+        }
+    }
+}
+
+/// The innovation terms of `-2 log g(z | x) = d2 + log_det + 4 ln 2π + extra`: the squared
+/// Mahalanobis distance, the log-determinant, and what cut pairs change (one dimension fewer
+/// each, and the censoring term); `extra` is 0 for an uncut box.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+struct Terms {
+    d2: f64,
+    log_det: f64,
+    extra: f64,
+}
+
+impl Terms {
+    #[inline]
+    fn log_density(&self) -> f64 {
+        -0.5 * (self.d2 + self.log_det + 4.0 * LN_2PI + self.extra)
+    }
+}
+
+/// The seen edge of a pair cut on one side, as a scalar measurement of the state's
+/// `centre + sign · size` (`sign` = +½ when the low edge is cut, −½ when the high one is).
+struct SeenEdge {
+    sign: f64,
+    /// Innovation and its variance.
+    y: f64,
+    s: f64,
+    /// Variance of the edge's measurement.
+    r: f64,
+}
+
+impl SeenEdge {
+    fn of(centre: &Axis, size: &Axis, m: &Measurement, pair: usize, scale: f64) -> Option<Self> {
+        let sign = match m.cut[pair] {
+            Cut::None => return None,
+            Cut::Low => 0.5,
+            Cut::High => -0.5,
+        };
+        let (c, w) = (pair, pair + 2);
+        let z = m.z[c] + sign * m.z[w];
+        let r = scale * (m.variance[c] + 0.25 * m.variance[w]);
+        let y = z - (centre.position + sign * size.position);
+        let s = centre.pp + 0.25 * size.pp + r;
+        Some(SeenEdge { sign, y, s, r })
+    }
+
+    /// `-2 ln` of the censoring factor: the probability that the unseen edge lies beyond the
+    /// border given the seen one, over the clutter's mass of cut boxes per unit of the seen edge
+    /// (uniform boxes in the unit square of `[centre, size]`: the visible size `v` while
+    /// `v ≤ ½`, else `1 − v`).
+    fn censoring(&self, centre: &Axis, size: &Axis, visible: f64) -> f64 {
+        let (a, e) = (centre.pp, size.pp);
+        // The unseen edge `centre − sign · size`, conditioned on the seen one; its detector noise
+        // is the seen edge's.
+        let covariance = a - 0.25 * e;
+        let mean = centre.position - self.sign * size.position + covariance * self.y / self.s;
+        let variance = (a + 0.25 * e - covariance * covariance / self.s).max(0.0) + self.r;
+        let beyond = if self.sign > 0.0 { -mean } else { mean - 1.0 };
+        let mass = visible.min(1.0 - visible).max(1e-3);
+        -2.0 * (ln_normal_cdf(beyond / variance.sqrt()) - mass.ln())
+    }
+}
+
+/// `ln Φ(x)` of the standard normal, accurate in the far lower tail: `Φ(x) = ½ erfc(−x/√2)`, with
+/// `erfc` from the Chebyshev fit of Numerical Recipes (2nd ed., §6.2, `erfcc`; fractional error
+/// below 1.2e-7), whose form `t · exp(−z² + poly(t))` gives the logarithm without underflow.
+pub fn ln_normal_cdf(x: f64) -> f64 {
+    let ln_erfc_nonnegative = |z: f64| {
+        let t = 1.0 / (1.0 + 0.5 * z);
+        let poly = -1.265_512_23
+            + t * (1.000_023_68
+                + t * (0.374_091_96
+                    + t * (0.096_784_18
+                        + t * (-0.186_288_06
+                            + t * (0.278_868_07
+                                + t * (-1.135_203_98
+                                    + t * (1.488_515_87
+                                        + t * (-0.822_152_23 + t * 0.170_872_77))))))));
+        t.ln() - z * z + poly
+    };
+    let z = -x * std::f64::consts::FRAC_1_SQRT_2;
+    if z >= 0.0 {
+        ln_erfc_nonnegative(z) - std::f64::consts::LN_2
+    } else {
+        // erfc(z) = 2 − erfc(−z) for z < 0.
+        (1.0 - 0.5 * ln_erfc_nonnegative(-z).exp()).ln()
+    }
 }
 
 use crate::core::association::log_add;
@@ -171,63 +292,113 @@ impl BoxState {
         self.axes[H].position = self.axes[H].position.max(min_size[1]);
     }
 
-    /// Squared Mahalanobis distance and `log N(z; Hx, S)` of a measurement.
+    /// Squared Mahalanobis distance and `log g(z | x)` of a measurement under the plain model.
     #[inline]
     pub fn log_likelihood(&self, m: &Measurement) -> (f64, f64) {
-        let mut d2 = 0.0;
-        let mut log_det = 0.0;
-        for a in 0..4 {
-            let (y, s) = self.axes[a].innovation(m.z[a], m.variance[a]);
-            d2 += y * y / s;
-            log_det += s.ln();
-        }
-        (d2, -0.5 * (d2 + log_det + 4.0 * LN_2PI))
+        let t = self.innovation_terms(m, 1.0);
+        (t.d2, t.log_density())
     }
 
     /// `log g(z | x)` under `outliers`, or `-inf` when the box lies beyond the squared
     /// Mahalanobis distance `gate` of the inlier (plain) component: the heavy tail changes how
     /// much a gated box counts and how far it pulls the track, not which boxes are gated. With
-    /// no outliers this is [`BoxState::log_likelihood`]'s `log N`, the logarithms skipped for
-    /// gated-out pairs (same arithmetic, same result bit for bit).
+    /// no outliers this is [`BoxState::log_likelihood`]'s, the logarithms skipped for gated-out
+    /// pairs of uncut boxes (same arithmetic, same result bit for bit).
     #[inline]
     pub fn gated_log_likelihood(&self, m: &Measurement, gate: f64, outliers: Outliers) -> f64 {
-        let mut d2 = 0.0;
-        let mut s = [0.0; 4];
-        for (a, sa) in s.iter_mut().enumerate() {
-            let (y, v) = self.axes[a].innovation(m.z[a], m.variance[a]);
-            d2 += y * y / v;
-            *sa = v;
-        }
-        if d2 > gate || d2.is_nan() {
-            return f64::NEG_INFINITY;
-        }
-        let mut log_det = 0.0;
-        for sa in s {
-            log_det += sa.ln();
-        }
+        let narrow = if m.cut == UNCUT {
+            let mut d2 = 0.0;
+            let mut s = [0.0; 4];
+            for (a, sa) in s.iter_mut().enumerate() {
+                let (y, v) = self.axes[a].innovation(m.z[a], m.variance[a]);
+                d2 += y * y / v;
+                *sa = v;
+            }
+            if d2 > gate || d2.is_nan() {
+                return f64::NEG_INFINITY;
+            }
+            let mut log_det = 0.0;
+            for sa in s {
+                log_det += sa.ln();
+            }
+            Terms {
+                d2,
+                log_det,
+                extra: 0.0,
+            }
+        } else {
+            let t = self.innovation_terms(m, 1.0);
+            if t.d2 > gate || t.d2.is_nan() {
+                return f64::NEG_INFINITY;
+            }
+            t
+        };
         if outliers.share <= 0.0 {
-            return -0.5 * (d2 + log_det + 4.0 * LN_2PI);
+            return narrow.log_density();
         }
         let wide = self.innovation_terms(m, outliers.scale * outliers.scale);
-        let (inlier, outlier) = outliers.log_components((d2, log_det), wide);
+        let (inlier, outlier) = outliers.log_components(narrow, wide);
         log_add(inlier, outlier)
     }
 
-    /// Squared Mahalanobis distance and `log det S` of the innovation, with the measurement
-    /// variance scaled by `variance_scale`.
-    fn innovation_terms(&self, m: &Measurement, variance_scale: f64) -> (f64, f64) {
-        let (mut d2, mut log_det) = (0.0, 0.0);
-        for a in 0..4 {
-            let (y, v) = self.axes[a].innovation(m.z[a], variance_scale * m.variance[a]);
-            d2 += y * y / v;
-            log_det += v.ln();
+    /// The innovation terms of `-2 log g(z | x)`, with the measurement variance scaled by
+    /// `variance_scale`: per axis for a pair both of whose edges are seen, through
+    /// [`SeenEdge`] for a cut pair.
+    fn innovation_terms(&self, m: &Measurement, variance_scale: f64) -> Terms {
+        let mut t = Terms::default();
+        if m.cut == UNCUT {
+            for a in 0..4 {
+                let (y, v) = self.axes[a].innovation(m.z[a], variance_scale * m.variance[a]);
+                t.d2 += y * y / v;
+                t.log_det += v.ln();
+            }
+            return t;
         }
-        (d2, log_det)
+        for pair in 0..2 {
+            let (centre, size) = (&self.axes[pair], &self.axes[pair + 2]);
+            match SeenEdge::of(centre, size, m, pair, variance_scale) {
+                Some(edge) => {
+                    t.d2 += edge.y * edge.y / edge.s;
+                    t.log_det += edge.s.ln();
+                    t.extra += edge.censoring(centre, size, m.z[pair + 2]) - LN_2PI;
+                }
+                None => {
+                    for a in [pair, pair + 2] {
+                        let (y, v) =
+                            self.axes[a].innovation(m.z[a], variance_scale * m.variance[a]);
+                        t.d2 += y * y / v;
+                        t.log_det += v.ln();
+                    }
+                }
+            }
+        }
+        t
     }
 
+    /// The Kalman update. A cut pair is updated by its seen edge alone; the correlation that
+    /// this puts between its centre and size is dropped (the axes stay independent), the two
+    /// scalar updates keeping each axis's exact marginal.
     pub fn update(&mut self, m: &Measurement) {
-        for a in 0..4 {
-            self.axes[a].update(m.z[a], m.variance[a]);
+        for pair in 0..2 {
+            let (c, w) = (pair, pair + 2);
+            match SeenEdge::of(&self.axes[c], &self.axes[w], m, pair, 1.0) {
+                // Gains P·Hᵀ/S: `pp_c / S` on the centre, `sign · pp_w / S` on the size, each as
+                // a scalar update with the innovation and variance that give it.
+                Some(edge) => {
+                    let centre = &mut self.axes[c];
+                    centre.update(centre.position + edge.y, edge.s - centre.pp);
+                    let size = &mut self.axes[w];
+                    let sign2 = edge.sign * edge.sign;
+                    size.update(
+                        size.position + edge.sign / sign2 * edge.y,
+                        edge.s / sign2 - size.pp,
+                    );
+                }
+                None => {
+                    self.axes[c].update(m.z[c], m.variance[c]);
+                    self.axes[w].update(m.z[w], m.variance[w]);
+                }
+            }
         }
     }
 
@@ -246,8 +417,8 @@ impl BoxState {
         narrow.update(m);
         let mut wide = *self;
         wide.update(&Measurement {
-            z: m.z,
             variance: m.variance.map(|v| k2 * v),
+            ..*m
         });
         let mut moments = Moments::default();
         moments.add(1.0 - outlier_weight, &narrow);
@@ -275,10 +446,10 @@ impl Outliers {
 
     /// Log densities of the two components, `ln(1 − share) + ln N₁` and `ln share + ln N_k`,
     /// from the innovation terms of [`BoxState::innovation_terms`].
-    fn log_components(&self, narrow: (f64, f64), wide: (f64, f64)) -> (f64, f64) {
+    fn log_components(&self, narrow: Terms, wide: Terms) -> (f64, f64) {
         (
-            (1.0 - self.share).ln() - 0.5 * (narrow.0 + narrow.1 + 4.0 * LN_2PI),
-            self.share.ln() - 0.5 * (wide.0 + wide.1 + 4.0 * LN_2PI),
+            (1.0 - self.share).ln() + narrow.log_density(),
+            self.share.ln() + wide.log_density(),
         )
     }
 }
@@ -482,6 +653,7 @@ mod tests {
         let m = Measurement {
             z: [0.5, 0.5, 0.1, 0.2],
             variance: [1e-4; 4],
+            cut: UNCUT,
         };
         let state = BoxState::born(&m, 1.0);
         let (d2, log_l) = state.log_likelihood(&m);
@@ -497,6 +669,7 @@ mod tests {
             &Measurement {
                 z: [0.5, 0.5, 0.1, 0.2],
                 variance: [1e-4; 4],
+                cut: UNCUT,
             },
             1.0,
         );
@@ -510,6 +683,7 @@ mod tests {
             let box_at = Measurement {
                 z: [0.5 + offset, 0.5, 0.1, 0.2],
                 variance: [1e-4; 4],
+                cut: UNCUT,
             };
             let mixture = |s: f64| density(offset, s) * density(0.0, s).powi(3);
             let expected = (0.9 * mixture(2e-4) + 0.1 * mixture(1e-3)).ln();
@@ -523,6 +697,7 @@ mod tests {
         let far = Measurement {
             z: [0.55, 0.5, 0.1, 0.2],
             variance: [1e-4; 4],
+            cut: UNCUT,
         };
         assert_eq!(
             prior.gated_log_likelihood(&far, 12.0, outliers),
@@ -553,10 +728,96 @@ mod tests {
         assert!((near.axes[W].pp - near_plain.axes[W].pp).abs() < 0.05 * near_plain.axes[W].pp);
     }
 
+    #[test]
+    fn ln_normal_cdf_matches_the_error_function_into_the_far_tail() {
+        // ln(½ erfc(−x/√2)), from Python's math.erfc.
+        for (x, expected) in [
+            (0.0, -std::f64::consts::LN_2),
+            (1.96, -0.025_315_649_164_282_163),
+            (3.0, -0.001_350_809_964_748_202_7),
+            (-1.0, -1.841_021_645_009_263_4),
+            (-5.0, -15.064_998_393_988_724),
+            (-30.0, -454.321_243_956_343_1),
+        ] {
+            let got = ln_normal_cdf(x);
+            assert!((got - expected).abs() < 2e-7, "{x}: {got} vs {expected}");
+        }
+        assert!(ln_normal_cdf(-1e3).is_finite() && ln_normal_cdf(-1e3) < -4e5);
+        assert_eq!(ln_normal_cdf(40.0), 0.0);
+    }
+
+    #[test]
+    fn a_cut_box_is_its_seen_edge_and_the_odds_that_the_object_reaches_past_the_border() {
+        // A car reaching 0.05 past the left border: x edges −0.05 … 0.15.
+        let car = BoxState::born(&Measurement::uncut([0.05, 0.5, 0.2, 0.2], [1e-4; 4]), 1.0);
+        let cut_left = |x2: f64| Measurement {
+            z: [x2 / 2.0, 0.5, x2, 0.2],
+            variance: [1e-4; 4],
+            cut: [Cut::Low, Cut::None],
+        };
+        let visible = cut_left(0.15);
+        let (d2, log_g) = car.log_likelihood(&visible);
+        assert!(d2.abs() < 1e-12, "the seen edge is the car's right edge");
+        // Closed form. The seen edge cx + w/2: measurement variance r = r_c + r_w/4, innovation
+        // variance S = pp_c + pp_w/4 + r. The unseen edge cx − w/2 given it: mean −0.05,
+        // variance pp_c + pp_w/4 − (pp_c − pp_w/4)²/S + r. Clutter's mass of left-cut boxes
+        // per unit of the seen edge: the visible width 0.15. The y pair: S = 2e-4 per axis.
+        let (pp, r): (f64, f64) = (1e-4, 1e-4 + 0.25e-4);
+        let s = pp + pp / 4.0 + r;
+        let v = pp + pp / 4.0 - (pp - pp / 4.0).powi(2) / s + r;
+        let x_pair =
+            -0.5 * (s.ln() + (2.0 * PI).ln()) + ln_normal_cdf(0.05 / v.sqrt()) - 0.15f64.ln();
+        let y_pair = -(2e-4f64).ln() - (2.0 * PI).ln();
+        assert!((log_g - (x_pair + y_pair)).abs() < 1e-9, "{log_g}");
+        // Read as measured, the visible part is far from the car's box.
+        assert!(
+            car.log_likelihood(&Measurement::uncut(visible.z, visible.variance))
+                .0
+                > 15.0
+        );
+        // An object whose left edge is inside the image, at 0.05, cannot give that box.
+        let inside = BoxState::born(&Measurement::uncut([0.1, 0.5, 0.1, 0.2], [1e-4; 4]), 1.0);
+        let (d2_inside, log_g_inside) = inside.log_likelihood(&visible);
+        assert!(d2_inside.abs() < 1e-12);
+        assert!(
+            log_g_inside < log_g - 7.0,
+            "Φ(−3.3): {log_g_inside} vs {log_g}"
+        );
+        // Gated on the seen edge alone.
+        let moved = cut_left(0.2);
+        assert!(car
+            .gated_log_likelihood(&moved, 11.0, Outliers::NONE)
+            .is_finite());
+        assert_eq!(
+            car.gated_log_likelihood(&moved, 9.0, Outliers::NONE),
+            f64::NEG_INFINITY,
+            "d² = 0.05² / S = 10"
+        );
+
+        // The update moves centre and size by their gains P·Hᵀ/S on the seen edge's innovation;
+        // the car keeps its full width instead of shrinking to the visible part.
+        let mut updated = car;
+        updated.update(&cut_left(0.17));
+        let y = 0.02;
+        assert!((updated.axes[CX].position - (0.05 + pp / s * y)).abs() < 1e-12);
+        assert!((updated.axes[W].position - (0.2 + 0.5 * pp / s * y)).abs() < 1e-12);
+        assert!((updated.axes[CX].pp - (pp - pp * pp / s)).abs() < 1e-15);
+        assert!((updated.axes[W].pp - (pp - 0.25 * pp * pp / s)).abs() < 1e-15);
+        assert_eq!(updated.axes[CY], {
+            let mut a = car.axes[CY];
+            a.update(0.5, 1e-4);
+            a
+        });
+        let mut measured = car;
+        measured.update(&Measurement::uncut(cut_left(0.17).z, [1e-4; 4]));
+        assert!(measured.axes[W].position < 0.19 && updated.axes[W].position > 0.2);
+    }
+
     fn prior_measurement(state: &BoxState) -> Measurement {
         Measurement {
             z: state.axes.map(|a| a.position),
             variance: [1e-4; 4],
+            cut: UNCUT,
         }
     }
 
@@ -565,6 +826,7 @@ mod tests {
         let m = Measurement {
             z: [0.5, 0.4, 0.1, 0.2],
             variance: [1e-4, 2e-4, 3e-4, 4e-4],
+            cut: UNCUT,
         };
         let a = BoxState::born(&m, 1.0);
         let mut one = Moments::default();

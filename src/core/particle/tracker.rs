@@ -47,7 +47,7 @@ use thiserror::Error;
 use super::clusters::{ClusterSolver, Mask, PairTable, MAX_MEMBERS, NONE};
 pub use super::motion::Motion;
 pub use super::motion::Outliers;
-use super::motion::{BoxState, Measurement, Moments, CX, CY, H, W};
+use super::motion::{BoxState, Cut, Measurement, Moments, CX, CY, H, UNCUT, W};
 use crate::core::association::log_add;
 use crate::core::calibration::Calibration;
 use crate::core::geometry::{iou, BoxCxcywh, BoxXywh, BoxXyxy};
@@ -83,6 +83,17 @@ pub enum OutputFrame {
     Marginal,
 }
 
+/// How a box that reaches the image border (within a pixel) is read.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum CutBoxes {
+    /// As if its edges were the object's.
+    #[default]
+    Measured,
+    /// The edge on the border is censored: the object ends there or beyond
+    /// ([`super::motion::Cut`]).
+    Censored,
+}
+
 #[derive(Clone, Debug, PartialEq)]
 pub struct ParticleConfig {
     /// N, particles per frame.
@@ -91,6 +102,8 @@ pub struct ParticleConfig {
     pub weighting: Weighting,
     pub output: OutputFrame,
     pub motion: Motion,
+    /// How a box cut by the image border is measured.
+    pub cut_boxes: CutBoxes,
     /// Raw detector score → P(box is real).
     pub calibration: Calibration,
     /// p_S, per frame.
@@ -157,6 +170,7 @@ impl Default for ParticleConfig {
             weighting: Weighting::PerSet,
             output: OutputFrame::MapBin,
             motion: Motion::ConstantVelocity,
+            cut_boxes: CutBoxes::Measured,
             calibration: Calibration::Sigmoid,
             survival: 0.99,
             detection: 0.9,
@@ -582,7 +596,20 @@ impl ParticleTracker {
                 ]
             }
         };
-        Measurement { z, variance }
+        let cut = match c.cut_boxes {
+            CutBoxes::Measured => UNCUT,
+            CutBoxes::Censored => {
+                let b = b.to_xywh().to_xyxy();
+                let side =
+                    |low: f64, high: f64, extent: f64| match (low <= 1.0, high >= extent - 1.0) {
+                        (true, false) => Cut::Low,
+                        (false, true) => Cut::High,
+                        _ => Cut::None,
+                    };
+                [side(b.x1, b.x2, sw), side(b.y1, b.y2, sh)]
+            }
+        };
+        Measurement { z, variance, cut }
     }
 
     /// Checks and normalises the frame's boxes into `scratch.passes`; assigns birth groups.
@@ -1734,6 +1761,83 @@ mod tests {
                 "{:?}: {out:?}",
                 config.detection_sets
             );
+        }
+    }
+
+    #[test]
+    fn a_box_on_the_border_is_censored_on_that_side_only() {
+        let config = ParticleConfig {
+            cut_boxes: CutBoxes::Censored,
+            ..ParticleConfig::default()
+        };
+        let t = ParticleTracker::new(config, 1242.0, 375.0).unwrap();
+        let cut = |x: f64, y: f64, w: f64, h: f64| t.measurement(&detection(x, y, w, h, 1.0)).cut;
+        assert_eq!(cut(300.0, 100.0, 80.0, 50.0), UNCUT);
+        assert_eq!(cut(0.0, 100.0, 80.0, 50.0), [Cut::Low, Cut::None]);
+        assert_eq!(cut(1142.0, 200.0, 100.0, 175.0), [Cut::High, Cut::High]);
+        assert_eq!(cut(300.0, 0.5, 80.0, 50.0), [Cut::None, Cut::Low]);
+        // Wider than the image: both x edges on the border, taken as measured.
+        assert_eq!(cut(0.0, 100.0, 1242.0, 50.0), UNCUT);
+        let measured = ParticleTracker::new(ParticleConfig::default(), 1242.0, 375.0).unwrap();
+        assert_eq!(
+            measured
+                .measurement(&detection(0.0, 100.0, 80.0, 50.0, 1.0))
+                .cut,
+            UNCUT
+        );
+    }
+
+    #[test]
+    fn a_car_that_passes_out_of_the_image_keeps_its_id_and_its_whole_box_when_censored() {
+        // A car 2 m to the left, 10 m ahead, coming closer at 2.5 m/s, through a pinhole
+        // (f = 700 px): from frame 27 on its box reaches past the left border, and the detector
+        // sees a shrinking part of a growing box (the last frame: 108 of 840 px).
+        let visible_width = |k: usize| {
+            let depth_m = 10.0 - 0.25 * k as f64;
+            let (cx, w) = (621.0 - 700.0 * 2.0 / depth_m, 700.0 * 1.8 / depth_m);
+            let h = 420.0 / depth_m;
+            let (x1, x2) = ((cx - w / 2.0).max(0.0), (cx + w / 2.0).min(1242.0));
+            let (y1, y2) = ((187.5 - h / 2.0).max(0.0), (187.5 + h / 2.0).min(375.0));
+            (detection(x1, y1, x2 - x1, y2 - y1, 4.0), w)
+        };
+        let frames: Vec<Vec<Detection>> = (0..35).map(|k| vec![visible_width(k).0]).collect();
+        for config in modes() {
+            let censored = ParticleConfig {
+                motion: Motion::Perspective,
+                cut_boxes: CutBoxes::Censored,
+                ..config.clone()
+            };
+            let out = run(&censored, &frames, 3);
+            assert_eq!(
+                distinct_ids(&out),
+                vec![1],
+                "{:?}: {out:?}",
+                config.detection_sets
+            );
+            // The unseen edge is not measured, so the width no longer follows the car's growth
+            // (the constant-velocity prediction of a cut pair), but it stays that of the whole
+            // car when it reached the border, however little of it is seen.
+            let reached = visible_width(27).1;
+            for (k, reports) in out.iter().enumerate().skip(30) {
+                let seen = visible_width(k).0.bbox.w;
+                let track = reports.first().expect("reported");
+                assert!(
+                    track.bbox.w > reached && track.bbox.w > 1.4 * seen,
+                    "frame {k}: width {}, {reached} px when it reached the border, {seen} seen",
+                    track.bbox.w,
+                );
+            }
+            // Measured as they are, the boxes make a car that shrinks.
+            let out = run(
+                &ParticleConfig {
+                    motion: Motion::Perspective,
+                    ..config
+                },
+                &frames,
+                3,
+            );
+            let last = out[34].first().map_or(0.0, |t| t.bbox.w);
+            assert!(last < 1.5 * visible_width(34).0.bbox.w, "{last}");
         }
     }
 
