@@ -215,13 +215,7 @@ pub fn run(config: &BoxReplayConfig) -> Result<ReplayReport, BoxReplayError> {
                 boxes.push(MotTrackBox {
                     frame: *frame,
                     id: track.id,
-                    // MOT and KITTI boxes are the visible part of an object.
-                    bbox: track
-                        .bbox
-                        .to_xywh()
-                        .to_xyxy()
-                        .clipped_to(settings.image_width_px, settings.image_height_px)
-                        .to_xywh(),
+                    bbox: track.bbox.to_xywh(),
                     score: track.existence,
                 });
             }

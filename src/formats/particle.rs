@@ -500,10 +500,11 @@ mod tests {
 
     #[test]
     fn keys_override_and_sections_are_separate() {
-        let text = "[particle]\nparticles = 20\nweighting = \"joint\"\n[baseline]\nthreshold = 0.5\nsurvival = 0.9\n";
+        let text = "[particle]\nparticles = 20\nweighting = \"joint\"\ncut_boxes = \"censored\"\n[baseline]\nthreshold = 0.5\nsurvival = 0.9\n";
         let p = parse(text, Path::new("c.toml"), Variant::Particle).unwrap();
         assert_eq!(p.tracker.particles, 20);
         assert_eq!(p.tracker.weighting, Weighting::Joint);
+        assert_eq!(p.tracker.cut_boxes, CutBoxes::Censored);
         assert_eq!(p.tracker.survival, ParticleConfig::default().survival);
         let b = parse(text, Path::new("c.toml"), Variant::Baseline).unwrap();
         assert_eq!(
@@ -511,6 +512,7 @@ mod tests {
             SetMode::Threshold { probability: 0.5 }
         );
         assert_eq!(b.tracker.survival, 0.9);
+        assert_eq!(b.tracker.cut_boxes, CutBoxes::Measured);
     }
 
     #[test]
@@ -532,6 +534,10 @@ mod tests {
                 "output must be \"map_bin\" or \"marginal\"",
             ),
             ("[baseline]\nmotion = \"fast\"\n", "motion must be"),
+            (
+                "[particle]\ncut_boxes = \"clipped\"\n",
+                "cut_boxes must be \"measured\" or \"censored\"",
+            ),
             ("[particle]\nlabel_memory_iou = 0\n", "label_memory_iou"),
             ("[particle]\nscore_decay = 1\n", "score_decay"),
             (
