@@ -739,36 +739,23 @@ impl ParticleTracker {
         Ok(())
     }
 
-    /// One frame: `dt_s` seconds after the previous one. Returns the reported tracks.
-    pub fn step(
-        &mut self,
-        dt_s: f64,
-        frame: Frame<'_>,
-        rng: &mut Rng,
-        ids: &mut IdSource,
-    ) -> Result<&[TrackReport], InputError> {
-        if !(dt_s > 0.0 && dt_s.is_finite()) {
-            return Err(InputError::TimeStep(dt_s));
-        }
-        self.prepare(frame)?;
-        self.last.prior_bins = self.bins.len();
-        let approximate_before = self.scratch.solver.approximate;
-        let c = self.config.clone();
+    /// Where each pass's boxes start in the flat box index; the total number of boxes.
+    fn index_passes(&mut self) -> usize {
         let s = &mut self.scratch;
-        let passes = s.passes.len();
-        let k_passes = passes.max(1);
-
-        // Sources of the posterior: per bin and component, "missed" or one of the boxes of any
-        // pass; then births, one per box.
         s.pass_base.clear();
         let mut total_boxes = 0;
         for pass in &s.passes {
             s.pass_base.push(total_boxes);
             total_boxes += pass.len();
         }
-        let per_component = 1 + total_boxes;
+        total_boxes
+    }
 
-        // 1. Predict each bin's components; objects whose box left the image die.
+    /// Step 1: predicts the remembered tracks and each bin's components over `dt_s`, and marks
+    /// which components are still in the image (the others die).
+    fn predict(&mut self, dt_s: f64) {
+        let c = &self.config;
+        let s = &mut self.scratch;
         s.predicted.clear();
         s.bin_base.clear();
         s.bin_alive.clear();
@@ -802,26 +789,25 @@ impl ParticleTracker {
             s.bin_alive.push(alive);
         }
         s.bin_base.push(s.predicted.len());
-        let bins = self.bins.len();
+    }
 
-        let ln_unassociated = (c.clutter_per_frame + c.birth_per_frame).ln();
-        let ln_miss = (1.0 - c.detection).ln();
-        let offset = c.detection.ln() - ln_miss - ln_unassociated;
-        let pd_eff = c.survival * c.detection;
+    /// Step 2: the pair tables per (bin, pass), with the ratios of the particles' own
+    /// likelihood (offset 0) and of the evidence with survival marginalised (offset 1).
+    fn build_pair_tables(&mut self, terms: &WeightTerms) {
+        let c = &self.config;
+        let s = &mut self.scratch;
+        let k_passes = s.passes.len().max(1);
         let outliers = c.outliers();
-        let ln_miss_eff = (1.0 - pd_eff).ln();
-        let offset_eff = pd_eff.ln() - ln_miss_eff - ln_unassociated;
-        // 2. Pair tables per (bin, pass), with the ratios of the particles' own likelihood
-        // (offset 0) and of the evidence with survival marginalised (offset 1).
-        s.tables.resize_with(bins * k_passes, PairTable::default);
-        for b in 0..bins {
+        s.tables
+            .resize_with(self.bins.len() * k_passes, PairTable::default);
+        for b in 0..self.bins.len() {
             let comps = &s.predicted[s.bin_base[b]..s.bin_base[b + 1]];
             for p in 0..k_passes {
                 let boxes: &[Box] = s.passes.get(p).map_or(&[], |v| v.as_slice());
                 s.tables[b * k_passes + p].rebuild(
                     comps.len(),
                     boxes.len(),
-                    &[offset, offset_eff],
+                    &terms.offsets,
                     |i, j| {
                         comps[i].state.gated_log_likelihood(
                             &boxes[j].measurement,
@@ -832,10 +818,15 @@ impl ParticleTracker {
                 );
             }
         }
+    }
 
-        let birth_share = c.birth_per_frame / (c.clutter_per_frame + c.birth_per_frame);
-
-        // 3–4. Particles: bins by systematic sampling of their weights.
+    /// Steps 3–4: N particles, their bins by systematic sampling of the bin weights; in each,
+    /// survivals, a detection set, an association drawn from its exact posterior, and births
+    /// from the boxes left over. Writes the particles' log-weights and sources.
+    fn draw_particles(&mut self, rng: &mut Rng, terms: &WeightTerms, per_component: usize) {
+        let c = &self.config;
+        let s = &mut self.scratch;
+        let k_passes = s.passes.len().max(1);
         let n = c.particles;
         s.log_weight.clear();
         s.cardinality.clear();
@@ -849,7 +840,7 @@ impl ParticleTracker {
         let birth_base = s.predicted.len() * per_component;
         for i in 0..n {
             let target = start + i as f64 / n as f64;
-            while target >= cumulative && bin + 1 < bins {
+            while target >= cumulative && bin + 1 < self.bins.len() {
                 bin += 1;
                 cumulative += self.bins[bin].weight / total_bin_weight;
             }
@@ -893,7 +884,8 @@ impl ParticleTracker {
                 0,
                 Some((&mut uniform, &mut s.assigned)),
             );
-            let mut log_w = alive_count * ln_miss + included_count * ln_unassociated + log_sum;
+            let mut log_w =
+                alive_count * terms.ln_miss + included_count * terms.ln_unassociated + log_sum;
             if c.weighting == Weighting::PerSet {
                 let cached = s
                     .evidence_cache
@@ -907,8 +899,8 @@ impl ParticleTracker {
                         for (bb, prior) in self.bins.iter().enumerate() {
                             let table = &s.tables[bb * k_passes + p];
                             let all = s.bin_alive[bb];
-                            let log_l = all.count_ones() as f64 * ln_miss_eff
-                                + included_count * ln_unassociated
+                            let log_l = all.count_ones() as f64 * terms.ln_miss_eff
+                                + included_count * terms.ln_unassociated
                                 + s.solver.log_sum(table, all, included, 1, None);
                             total = log_add(total, (prior.weight / total_bin_weight).ln() + log_l);
                         }
@@ -936,7 +928,7 @@ impl ParticleTracker {
             }
             let unassociated = included & !used;
             for j in 0..boxes.len() {
-                if unassociated >> j & 1 == 1 && rng.chance(birth_share) {
+                if unassociated >> j & 1 == 1 && rng.chance(terms.birth_share) {
                     s.entries.push((birth_base + s.pass_base[p] + j) as u32);
                 }
             }
@@ -945,26 +937,39 @@ impl ParticleTracker {
             s.log_weight.push(log_w);
         }
         s.entry_start.push(s.entries.len());
-        self.last.approximate_clusters = s.solver.approximate - approximate_before;
+    }
 
-        // Normalise.
-        let max = s
-            .log_weight
-            .iter()
-            .copied()
-            .fold(f64::NEG_INFINITY, f64::max);
-        let mut sum = 0.0;
-        for w in &mut s.log_weight {
-            *w = if max.is_finite() {
-                (*w - max).exp()
-            } else {
-                1.0
-            };
-            sum += *w;
+    /// One frame: `dt_s` seconds after the previous one. Returns the reported tracks.
+    pub fn step(
+        &mut self,
+        dt_s: f64,
+        frame: Frame<'_>,
+        rng: &mut Rng,
+        ids: &mut IdSource,
+    ) -> Result<&[TrackReport], InputError> {
+        if !(dt_s > 0.0 && dt_s.is_finite()) {
+            return Err(InputError::TimeStep(dt_s));
         }
-        for w in &mut s.log_weight {
-            *w /= sum;
-        }
+        self.prepare(frame)?;
+        self.last.prior_bins = self.bins.len();
+        let approximate_before = self.scratch.solver.approximate;
+        let c = self.config.clone();
+        // Sources of the posterior: per bin and component, "missed" or one of the boxes of any
+        // pass; then births, one per box.
+        let total_boxes = self.index_passes();
+        let per_component = 1 + total_boxes;
+        // 1. Predict each bin's components; objects whose box left the image die.
+        self.predict(dt_s);
+        // 2. Pair tables per (bin, pass).
+        let terms = WeightTerms::of(&c);
+        self.build_pair_tables(&terms);
+        // 3–4. Particles: their bins, detection sets, survivals, associations and births.
+        self.draw_particles(rng, &terms, per_component);
+        self.last.approximate_clusters = self.scratch.solver.approximate - approximate_before;
+        normalise(&mut self.scratch.log_weight);
+        let s = &mut self.scratch;
+        let outliers = c.outliers();
+        let birth_base = s.predicted.len() * per_component;
         let weights = &s.log_weight;
 
         // 5. Posterior bins by cardinality.
@@ -1397,6 +1402,58 @@ impl ParticleTracker {
         self.steps += 1;
         s.reports = reports;
         Ok(&self.scratch.reports)
+    }
+}
+
+/// The per-frame constants of the particle weights (docs/PARTICLE.md, step 4).
+struct WeightTerms {
+    /// `ln(κ + β)`: a box that no object explains.
+    ln_unassociated: f64,
+    /// `ln(1 − p_D)`: an object that is not detected.
+    ln_miss: f64,
+    /// `ln(1 − p_S p_D)`: the same with survival marginalised (the per-set evidence).
+    ln_miss_eff: f64,
+    /// The pair tables' offsets `ln p_D − ln(1 − p_D) − ln(κ + β)`, and the same with `p_S p_D`.
+    offsets: [f64; 2],
+    /// `β / (κ + β)`: the share of unassociated boxes that are births.
+    birth_share: f64,
+}
+
+impl WeightTerms {
+    fn of(c: &ParticleConfig) -> Self {
+        let ln_unassociated = (c.clutter_per_frame + c.birth_per_frame).ln();
+        let ln_miss = (1.0 - c.detection).ln();
+        let offset = c.detection.ln() - ln_miss - ln_unassociated;
+        let pd_eff = c.survival * c.detection;
+        let ln_miss_eff = (1.0 - pd_eff).ln();
+        let offset_eff = pd_eff.ln() - ln_miss_eff - ln_unassociated;
+        WeightTerms {
+            ln_unassociated,
+            ln_miss,
+            ln_miss_eff,
+            offsets: [offset, offset_eff],
+            birth_share: c.birth_per_frame / (c.clutter_per_frame + c.birth_per_frame),
+        }
+    }
+}
+
+/// Log-weights to normalised weights (all equal when none is finite).
+fn normalise(log_weights: &mut [f64]) {
+    let max = log_weights
+        .iter()
+        .copied()
+        .fold(f64::NEG_INFINITY, f64::max);
+    let mut sum = 0.0;
+    for w in log_weights.iter_mut() {
+        *w = if max.is_finite() {
+            (*w - max).exp()
+        } else {
+            1.0
+        };
+        sum += *w;
+    }
+    for w in log_weights.iter_mut() {
+        *w /= sum;
     }
 }
 
