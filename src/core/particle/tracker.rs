@@ -1161,27 +1161,45 @@ impl ParticleTracker {
                 }
             }
         }
-        let existence_of = |key: u64| {
-            s.keys
-                .iter()
-                .position(|&k| k == key)
-                .map_or(0.0, |k| s.key_existence[k].min(1.0))
-        };
 
         // 6. Output frame: metadata, labels, reports.
-        let steps = self.steps;
-        let mut reports = std::mem::take(&mut s.reports);
-        reports.clear();
-        // The output frame's candidates: (component, detected share, mean logit of its boxes).
         s.members = members;
         s.kept = kept;
         s.spare_lists = spare_lists;
+        s.winner_detected = winner_detected;
+        self.gather_candidates(&new_bins);
+        self.report_candidates(ids);
+        self.relabel(&mut new_bins);
+        // Forget keys held by no bin.
+        self.meta.retain(|m| {
+            new_bins
+                .iter()
+                .any(|b| b.components.iter().any(|c| c.key == m.key))
+        });
+        let total: f64 = new_bins.iter().map(|b| b.weight).sum();
+        for b in &mut new_bins {
+            b.weight /= total;
+        }
+        self.scratch.spare_bins = std::mem::replace(&mut self.bins, new_bins);
+        self.next_key += group_count;
+        self.steps += 1;
+        Ok(&self.scratch.reports)
+    }
+
+    /// The output frame's candidates (`scratch.candidates`): each a component, its detected
+    /// share and the mean logit of its boxes' probabilities. With `map_bin` the heaviest bin's
+    /// components, with `marginal` every key of any kept bin (its Gaussian from the heaviest bin
+    /// holding it), judged over all particles.
+    fn gather_candidates(&mut self, new_bins: &[Bin]) {
+        let c = &self.config;
+        let s = &mut self.scratch;
         let mut candidates = std::mem::take(&mut s.candidates);
         candidates.clear();
         match c.output {
             OutputFrame::MapBin => {
                 for comp in &new_bins[0].components {
-                    let (share, mean_logit) = winner_detected
+                    let (share, mean_logit) = s
+                        .winner_detected
                         .iter()
                         .find(|d| d.0 == comp.key)
                         .map_or((0.0, 0.0), |d| (d.1, d.2));
@@ -1205,6 +1223,25 @@ impl ParticleTracker {
                 }
             }
         }
+        s.candidates = candidates;
+    }
+
+    /// Reports the candidates that pass the report gates (`scratch.reports`, by ID), giving each
+    /// an ID: its own, a remembered track's it takes the place of, or a new one from `ids`; and
+    /// remembers every reported track.
+    fn report_candidates(&mut self, ids: &mut IdSource) {
+        let c = &self.config;
+        let s = &mut self.scratch;
+        let steps = self.steps;
+        let mut reports = std::mem::take(&mut s.reports);
+        reports.clear();
+        let candidates = std::mem::take(&mut s.candidates);
+        let existence_of = |key: u64| {
+            s.keys
+                .iter()
+                .position(|&k| k == key)
+                .map_or(0.0, |k| s.key_existence[k].min(1.0))
+        };
         // Tracks that already have an ID are reported first, so that a new track can take over
         // the ID of a remembered one that is not reported this frame.
         let mut pending = std::mem::take(&mut s.pending);
@@ -1348,6 +1385,20 @@ impl ParticleTracker {
             }
         }
         reports.sort_by_key(|r| r.id);
+        s.candidates = candidates;
+        s.pending = pending;
+        s.holding = holding;
+        s.reports = reports;
+    }
+
+    /// Labels for the bins not reported from: an unreported component overlapping a labelled
+    /// track takes its key (the paper's "a sampled object close to a labelled object takes its
+    /// label").
+    fn relabel(&mut self, new_bins: &mut [Bin]) {
+        let c = &self.config;
+        let s = &mut self.scratch;
+        let candidates = &s.candidates;
+        let marginal = c.output == OutputFrame::Marginal;
         // Labels for the other bins: an unreported component overlapping a labelled track.
         let mut labelled = std::mem::take(&mut s.labelled);
         labelled.clear();
@@ -1382,26 +1433,7 @@ impl ParticleTracker {
                 }
             }
         }
-        // Forget keys held by no bin.
-        self.meta.retain(|m| {
-            new_bins
-                .iter()
-                .any(|b| b.components.iter().any(|c| c.key == m.key))
-        });
-        let total: f64 = new_bins.iter().map(|b| b.weight).sum();
-        for b in &mut new_bins {
-            b.weight /= total;
-        }
-        s.spare_bins = std::mem::replace(&mut self.bins, new_bins);
-        s.winner_detected = winner_detected;
-        s.candidates = candidates;
-        s.pending = pending;
-        s.holding = holding;
         s.labelled = labelled;
-        self.next_key += group_count;
-        self.steps += 1;
-        s.reports = reports;
-        Ok(&self.scratch.reports)
     }
 }
 
