@@ -953,7 +953,6 @@ impl ParticleTracker {
         self.prepare(frame)?;
         self.last.prior_bins = self.bins.len();
         let approximate_before = self.scratch.solver.approximate;
-        let c = self.config.clone();
         // Sources of the posterior: per bin and component, "missed" or one of the boxes of any
         // pass; then births, one per box.
         let total_boxes = self.index_passes();
@@ -961,18 +960,52 @@ impl ParticleTracker {
         // 1. Predict each bin's components; objects whose box left the image die.
         self.predict(dt_s);
         // 2. Pair tables per (bin, pass).
-        let terms = WeightTerms::of(&c);
+        let terms = WeightTerms::of(&self.config);
         self.build_pair_tables(&terms);
         // 3–4. Particles: their bins, detection sets, survivals, associations and births.
         self.draw_particles(rng, &terms, per_component);
         self.last.approximate_clusters = self.scratch.solver.approximate - approximate_before;
         normalise(&mut self.scratch.log_weight);
-        let s = &mut self.scratch;
-        let outliers = c.outliers();
-        let birth_base = s.predicted.len() * per_component;
-        let weights = &s.log_weight;
+        let birth_base = self.scratch.predicted.len() * per_component;
+        let index = SourceIndex {
+            per_component,
+            birth_base,
+            count: birth_base + total_boxes,
+        };
+        // 5. Posterior bins by cardinality: each particle's weight to its sources.
+        let slots = self.weigh_sources(index);
+        // Keys: the prior components' keys, then one per birth group.
+        let group_count = self.assign_keys(index);
+        let mut new_bins = self.posterior_bins(index, slots);
+        // Existence over all particles (and, for the marginal output, detection and box odds).
+        self.existence(index, slots);
 
-        // 5. Posterior bins by cardinality.
+        // 6. Output frame: metadata, labels, reports.
+        self.gather_candidates(&new_bins);
+        self.report_candidates(ids);
+        self.relabel(&mut new_bins);
+        // Forget keys held by no bin.
+        self.meta.retain(|m| {
+            new_bins
+                .iter()
+                .any(|b| b.components.iter().any(|c| c.key == m.key))
+        });
+        let total: f64 = new_bins.iter().map(|b| b.weight).sum();
+        for b in &mut new_bins {
+            b.weight /= total;
+        }
+        self.scratch.spare_bins = std::mem::replace(&mut self.bins, new_bins);
+        self.next_key += group_count;
+        self.steps += 1;
+        Ok(&self.scratch.reports)
+    }
+
+    /// Sums the particles' weights per cardinality slot (the posterior bins) and per slot and
+    /// source; returns the number of slots.
+    fn weigh_sources(&mut self, index: SourceIndex) -> usize {
+        let s = &mut self.scratch;
+        let sources = index.count;
+        let weights = &s.log_weight;
         let max_card = s.cardinality.iter().copied().max().unwrap_or(0) as usize;
         s.slot_of_cardinality.clear();
         s.slot_of_cardinality.resize(max_card + 1, usize::MAX);
@@ -988,7 +1021,6 @@ impl ParticleTracker {
             s.slot_weight[*slot] += weights[i];
         }
         let slots = s.slot_cardinality.len();
-        let sources = birth_base + total_boxes;
         s.source_weight.clear();
         s.source_weight.resize(slots * sources, 0.0);
         for (i, &w) in weights.iter().enumerate() {
@@ -998,7 +1030,18 @@ impl ParticleTracker {
             }
         }
 
-        // Keys: the prior components' keys, then one per birth group.
+        slots
+    }
+
+    /// Gives every source its key's index (`scratch.keys`, `key_of_source`) and clears the
+    /// per-key and per-source tables; returns the number of birth groups (new keys).
+    fn assign_keys(&mut self, index: SourceIndex) -> u64 {
+        let s = &mut self.scratch;
+        let SourceIndex {
+            per_component,
+            birth_base,
+            count: sources,
+        } = index;
         let group_count = s
             .passes
             .iter()
@@ -1038,6 +1081,22 @@ impl ParticleTracker {
         s.key_logit_total.clear();
         s.key_logit_total.resize(key_count, 0.0);
 
+        group_count
+    }
+
+    /// The bins of P_{k+1}: the kept cardinality slots, each key's moment-matched Gaussian over
+    /// the particles of the slot holding it; and, for the heaviest slot, each key's detected
+    /// share and mean box logit (`scratch.winner_detected`).
+    fn posterior_bins(&mut self, index: SourceIndex, slots: usize) -> Vec<Bin> {
+        let c = &self.config;
+        let outliers = c.outliers();
+        let s = &mut self.scratch;
+        let SourceIndex {
+            per_component,
+            birth_base,
+            count: sources,
+        } = index;
+        let key_count = s.keys.len();
         // Which slots survive: heaviest first, at most max_bins, above the floor.
         let mut order = std::mem::take(&mut s.order);
         order.clear();
@@ -1143,7 +1202,23 @@ impl ParticleTracker {
                 components,
             });
         }
-        // Existence over all particles (and, for the marginal output, detection and box odds).
+        s.members = members;
+        s.kept = kept;
+        s.spare_lists = spare_lists;
+        s.winner_detected = winner_detected;
+        new_bins
+    }
+
+    /// Each key's existence over all particles (and, for the marginal output, its detected
+    /// weight and box logits).
+    fn existence(&mut self, index: SourceIndex, slots: usize) {
+        let c = &self.config;
+        let s = &mut self.scratch;
+        let SourceIndex {
+            per_component,
+            birth_base,
+            count: sources,
+        } = index;
         let marginal = c.output == OutputFrame::Marginal;
         for slot in 0..slots {
             for src in 0..sources {
@@ -1161,29 +1236,6 @@ impl ParticleTracker {
                 }
             }
         }
-
-        // 6. Output frame: metadata, labels, reports.
-        s.members = members;
-        s.kept = kept;
-        s.spare_lists = spare_lists;
-        s.winner_detected = winner_detected;
-        self.gather_candidates(&new_bins);
-        self.report_candidates(ids);
-        self.relabel(&mut new_bins);
-        // Forget keys held by no bin.
-        self.meta.retain(|m| {
-            new_bins
-                .iter()
-                .any(|b| b.components.iter().any(|c| c.key == m.key))
-        });
-        let total: f64 = new_bins.iter().map(|b| b.weight).sum();
-        for b in &mut new_bins {
-            b.weight /= total;
-        }
-        self.scratch.spare_bins = std::mem::replace(&mut self.bins, new_bins);
-        self.next_key += group_count;
-        self.steps += 1;
-        Ok(&self.scratch.reports)
     }
 
     /// The output frame's candidates (`scratch.candidates`): each a component, its detected
@@ -1435,6 +1487,16 @@ impl ParticleTracker {
         }
         s.labelled = labelled;
     }
+}
+
+/// How a frame's posterior sources are numbered: per predicted component, `per_component`
+/// sources ("missed", then each box of any pass), then from `birth_base` one birth per box;
+/// `count` in all.
+#[derive(Clone, Copy, Debug)]
+struct SourceIndex {
+    per_component: usize,
+    birth_base: usize,
+    count: usize,
 }
 
 /// The per-frame constants of the particle weights (docs/PARTICLE.md, step 4).
