@@ -59,6 +59,12 @@ CHOICES = {
     "motion": ["constant_velocity", "perspective"],
     "cut_boxes": ["measured", "censored"],
 }
+# The tracker's built-in choices (src/core/particle/tracker.rs): a fixed choice the start does
+# not set stays at these.
+CHOICE_DEFAULTS = {
+    "weighting": "per_set", "output": "map_bin", "motion": "constant_velocity", "cut_boxes": "measured",
+}
+assert set(CHOICE_DEFAULTS) == set(CHOICES)
 # The tracker's built-in defaults (src/core/particle/tracker.rs), where the search starts.
 DEFAULTS = {
     "survival": 0.99, "detection": 0.9, "clutter_per_frame": 1.0, "birth_per_frame": 0.2,
@@ -223,14 +229,14 @@ def main():
     def random_params():
         p = {k: sample(rng, k, s) for k, s in space.items()}
         p.update({k: rng.choice(v) for k, v in choices.items()})
-        p.update({k: start.get(k, DEFAULTS[k] if k in DEFAULTS else CHOICES[k][0]) for k in fixed})
+        p.update({k: start.get(k, DEFAULTS.get(k, CHOICE_DEFAULTS.get(k))) for k in fixed})
         return p
 
 
 
     results = []  # (score, params, metrics)
     # The first trial is the starting point: the built-in defaults, overridden by --start.
-    first = dict(DEFAULTS, **({"threshold": 0.7} if args.tracker == "baseline" else {"weighting": "per_set"}))
+    first = dict(DEFAULTS, **({"threshold": 0.7} if args.tracker == "baseline" else {"weighting": CHOICE_DEFAULTS["weighting"]}))
     first.update(start)
     proposals = [first]
     index = 0

@@ -12,6 +12,8 @@
 //! enters through its diagonal (the off-diagonal terms are dropped). Four scalar Kalman filters
 //! are exact for this model and four times cheaper than one 8-state filter.
 
+use crate::core::association::log_add;
+
 /// One `[position, rate]` axis: mean and covariance `[[pp, pv], [pv, vv]]`.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Axis {
@@ -216,8 +218,6 @@ pub fn ln_normal_cdf(x: f64) -> f64 {
         (1.0 - 0.5 * ln_erfc_nonnegative(-z).exp()).ln()
     }
 }
-
-use crate::core::association::log_add;
 
 /// `ln(2π)`.
 const LN_2PI: f64 = 1.837_877_066_409_345_5;

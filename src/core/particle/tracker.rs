@@ -1037,11 +1037,6 @@ impl ParticleTracker {
     /// per-key and per-source tables; returns the number of birth groups (new keys).
     fn assign_keys(&mut self, index: SourceIndex) -> u64 {
         let s = &mut self.scratch;
-        let SourceIndex {
-            per_component,
-            birth_base,
-            count: sources,
-        } = index;
         let group_count = s
             .passes
             .iter()
@@ -1050,7 +1045,7 @@ impl ParticleTracker {
             .unwrap_or(0) as u64;
         s.keys.clear();
         s.key_of_source.clear();
-        s.key_of_source.resize(sources, usize::MAX);
+        s.key_of_source.resize(index.count, usize::MAX);
         let key_index = |keys: &mut Vec<u64>, key: u64| match keys.iter().position(|&k| k == key) {
             Some(i) => i,
             None => {
@@ -1060,19 +1055,19 @@ impl ParticleTracker {
         };
         for (ci, comp) in s.predicted.iter().enumerate() {
             let k = key_index(&mut s.keys, comp.key);
-            for src in ci * per_component..(ci + 1) * per_component {
+            for src in ci * index.per_component..(ci + 1) * index.per_component {
                 s.key_of_source[src] = k;
             }
         }
         for (p, pass) in s.passes.iter().enumerate() {
             for (j, b) in pass.iter().enumerate() {
                 let k = key_index(&mut s.keys, self.next_key + b.group as u64);
-                s.key_of_source[birth_base + s.pass_base[p] + j] = k;
+                s.key_of_source[index.birth_base + s.pass_base[p] + j] = k;
             }
         }
         let key_count = s.keys.len();
         s.source_state.clear();
-        s.source_state.resize(sources, u32::MAX);
+        s.source_state.resize(index.count, u32::MAX);
         s.states.clear();
         s.key_existence.clear();
         s.key_existence.resize(key_count, 0.0);
@@ -1091,11 +1086,6 @@ impl ParticleTracker {
         let c = &self.config;
         let outliers = c.outliers();
         let s = &mut self.scratch;
-        let SourceIndex {
-            per_component,
-            birth_base,
-            count: sources,
-        } = index;
         let key_count = s.keys.len();
         // Which slots survive: heaviest first, at most max_bins, above the floor.
         let mut order = std::mem::take(&mut s.order);
@@ -1134,15 +1124,15 @@ impl ParticleTracker {
             s.key_detected.resize(key_count, 0.0);
             s.key_logit.clear();
             s.key_logit.resize(key_count, 0.0);
-            for src in 0..sources {
-                let w = s.source_weight[slot * sources + src];
+            for src in 0..index.count {
+                let w = s.source_weight[slot * index.count + src];
                 if w <= 0.0 {
                     continue;
                 }
                 if s.source_state[src] == u32::MAX {
                     s.source_state[src] = s.states.len() as u32;
-                    s.states.push(if src < birth_base {
-                        let (ci, rest) = (src / per_component, src % per_component);
+                    s.states.push(if src < index.birth_base {
+                        let (ci, rest) = (src / index.per_component, src % index.per_component);
                         let mut state = s.predicted[ci].state;
                         if rest > 0 {
                             let (p, j) = locate(&s.pass_base, rest - 1);
@@ -1150,13 +1140,13 @@ impl ParticleTracker {
                         }
                         state
                     } else {
-                        let (p, j) = locate(&s.pass_base, src - birth_base);
+                        let (p, j) = locate(&s.pass_base, src - index.birth_base);
                         BoxState::born(&s.passes[p][j].measurement, c.birth_rate_std)
                     });
                 }
                 let k = s.key_of_source[src];
                 s.key_moments[k].add(w, &s.states[s.source_state[src] as usize]);
-                if let Some(flat) = source_box(src, birth_base, per_component) {
+                if let Some(flat) = index.flat_box(src) {
                     s.key_detected[k] += w;
                     if slot == winner {
                         let (p, j) = locate(&s.pass_base, flat);
@@ -1214,21 +1204,16 @@ impl ParticleTracker {
     fn existence(&mut self, index: SourceIndex, slots: usize) {
         let c = &self.config;
         let s = &mut self.scratch;
-        let SourceIndex {
-            per_component,
-            birth_base,
-            count: sources,
-        } = index;
         let marginal = c.output == OutputFrame::Marginal;
         for slot in 0..slots {
-            for src in 0..sources {
-                let w = s.source_weight[slot * sources + src];
+            for src in 0..index.count {
+                let w = s.source_weight[slot * index.count + src];
                 if w <= 0.0 {
                     continue;
                 }
                 let k = s.key_of_source[src];
                 s.key_existence[k] += w;
-                let flat = source_box(src, birth_base, per_component);
+                let flat = index.flat_box(src);
                 if let (true, Some(flat)) = (marginal, flat) {
                     let (p, j) = locate(&s.pass_base, flat);
                     s.key_detected_total[k] += w;
@@ -1499,6 +1484,18 @@ struct SourceIndex {
     count: usize,
 }
 
+impl SourceIndex {
+    /// The flat box index (over all passes) that source `src` associates with its object, if
+    /// any: "missed" sources have none.
+    fn flat_box(&self, src: usize) -> Option<usize> {
+        if src >= self.birth_base {
+            Some(src - self.birth_base)
+        } else {
+            (src % self.per_component).checked_sub(1)
+        }
+    }
+}
+
 /// The per-frame constants of the particle weights (docs/PARTICLE.md, step 4).
 struct WeightTerms {
     /// `ln(κ + β)`: a box that no object explains.
@@ -1590,16 +1587,6 @@ fn report(
             hits: meta.hits,
             detected,
         }
-    }
-}
-
-/// The flat box index (over all passes) a posterior source associates with its object, if any:
-/// sources are, per prior component, "missed" then one per box, and then one birth per box.
-fn source_box(src: usize, birth_base: usize, per_component: usize) -> Option<usize> {
-    if src >= birth_base {
-        Some(src - birth_base)
-    } else {
-        (src % per_component).checked_sub(1)
     }
 }
 
