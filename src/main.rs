@@ -6,11 +6,9 @@ use clap::Parser;
 
 fn main() -> ExitCode {
     let cli = tracker::cli::Cli::parse();
-    match tracker::cli::run(
-        cli,
-        &mut std::io::stdout().lock(),
-        &mut std::io::stderr().lock(),
-    ) {
+    // Unlocked handles: each write takes the lock for itself, so a log line from a worker
+    // thread never waits on a lock this thread holds for the whole command.
+    match tracker::cli::run(cli, &mut std::io::stdout(), &mut std::io::stderr()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(error) => {
             // Every error type writes its causes into its own message, so the top level says all.

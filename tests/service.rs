@@ -135,7 +135,7 @@ async fn http_sessions_frames_and_a_table_of_bad_inputs() {
         ("malformed protobuf", "application/protobuf", vec![0xff, 0xff, 0xff], 400, "malformed_frame"),
         ("no payload", "application/json", br#"{"sequence": 4, "timestamp_ns": 1}"#.to_vec(), 400, "malformed_frame"),
         ("protobuf without payload", "application/protobuf",
-            pb::Frame { sequence: 4, timestamp_ns: 400_000_000, ..Default::default() }.encode_to_vec(), 400, "missing_payload"),
+            pb::Frame { sequence: Some(4), timestamp_ns: Some(400_000_000), ..Default::default() }.encode_to_vec(), 400, "missing_payload"),
         ("wrong content type", "text/csv", b"1,2,3".to_vec(), 415, "unsupported_media_type"),
         ("oversized body", "application/json", vec![b' '; 70_000], 413, "payload_too_large"),
         ("negative box", "application/json", nan_box.to_string().into_bytes(), 422, "invalid_detection"),
@@ -143,7 +143,7 @@ async fn http_sessions_frames_and_a_table_of_bad_inputs() {
         ("bad covariance", "application/json", bad_cov.to_string().into_bytes(), 422, "invalid_detection"),
         ("too many detections", "application/json", too_many.to_string().into_bytes(), 422, "too_many_detections"),
         ("map for a particle session", "application/json", map_for_particle.to_string().into_bytes(), 422, "wrong_payload"),
-        ("image without a detector", "image/png", vec![137, 80, 78, 71], 400, "missing_sequence"),
+        ("bare image without numbers that is no PNG", "image/png", vec![137, 80, 78, 71], 422, "invalid_image"),
         ("replayed sequence", "application/json", boxes_frame(3, 120.0).to_string().into_bytes(), 409, "sequence_conflict"),
         ("late sequence", "application/json", boxes_frame(1, 120.0).to_string().into_bytes(), 409, "sequence_conflict"),
         ("timestamp going back", "application/json",
@@ -665,8 +665,8 @@ async fn feed_and_export(
             .collect();
         let message = pb::Frame {
             session: id.into(),
-            sequence: u64::from(*frame),
-            timestamp_ns: u64::from(*frame) * 100_000_000,
+            sequence: Some(u64::from(*frame)),
+            timestamp_ns: Some(u64::from(*frame) * 100_000_000),
             payload: Some(pb::frame::Payload::Detections(pb::DetectionSet {
                 detections,
             })),

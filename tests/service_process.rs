@@ -14,8 +14,8 @@ use tracker::wire::pb;
 fn frame(sequence: u64) -> pb::Frame {
     pb::Frame {
         session: String::new(),
-        sequence,
-        timestamp_ns: sequence * 100_000_000,
+        sequence: Some(sequence),
+        timestamp_ns: Some(sequence * 100_000_000),
         payload: Some(pb::frame::Payload::Detections(pb::DetectionSet {
             detections: vec![pb::Detection {
                 bbox: Some(pb::BoundingBox2D {

@@ -364,8 +364,8 @@ async fn drive(args: &LoadArgs) -> Result<LoadReport> {
                 tick.tick().await;
                 let message = pb::Frame {
                     session: String::new(),
-                    sequence: k,
-                    timestamp_ns: k * step_ns,
+                    sequence: Some(k),
+                    timestamp_ns: Some(k * step_ns),
                     payload: Some(pb::frame::Payload::Detections(
                         frames[((k - 1) % frames.len() as u64) as usize].clone(),
                     )),

@@ -29,6 +29,40 @@ pub struct ServeArgs {
     /// Name of this vehicle or station in every key expression [default: default].
     #[arg(long)]
     pub platform: Option<String>,
+    /// Log lines on stderr: `text` for people, `json` (one object a line) for log collectors.
+    /// The level comes from `RUST_LOG` [default: info].
+    #[arg(long = "log-format", value_enum, default_value = "text")]
+    pub log_format: LogFormat,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum LogFormat {
+    Text,
+    Json,
+}
+
+/// Installs the service's log subscriber: lines go through a bounded in-memory queue to a
+/// thread of their own that writes stderr, so no worker ever waits on stderr (a stalled
+/// reader costs log lines, counted by the writer, never the service). The guard flushes the
+/// queue when dropped, at the end of `serve`.
+fn init_logging(format: LogFormat) -> tracing_appender::non_blocking::WorkerGuard {
+    let (writer, guard) = tracing_appender::non_blocking::NonBlockingBuilder::default()
+        .lossy(true)
+        .thread_name("tracker-log")
+        .finish(std::io::stderr());
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(writer);
+    // A second `serve` in one process (tests) keeps the first subscriber.
+    let _ = match format {
+        LogFormat::Text => builder
+            .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+            .try_init(),
+        LogFormat::Json => builder.json().with_current_span(false).try_init(),
+    };
+    guard
 }
 
 pub fn run(args: &ServeArgs) -> Result<()> {
@@ -42,15 +76,7 @@ pub fn run(args: &ServeArgs) -> Result<()> {
             platform: args.platform.clone(),
         },
     )?;
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .try_init()
-        .ok();
+    let _log_guard = init_logging(args.log_format);
     // Zenoh needs tokio's multi-thread runtime.
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()

@@ -83,6 +83,7 @@ struct SessionsSection {
     queue_frames: Option<usize>,
     queue_policy: Option<QueuePolicy>,
     history_frames: Option<usize>,
+    workers: Option<usize>,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -134,6 +135,8 @@ pub struct SessionDefaults {
     pub queue_frames: usize,
     pub queue_policy: QueuePolicy,
     pub history_frames: usize,
+    /// Threads that run the trackers, shared by all sessions in turn.
+    pub workers: usize,
     /// Folder that session configs' calibration file names are relative to.
     pub base_dir: PathBuf,
 }
@@ -169,15 +172,16 @@ pub struct Overrides {
     pub platform: Option<String>,
 }
 
-/// A name usable as one key-expression chunk: snake_case-safe, no wildcards or separators.
+/// A name usable as one key-expression chunk: snake_case-safe, no wildcards or separators
+/// (the OpenAPI pattern `^[A-Za-z0-9_.-]*[A-Za-z0-9_-][A-Za-z0-9_.-]*$`, at most 64 bytes).
 pub fn valid_name(name: &str) -> bool {
     !name.is_empty()
         && name.len() <= 64
         && name
             .bytes()
             .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'_' | b'-' | b'.'))
-        && name != "."
-        && name != ".."
+        // Not only dots: `.` and `..` are no names, and the OpenAPI pattern says the same.
+        && name.bytes().any(|b| b != b'.')
 }
 
 fn parse_file(text: &str, path: &Path) -> Result<File, ServiceConfigError> {
@@ -387,6 +391,10 @@ fn resolve(
         queue_frames: positive("sessions.queue_frames", s.queue_frames.unwrap_or(8))?,
         queue_policy: s.queue_policy.unwrap_or(QueuePolicy::LatestWins),
         history_frames: positive("sessions.history_frames", s.history_frames.unwrap_or(2_000))?,
+        workers: match s.workers.unwrap_or(0) {
+            0 => std::thread::available_parallelism().map_or(2, usize::from),
+            n => n,
+        },
         base_dir: base_dir.to_path_buf(),
     };
     let l = file.limits.unwrap_or_default();

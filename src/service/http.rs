@@ -26,7 +26,7 @@ use utoipa::OpenApi;
 use super::metrics::Transport;
 use super::registry::{Published, Registry, ServiceError};
 use crate::formats::mot::{self, MotTrackBox};
-use crate::wire::convert::FrameError;
+use crate::wire::convert::{self, FrameEncoding, FrameError};
 use crate::wire::message::{
     BoundingBox2D, CompressedImage, Detection, ErrorBody, ErrorDetail, Frame, FrameAccepted, Mode,
     OccupancyMap, Payload, RawImage, SessionInfo, SessionSpec, Track, TrackUpdate,
@@ -66,14 +66,15 @@ impl ApiError {
 /// The HTTP status of an error code.
 pub fn status_of(code: &str) -> StatusCode {
     match code {
-        "unknown_session" | "not_found" | "no_update" | "no_uncertainty" => StatusCode::NOT_FOUND,
+        "unknown_session" | "not_found" => StatusCode::NOT_FOUND,
         "session_exists" | "sequence_conflict" => StatusCode::CONFLICT,
+        "bad_header" => StatusCode::BAD_REQUEST,
         "payload_too_large" | "image_too_large" => StatusCode::PAYLOAD_TOO_LARGE,
         "unsupported_media_type" | "unsupported_image" => StatusCode::UNSUPPORTED_MEDIA_TYPE,
         "queue_full" | "queue_overflow" | "session_limit" => StatusCode::TOO_MANY_REQUESTS,
         "draining" | "session_closed" | "timeout" => StatusCode::SERVICE_UNAVAILABLE,
-        "malformed_body" | "malformed_frame" | "missing_payload" | "session_mismatch"
-        | "invalid_session_id" | "missing_sequence" | "bad_query" => StatusCode::BAD_REQUEST,
+        "malformed_body" | "malformed_frame" | "missing_payload" | "invalid_session_id"
+        | "bad_query" => StatusCode::BAD_REQUEST,
         "internal" => StatusCode::INTERNAL_SERVER_ERROR,
         _ => StatusCode::UNPROCESSABLE_ENTITY,
     }
@@ -231,7 +232,8 @@ async fn list_sessions(State(app): State<AppState>) -> Json<Vec<SessionInfo>> {
 }
 
 /// Create a session (JSON, or a protobuf `tracker.v1.SessionConfig`).
-#[utoipa::path(post, path = "/v1/sessions", tag = "sessions", request_body = SessionSpec,
+#[utoipa::path(post, path = "/v1/sessions", tag = "sessions",
+    request_body(content = Option<SessionSpec>, description = "JSON, or a protobuf SessionConfig; empty: every default"),
     responses(
         (status = 201, body = SessionInfo),
         (status = 400, body = ErrorBody, description = "malformed_body, invalid_session_id"),
@@ -287,7 +289,7 @@ async fn create_session(
 
 /// One session.
 #[utoipa::path(get, path = "/v1/sessions/{id}", tag = "sessions",
-    params(("id" = String, Path, description = "session id")),
+    params(("id" = String, Path, description = "session id", pattern = "^[A-Za-z0-9_.-]*[A-Za-z0-9_-][A-Za-z0-9_.-]*$", max_length = 64)),
     responses((status = 200, body = SessionInfo), (status = 404, body = ErrorBody)))]
 async fn get_session(
     State(app): State<AppState>,
@@ -298,7 +300,7 @@ async fn get_session(
 
 /// Close a session (its queued frames are dropped).
 #[utoipa::path(delete, path = "/v1/sessions/{id}", tag = "sessions",
-    params(("id" = String, Path, description = "session id")),
+    params(("id" = String, Path, description = "session id", pattern = "^[A-Za-z0-9_.-]*[A-Za-z0-9_-][A-Za-z0-9_.-]*$", max_length = 64)),
     responses((status = 204), (status = 404, body = ErrorBody)))]
 async fn delete_session(
     State(app): State<AppState>,
@@ -317,27 +319,29 @@ struct FrameQuery {
     /// Answer with the frame's track update once processed (200) instead of 202 at once.
     #[serde(default)]
     wait: bool,
-    /// Sequence number of a bare image body.
+    /// Sequence number of a bare image body (absent: the next in arrival order).
     sequence: Option<u64>,
-    /// Timestamp (ns) of a bare image body.
+    /// Timestamp (ns) of a bare image body (absent: the arrival time).
     timestamp_ns: Option<u64>,
 }
 
 /// Send a frame: JSON (`application/json`, a Frame), protobuf (`application/protobuf` or
-/// `application/x-protobuf`, a `tracker.v1.Frame`), or a bare `image/png` / `image/jpeg` with
-/// `?sequence=&timestamp_ns=`.
+/// `application/x-protobuf`, a `tracker.v1.Frame`), or a bare `image/png` / `image/jpeg`
+/// (optionally `?sequence=&timestamp_ns=`). A frame without a sequence number is numbered in
+/// arrival order (one after the session's last accepted frame); one without a timestamp gets
+/// its arrival time (ns since the Unix epoch, kept increasing).
 #[utoipa::path(post, path = "/v1/sessions/{id}/frames", tag = "frames",
-    params(("id" = String, Path, description = "session id"), FrameQuery),
+    params(("id" = String, Path, description = "session id", pattern = "^[A-Za-z0-9_.-]*[A-Za-z0-9_-][A-Za-z0-9_.-]*$", max_length = 64), FrameQuery),
     request_body(content = Frame, description = "JSON, protobuf or a bare image"),
     responses(
         (status = 200, body = TrackUpdate, description = "processed (with wait=true)"),
         (status = 202, body = FrameAccepted, description = "queued"),
-        (status = 400, body = ErrorBody, description = "malformed_frame, missing_payload, session_mismatch, missing_sequence"),
+        (status = 400, body = ErrorBody, description = "malformed_frame, missing_payload, invalid_session_id, bad_query"),
         (status = 404, body = ErrorBody, description = "unknown_session (when sessions are not created on first frame)"),
         (status = 409, body = ErrorBody, description = "sequence_conflict: late or repeated"),
         (status = 413, body = ErrorBody, description = "payload_too_large, image_too_large"),
         (status = 415, body = ErrorBody, description = "unsupported_media_type, unsupported_image"),
-        (status = 422, body = ErrorBody, description = "invalid_detection, invalid_map, invalid_image, wrong_payload, no_detector, too_many_*, timestamp_not_increasing"),
+        (status = 422, body = ErrorBody, description = "invalid_detection, invalid_map, invalid_image, wrong_payload, session_mismatch, no_detector, too_many_*, timestamp_not_increasing, map_size_changed"),
         (status = 429, body = ErrorBody, description = "queue_full, queue_overflow"),
         (status = 503, body = ErrorBody, description = "draining"),
     ))]
@@ -416,42 +420,14 @@ async fn take_frame(
             ));
         }
     }
-    let kind = content_type(&parts.headers);
+    let encoding = FrameEncoding::of_media_type(&content_type(&parts.headers))?;
     let bytes = read_body(body, limit).await?;
-    let malformed = |m: String| ApiError::from(FrameError::Malformed(m));
-    let frame: Frame = match kind.as_str() {
-        encoding::JSON => serde_json::from_slice(&bytes).map_err(|e| malformed(format!("JSON: {e}")))?,
-        encoding::PROTOBUF | "application/x-protobuf" => Frame::try_from(
-            pb::Frame::decode(bytes.as_ref()).map_err(|e| malformed(format!("protobuf: {e}")))?,
-        )?,
-        encoding::PNG | encoding::JPEG => {
-            let (Some(sequence), Some(timestamp_ns)) = (query.sequence, query.timestamp_ns) else {
-                return Err(ApiError::new(
-                    StatusCode::BAD_REQUEST,
-                    "missing_sequence",
-                    "a bare image body needs ?sequence=N&timestamp_ns=T",
-                ));
-            };
-            Frame {
-                session: String::new(),
-                sequence,
-                timestamp_ns,
-                payload: Payload::Image(CompressedImage {
-                    format: if kind == encoding::PNG { "png" } else { "jpeg" }.into(),
-                    data: bytes.to_vec(),
-                }),
-            }
-        }
-        other => {
-            return Err(ApiError::new(
-                StatusCode::UNSUPPORTED_MEDIA_TYPE,
-                "unsupported_media_type",
-                format!(
-                    "frames are application/json, application/protobuf, image/png or image/jpeg; got \"{other}\""
-                ),
-            ))
-        }
-    };
+    let mut frame = convert::decode_frame(&bytes, encoding)?;
+    if let FrameEncoding::Image(_) = encoding {
+        // A bare image's numbers, when the client gives them, come with the query.
+        frame.sequence = query.sequence;
+        frame.timestamp_ns = query.timestamp_ns;
+    }
     let heavy = matches!(
         frame.payload,
         Payload::Image(_) | Payload::RawImage(_) | Payload::Occupancy(_)
@@ -478,7 +454,7 @@ struct TracksQuery {
 
 /// The session's latest track update (sequence 0 and no tracks before the first frame).
 #[utoipa::path(get, path = "/v1/sessions/{id}/tracks", tag = "tracks",
-    params(("id" = String, Path, description = "session id"), TracksQuery),
+    params(("id" = String, Path, description = "session id", pattern = "^[A-Za-z0-9_.-]*[A-Za-z0-9_-][A-Za-z0-9_.-]*$", max_length = 64), TracksQuery),
     responses((status = 200, body = TrackUpdate), (status = 404, body = ErrorBody)))]
 async fn get_tracks(
     State(app): State<AppState>,
@@ -519,9 +495,10 @@ async fn get_tracks(
 /// number, data = the TrackUpdate JSON). With `Last-Event-ID` the kept updates after it come
 /// first; without, the latest update (if any).
 #[utoipa::path(get, path = "/v1/sessions/{id}/events", tag = "tracks",
-    params(("id" = String, Path, description = "session id"),
-           ("Last-Event-ID" = Option<u64>, Header, description = "resume after this sequence number")),
+    params(("id" = String, Path, description = "session id", pattern = "^[A-Za-z0-9_.-]*[A-Za-z0-9_-][A-Za-z0-9_.-]*$", max_length = 64),
+           ("Last-Event-ID" = Option<u64>, Header, description = "resume after this sequence number", minimum = 0, maximum = 18446744073709551615_u64)),
     responses((status = 200, content_type = "text/event-stream", description = "track updates"),
+              (status = 400, body = ErrorBody, description = "bad_header: Last-Event-ID is no sequence number"),
               (status = 404, body = ErrorBody)))]
 async fn events(
     State(app): State<AppState>,
@@ -529,9 +506,21 @@ async fn events(
     headers: HeaderMap,
 ) -> Result<Sse<impl Stream<Item = Result<Event, Infallible>>>, ApiError> {
     let s = session(&app.registry, &id)?;
-    let last: Option<u64> = headers
-        .get("last-event-id")
-        .and_then(|v| v.to_str().ok()?.trim().parse().ok());
+    let last: Option<u64> = match headers.get("last-event-id") {
+        None => None,
+        Some(v) => Some(
+            v.to_str()
+                .ok()
+                .and_then(|v| v.trim().parse().ok())
+                .ok_or_else(|| {
+                    ApiError::new(
+                        StatusCode::BAD_REQUEST,
+                        "bad_header",
+                        "Last-Event-ID must be a sequence number (a whole number from 0 to 2^64 - 1)",
+                    )
+                })?,
+        ),
+    };
     // Subscribe before reading the history, then skip what the history already gave.
     let live = s.subscribe();
     let backlog: std::collections::VecDeque<Arc<TrackUpdate>> = match last {
@@ -587,7 +576,7 @@ async fn events(
 /// WebSocket of binary `tracker.v1.StreamMessage`s: every track update, and for occupancy
 /// sessions every uncertainty map (raw 8-bit pixels).
 #[utoipa::path(get, path = "/v1/sessions/{id}/stream", tag = "tracks",
-    params(("id" = String, Path, description = "session id")),
+    params(("id" = String, Path, description = "session id", pattern = "^[A-Za-z0-9_.-]*[A-Za-z0-9_-][A-Za-z0-9_.-]*$", max_length = 64)),
     responses((status = 101, description = "WebSocket of protobuf StreamMessage"),
               (status = 404, body = ErrorBody)))]
 async fn stream_ws(
@@ -640,24 +629,18 @@ async fn ws_loop(
 
 /// The latest uncertainty map of an occupancy session, 8-bit grayscale PNG.
 #[utoipa::path(get, path = "/v1/sessions/{id}/uncertainty.png", tag = "tracks",
-    params(("id" = String, Path, description = "session id")),
+    params(("id" = String, Path, description = "session id", pattern = "^[A-Za-z0-9_.-]*[A-Za-z0-9_-][A-Za-z0-9_.-]*$", max_length = 64)),
     responses((status = 200, content_type = "image/png", description = "0 = certain, 255 = u of 1"),
-              (status = 404, body = ErrorBody, description = "unknown_session, no_uncertainty")))]
+              (status = 204, description = "no map yet: a particle session, or an occupancy session before its first frame"),
+              (status = 404, body = ErrorBody, description = "unknown_session")))]
 async fn uncertainty_png(
     State(app): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
     let s = session(&app.registry, &id)?;
-    let map = s
-        .latest()
-        .and_then(|p| p.uncertainty.clone())
-        .ok_or_else(|| {
-            ApiError::new(
-                StatusCode::NOT_FOUND,
-                "no_uncertainty",
-                "no uncertainty map yet (occupancy sessions make one per frame)",
-            )
-        })?;
+    let Some(map) = s.latest().and_then(|p| p.uncertainty.clone()) else {
+        return Ok(StatusCode::NO_CONTENT.into_response());
+    };
     let png = tokio::task::spawn_blocking(move || map.png())
         .await
         .map_err(internal)?;
@@ -681,7 +664,7 @@ struct ExportQuery {
 /// The session's kept track updates as MOTChallenge text (`frame,id,x,y,w,h,existence,-1,-1,-1`
 /// with frame = sequence number), what `tracker replay` writes for the same frames.
 #[utoipa::path(get, path = "/v1/sessions/{id}/export", tag = "tracks",
-    params(("id" = String, Path, description = "session id"), ExportQuery),
+    params(("id" = String, Path, description = "session id", pattern = "^[A-Za-z0-9_.-]*[A-Za-z0-9_-][A-Za-z0-9_.-]*$", max_length = 64), ExportQuery),
     responses((status = 200, content_type = "text/plain", description = "MOT text"),
               (status = 404, body = ErrorBody), (status = 400, body = ErrorBody)))]
 async fn export(

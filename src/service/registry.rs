@@ -1,19 +1,22 @@
 //! Sessions: each owns its trackers, seed, queue and subscribers.
 //!
-//! Frames enter through [`Registry::submit`] (from HTTP and Zenoh alike), are checked in full,
-//! then queued per session. One worker per session at a time (on tokio's blocking pool, never on
-//! the async runtime) takes them in order, steps the trackers and publishes the update: to the
-//! [`Sink`] (Zenoh), to the session's broadcast (SSE, WebSocket) and to its history (MOT rows
-//! for export, recent updates for SSE resumption).
+//! Frames enter through [`Registry::submit`] (HTTP: checked in full and numbered at the door)
+//! or [`Registry::submit_sample`] (Zenoh: queued as they came, checked and numbered at their
+//! turn), then wait in their session's queue. A fixed set of worker threads ([`Workers`], not
+//! the async runtime) takes the sessions with waiting frames in turn, one frame a turn, steps
+//! the trackers and publishes the update: to the [`Sink`] (Zenoh), to the session's broadcast
+//! (SSE, WebSocket) and to its history (MOT rows for export, recent updates for SSE
+//! resumption).
 //!
 //! Queue policy: a session holds at most `queue_frames` waiting frames; with `latest_wins` a new
 //! frame pushes out the oldest waiting one (dropped, reason `queue_overflow`), with `reject` the
 //! new frame is refused (`queue_full`). Sequence numbers must increase strictly and timestamps
-//! too; late and repeated frames are refused (`sequence_conflict`).
+//! too; late and repeated frames are refused (`sequence_conflict`). A frame without a sequence
+//! number gets the next one, a frame without a timestamp its arrival time.
 
 use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex, MutexGuard, OnceLock, RwLock};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard, OnceLock, RwLock};
 use std::time::{Duration, Instant};
 
 use thiserror::Error;
@@ -25,7 +28,9 @@ use super::session::{settings_from_json, SessionTrackers, SettingsError, Tracker
 use crate::core::particle::tracker::SetMode;
 use crate::inference::boxes::{self, BoxDetector, BoxHead, DetectOptions};
 use crate::inference::occupancy::OccupancyNet;
-use crate::wire::convert::{self, FrameContent, FrameError};
+use crate::wire::convert::{
+    self, CheckedFrame, FrameContent, FrameEncoding, FrameError, FrameLimits,
+};
 use crate::wire::message::{Frame, Mode, SessionInfo, SessionSpec, TrackUpdate, UncertaintyMap};
 
 /// Why a session cannot be created or a frame cannot be taken. Each has a stable code.
@@ -35,7 +40,7 @@ pub enum ServiceError {
     UnknownSession(String),
     #[error("session \"{0}\" already exists")]
     SessionExists(String),
-    #[error("session id \"{0}\" must be 1-64 letters, digits, '_', '-' or '.'")]
+    #[error("session id \"{0}\" must be 1-64 letters, digits, '_', '-' or '.', not only dots")]
     InvalidSessionId(String),
     #[error("the service holds its limit of {0} sessions")]
     SessionLimit(usize),
@@ -111,8 +116,20 @@ pub trait SessionSink: Send + Sync {
     fn publish(&self, published: &Published, metrics: &Metrics);
 }
 
+/// A queued frame's content.
+enum Work {
+    /// Checked and numbered at the door (HTTP): ready for the trackers.
+    Ready(convert::FrameInput),
+    /// A Zenoh sample as it came: decoded, checked and numbered when its turn comes, so a
+    /// flood is shed (latest wins) before anything is spent on decoding it.
+    Sample {
+        bytes: Vec<u8>,
+        encoding: FrameEncoding,
+    },
+}
+
 struct Pending {
-    input: convert::FrameInput,
+    work: Work,
     transport: Transport,
     received_at: Instant,
     reply: Option<oneshot::Sender<Result<Arc<Published>, ServiceError>>>,
@@ -123,7 +140,53 @@ struct Queue {
     pending: VecDeque<Pending>,
     last_sequence: Option<u64>,
     last_timestamp_ns: Option<u64>,
-    worker_running: bool,
+    /// On the workers' run queue or being processed.
+    scheduled: bool,
+}
+
+impl Queue {
+    /// Gives a checked frame its place after the last accepted one: the client's numbers if it
+    /// gave them (strictly increasing), else the next sequence number and the arrival time
+    /// (`now_ns`, or one more than the last timestamp when the clock has not passed it).
+    fn place(
+        &mut self,
+        frame: CheckedFrame,
+        now_ns: u64,
+    ) -> Result<convert::FrameInput, ServiceError> {
+        let sequence = match (frame.sequence, self.last_sequence) {
+            (Some(got), Some(last)) if got <= last => {
+                return Err(ServiceError::SequenceConflict { got, last })
+            }
+            (Some(got), _) => got,
+            (None, None) => 1,
+            (None, Some(last)) => last
+                .checked_add(1)
+                .ok_or(ServiceError::SequenceConflict { got: last, last })?,
+        };
+        let timestamp_ns = match (frame.timestamp_ns, self.last_timestamp_ns) {
+            (Some(got), Some(last)) if got <= last => {
+                return Err(ServiceError::Timestamp { got, last })
+            }
+            (Some(got), _) => got,
+            (None, None) => now_ns,
+            (None, Some(last)) => {
+                now_ns.max(last.checked_add(1).ok_or(ServiceError::Timestamp {
+                    got: u64::MAX,
+                    last,
+                })?)
+            }
+        };
+        self.last_sequence = Some(sequence);
+        self.last_timestamp_ns = Some(timestamp_ns);
+        Ok(frame.numbered(sequence, timestamp_ns))
+    }
+}
+
+/// The wall clock, ns since the Unix epoch: the timestamp of frames that carry none.
+fn unix_now_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
 }
 
 /// One session.
@@ -182,6 +245,31 @@ impl Session {
         lock(&self.rows).iter().cloned().collect()
     }
 
+    /// Keeps a processed frame's update: latest, SSE resumption buffer, export rows.
+    fn keep(&self, published: &Arc<Published>) {
+        let update = &published.update;
+        {
+            let mut recent = lock(&self.recent);
+            if recent.len() >= RESUME_FRAMES {
+                recent.pop_front();
+            }
+            recent.push_back(update.clone());
+        }
+        {
+            let mut rows = lock(&self.rows);
+            if rows.len() >= self.history_frames {
+                rows.pop_front();
+            }
+            let row = |t: &crate::wire::message::Track| MotRow {
+                id: t.id,
+                bbox: convert::track_box(t),
+                existence: t.existence_probability,
+            };
+            rows.push_back((update.sequence, update.tracks.iter().map(row).collect()));
+        }
+        *lock(&self.latest) = Some(published.clone());
+    }
+
     pub fn queued(&self) -> usize {
         lock(&self.queue).pending.len()
     }
@@ -189,7 +277,7 @@ impl Session {
     /// True when nothing is waiting or being processed.
     pub fn idle(&self) -> bool {
         let q = lock(&self.queue);
-        q.pending.is_empty() && !q.worker_running
+        q.pending.is_empty() && !q.scheduled
     }
 
     pub fn info(&self) -> SessionInfo {
@@ -225,24 +313,22 @@ pub struct Registry {
     pub metrics: Arc<Metrics>,
     sessions: RwLock<BTreeMap<String, Arc<Session>>>,
     sink: Arc<dyn Sink>,
-    runtime: tokio::runtime::Handle,
     draining: AtomicBool,
     next_id: AtomicU64,
-    detectors: Arc<Detectors>,
+    workers: Arc<Workers>,
 }
 
 impl Registry {
-    /// Must be called inside a tokio runtime (workers go to its blocking pool).
+    /// Starts the worker threads; they stop when the registry is dropped.
     pub fn new(settings: Arc<ServiceSettings>, metrics: Arc<Metrics>, sink: Arc<dyn Sink>) -> Self {
         Registry {
-            settings,
-            metrics,
             sessions: RwLock::new(BTreeMap::new()),
             sink,
-            runtime: tokio::runtime::Handle::current(),
             draining: AtomicBool::new(false),
             next_id: AtomicU64::new(1),
-            detectors: Arc::default(),
+            workers: Workers::start(settings.sessions.workers, metrics.clone(), settings.limits),
+            settings,
+            metrics,
         }
     }
 
@@ -405,8 +491,48 @@ impl Registry {
         stale.len()
     }
 
-    /// Checks a frame for session `id` (creating the session when allowed) and queues it.
-    /// The caller has counted the frame as received and counts the error as a drop.
+    /// Checks a frame for session `id` against the session's mode and the limits; a session
+    /// that does not exist is created with the defaults (when allowed), but only for a frame
+    /// that passes, so a bad frame never leaves a session behind.
+    fn check_for_session(
+        &self,
+        id: &str,
+        frame: Frame,
+    ) -> Result<(Arc<Session>, CheckedFrame), ServiceError> {
+        check_session_name(&frame, id)?;
+        let limits = &self.settings.limits;
+        if let Some(s) = self.get(id) {
+            let checked = convert::frame_input(frame, s.mode, s.settings.default_class(), limits)?;
+            return Ok((s, checked));
+        }
+        if !self.settings.sessions.auto_create {
+            return Err(ServiceError::UnknownSession(id.to_string()));
+        }
+        let defaults = &self.settings.sessions;
+        let checked = convert::frame_input(
+            frame,
+            defaults.mode,
+            defaults.settings(defaults.mode).default_class(),
+            limits,
+        )?;
+        let session = match self.create(SessionSpec {
+            id: Some(id.to_string()),
+            ..SessionSpec::default()
+        }) {
+            Ok(s) => s,
+            // Another request created it meanwhile: the frame was checked for the default mode.
+            Err(ServiceError::SessionExists(_)) => self
+                .get(id)
+                .filter(|s| s.mode == defaults.mode)
+                .ok_or_else(|| ServiceError::UnknownSession(id.to_string()))?,
+            Err(e) => return Err(e),
+        };
+        Ok((session, checked))
+    }
+
+    /// Checks a frame for session `id` (creating the session when allowed), numbers it if it
+    /// carries no numbers, and queues it. The caller has counted the frame as received and
+    /// counts the error as a drop.
     pub fn submit(
         &self,
         id: &str,
@@ -418,36 +544,7 @@ impl Registry {
         if self.draining() {
             return Err(ServiceError::Draining);
         }
-        if !frame.session.is_empty() && frame.session != id {
-            return Err(FrameError::SessionMismatch {
-                path: id.to_string(),
-                body: frame.session,
-            }
-            .into());
-        }
-        let session = match self.get(id) {
-            Some(s) => s,
-            None if self.settings.sessions.auto_create => {
-                match self.create(SessionSpec {
-                    id: Some(id.to_string()),
-                    ..SessionSpec::default()
-                }) {
-                    Ok(s) => s,
-                    // Another frame created it meanwhile.
-                    Err(ServiceError::SessionExists(_)) => self
-                        .get(id)
-                        .ok_or_else(|| ServiceError::UnknownSession(id.to_string()))?,
-                    Err(e) => return Err(e),
-                }
-            }
-            None => return Err(ServiceError::UnknownSession(id.to_string())),
-        };
-        let input = convert::frame_input(
-            frame,
-            session.mode,
-            session.settings.default_class(),
-            &self.settings.limits,
-        )?;
+        let (session, checked) = self.check_for_session(id, frame)?;
         let (reply, outcome) = if want_outcome {
             let (tx, rx) = oneshot::channel();
             (Some(tx), Some(rx))
@@ -458,55 +555,23 @@ impl Registry {
         if session.closed.load(Ordering::SeqCst) {
             return Err(ServiceError::UnknownSession(id.to_string()));
         }
-        if let Some(last) = q.last_sequence.filter(|&l| input.sequence <= l) {
-            return Err(ServiceError::SequenceConflict {
-                got: input.sequence,
-                last,
-            });
+        if q.pending.len() >= self.settings.sessions.queue_frames
+            && self.settings.sessions.queue_policy == QueuePolicy::Reject
+        {
+            return Err(ServiceError::QueueFull(self.settings.sessions.queue_frames));
         }
-        if let Some(last) = q.last_timestamp_ns.filter(|&l| input.timestamp_ns <= l) {
-            return Err(ServiceError::Timestamp {
-                got: input.timestamp_ns,
-                last,
-            });
-        }
-        let capacity = self.settings.sessions.queue_frames;
-        if q.pending.len() >= capacity {
-            match self.settings.sessions.queue_policy {
-                QueuePolicy::Reject => return Err(ServiceError::QueueFull(capacity)),
-                QueuePolicy::LatestWins => {
-                    if let Some(old) = q.pending.pop_front() {
-                        self.metrics.dropped(old.transport, "queue_overflow");
-                        session.dropped.fetch_add(1, Ordering::Relaxed);
-                        if let Some(reply) = old.reply {
-                            let _ = reply.send(Err(ServiceError::Overflowed));
-                        }
-                    }
-                }
-            }
-        }
-        q.last_sequence = Some(input.sequence);
-        q.last_timestamp_ns = Some(input.timestamp_ns);
-        q.pending.push_back(Pending {
-            input,
-            transport,
-            received_at,
-            reply,
-        });
-        session.accepted.fetch_add(1, Ordering::Relaxed);
-        *lock(&session.last_activity) = Instant::now();
-        let queued = q.pending.len();
-        let sequence = q.last_sequence.unwrap_or_default();
-        if !q.worker_running {
-            q.worker_running = true;
-            let (worker_session, metrics, detectors) = (
-                session.clone(),
-                self.metrics.clone(),
-                self.detectors.clone(),
-            );
-            self.runtime
-                .spawn_blocking(move || drain(&worker_session, &metrics, &detectors));
-        }
+        let input = q.place(checked, unix_now_ns())?;
+        let sequence = input.sequence;
+        let queued = self.enqueue(
+            &session,
+            &mut q,
+            Pending {
+                work: Work::Ready(input),
+                transport,
+                received_at,
+                reply,
+            },
+        );
         drop(q);
         Ok(Submitted {
             session,
@@ -514,6 +579,156 @@ impl Registry {
             queued,
             outcome,
         })
+    }
+
+    /// Queues a Zenoh sample for session `id` as it came: it is decoded, checked and numbered
+    /// when its turn comes (a refusal then is a counted drop, as here). The first frame of a
+    /// session that does not exist yet is checked at once, so a malformed sample never
+    /// creates a session.
+    pub fn submit_sample(
+        &self,
+        id: &str,
+        bytes: Vec<u8>,
+        encoding: FrameEncoding,
+        received_at: Instant,
+    ) -> Result<(), ServiceError> {
+        if self.draining() {
+            return Err(ServiceError::Draining);
+        }
+        let Some(session) = self.get(id) else {
+            let frame = convert::decode_frame(&bytes, encoding)?;
+            return self
+                .submit(id, frame, Transport::Zenoh, received_at, false)
+                .map(|_| ());
+        };
+        let mut q = lock(&session.queue);
+        if session.closed.load(Ordering::SeqCst) {
+            return Err(ServiceError::UnknownSession(id.to_string()));
+        }
+        if q.pending.len() >= self.settings.sessions.queue_frames
+            && self.settings.sessions.queue_policy == QueuePolicy::Reject
+        {
+            return Err(ServiceError::QueueFull(self.settings.sessions.queue_frames));
+        }
+        self.enqueue(
+            &session,
+            &mut q,
+            Pending {
+                work: Work::Sample { bytes, encoding },
+                transport: Transport::Zenoh,
+                received_at,
+                reply: None,
+            },
+        );
+        Ok(())
+    }
+
+    /// Puts a frame at the end of the session's queue (a full queue under `latest_wins` drops
+    /// its oldest frame first) and schedules the session; returns the queue's length.
+    fn enqueue(&self, session: &Arc<Session>, q: &mut Queue, pending: Pending) -> usize {
+        if q.pending.len() >= self.settings.sessions.queue_frames {
+            if let Some(old) = q.pending.pop_front() {
+                self.metrics.dropped(old.transport, "queue_overflow");
+                session.dropped.fetch_add(1, Ordering::Relaxed);
+                if let Some(reply) = old.reply {
+                    let _ = reply.send(Err(ServiceError::Overflowed));
+                }
+            }
+        }
+        q.pending.push_back(pending);
+        session.accepted.fetch_add(1, Ordering::Relaxed);
+        *lock(&session.last_activity) = Instant::now();
+        if !q.scheduled {
+            q.scheduled = true;
+            self.workers.schedule(session.clone());
+        }
+        q.pending.len()
+    }
+}
+
+/// A frame that names a session must name the one it was sent to.
+fn check_session_name(frame: &Frame, id: &str) -> Result<(), ServiceError> {
+    if !frame.session.is_empty() && frame.session != id {
+        return Err(FrameError::SessionMismatch {
+            path: id.to_string(),
+            body: frame.session.clone(),
+        }
+        .into());
+    }
+    Ok(())
+}
+
+impl Drop for Registry {
+    fn drop(&mut self) {
+        self.workers.stop();
+    }
+}
+
+/// The threads that run the trackers: sessions with queued frames wait on one run queue, and a
+/// worker takes a session, processes one frame, and puts the session back at the end if it
+/// has more. So every busy session gets its turn, and the threads that take frames in (HTTP,
+/// Zenoh) compete with a fixed number of workers, however many sessions there are.
+struct Workers {
+    runnable: Mutex<RunQueue>,
+    wake: Condvar,
+    metrics: Arc<Metrics>,
+    detectors: Detectors,
+    limits: FrameLimits,
+}
+
+#[derive(Default)]
+struct RunQueue {
+    sessions: VecDeque<Arc<Session>>,
+    stopped: bool,
+}
+
+impl Workers {
+    fn start(threads: usize, metrics: Arc<Metrics>, limits: FrameLimits) -> Arc<Self> {
+        let workers = Arc::new(Workers {
+            runnable: Mutex::new(RunQueue::default()),
+            wake: Condvar::new(),
+            metrics,
+            detectors: Detectors::default(),
+            limits,
+        });
+        for i in 0..threads.max(1) {
+            let w = workers.clone();
+            std::thread::Builder::new()
+                .name(format!("tracker-worker-{i}"))
+                .spawn(move || w.run())
+                .expect("spawning a worker thread");
+        }
+        workers
+    }
+
+    fn schedule(&self, session: Arc<Session>) {
+        lock(&self.runnable).sessions.push_back(session);
+        self.wake.notify_one();
+    }
+
+    fn stop(&self) {
+        lock(&self.runnable).stopped = true;
+        self.wake.notify_all();
+    }
+
+    fn run(&self) {
+        loop {
+            let session = {
+                let mut run = lock(&self.runnable);
+                loop {
+                    if run.stopped {
+                        return;
+                    }
+                    if let Some(s) = run.sessions.pop_front() {
+                        break s;
+                    }
+                    run = self.wake.wait(run).unwrap_or_else(|e| e.into_inner());
+                }
+            };
+            if process_one(&session, self) {
+                self.schedule(session);
+            }
+        }
     }
 }
 
@@ -610,78 +825,130 @@ fn prepare(
     Ok(())
 }
 
-/// A session's worker: processes its queue in order until it is empty.
-fn drain(session: &Session, metrics: &Metrics, detectors: &Detectors) {
-    loop {
-        let pending = {
-            let mut q = lock(&session.queue);
-            match q.pending.pop_front() {
-                Some(p) => p,
-                None => {
-                    q.worker_running = false;
-                    return;
-                }
-            }
-        };
-        let mut pending = pending;
-        let started = Instant::now();
-        let result = prepare(&mut pending.input, session, detectors)
-            .map_err(|message| (message, "no_detector"))
-            .and_then(|()| {
-                lock(&session.trackers)
-                    .step(&pending.input)
-                    .map_err(|e| (e.to_string(), e.code()))
-            });
-        let outcome = match result {
-            Ok(out) => {
-                metrics.processed(started.elapsed(), pending.input.skipped_boxes);
-                session.processed.fetch_add(1, Ordering::Relaxed);
-                let published = Arc::new(Published {
-                    update: Arc::new(out.update),
-                    uncertainty: out.uncertainty.map(Arc::new),
-                    received_at: pending.received_at,
-                });
-                {
-                    let mut recent = lock(&session.recent);
-                    if recent.len() >= RESUME_FRAMES {
-                        recent.pop_front();
-                    }
-                    recent.push_back(published.update.clone());
-                    let mut rows = lock(&session.rows);
-                    if rows.len() >= session.history_frames {
-                        rows.pop_front();
-                    }
-                    let update = &published.update;
-                    rows.push_back((
-                        update.sequence,
-                        update
-                            .tracks
-                            .iter()
-                            .map(|t| MotRow {
-                                id: t.id,
-                                bbox: convert::track_box(t),
-                                existence: t.existence_probability,
-                            })
-                            .collect(),
-                    ));
-                }
-                *lock(&session.latest) = Some(published.clone());
-                if !session.closed.load(Ordering::SeqCst) {
-                    session.sink.publish(&published, metrics);
-                }
-                // No receiver is fine: nobody is streaming this session.
-                let _ = session.updates.send(published.clone());
-                Ok(published)
-            }
-            Err((message, code)) => {
-                tracing::warn!(session = %session.id, sequence = pending.input.sequence, "frame dropped: {message}");
-                metrics.dropped(pending.transport, code);
-                session.dropped.fetch_add(1, Ordering::Relaxed);
-                Err(ServiceError::Step(message, code))
-            }
-        };
-        if let Some(reply) = pending.reply {
-            let _ = reply.send(outcome);
+/// Takes the session's next frame (decoding and checking a Zenoh sample first) and processes
+/// it. Returns whether more frames wait (the session stays scheduled) or not (it is not).
+fn process_one(session: &Session, workers: &Workers) -> bool {
+    let (metrics, detectors) = (workers.metrics.as_ref(), &workers.detectors);
+    let Some(pending) = lock(&session.queue).pending.pop_front() else {
+        return unschedule(session);
+    };
+    let Pending {
+        work,
+        transport,
+        received_at,
+        reply,
+    } = pending;
+    let input = match work {
+        Work::Ready(input) => Ok(input),
+        Work::Sample { bytes, encoding } => {
+            // The arrival time, for a frame that carries no timestamp.
+            let arrived_ns = unix_now_ns().saturating_sub(
+                u64::try_from(received_at.elapsed().as_nanos()).unwrap_or(u64::MAX),
+            );
+            take_sample(session, &bytes, encoding, &workers.limits, arrived_ns)
         }
+    };
+    let input = match input {
+        Ok(input) => input,
+        Err(e) => {
+            tracing::warn!(session = %session.id, "Zenoh frame dropped: {e}");
+            metrics.dropped(transport, e.code());
+            session.dropped.fetch_add(1, Ordering::Relaxed);
+            return unschedule(session);
+        }
+    };
+    let frame = Stepping {
+        input,
+        transport,
+        received_at,
+        reply,
+    };
+    step_and_publish(session, metrics, detectors, frame);
+    unschedule(session)
+}
+
+/// After one frame: the session stays scheduled while frames wait, else it leaves the run
+/// queue (a new frame schedules it again).
+fn unschedule(session: &Session) -> bool {
+    let mut q = lock(&session.queue);
+    if q.pending.is_empty() {
+        q.scheduled = false;
+        false
+    } else {
+        true
+    }
+}
+
+/// A Zenoh sample at its turn: decoded, checked against the session's mode and limits, and
+/// numbered (refused as late or repeated here, as at the door for HTTP frames).
+fn take_sample(
+    session: &Session,
+    bytes: &[u8],
+    encoding: FrameEncoding,
+    limits: &FrameLimits,
+    arrived_ns: u64,
+) -> Result<convert::FrameInput, ServiceError> {
+    let frame = convert::decode_frame(bytes, encoding)?;
+    check_session_name(&frame, &session.id)?;
+    let checked = convert::frame_input(
+        frame,
+        session.mode,
+        session.settings.default_class(),
+        limits,
+    )?;
+    lock(&session.queue).place(checked, arrived_ns)
+}
+
+/// A numbered frame on its way through the trackers.
+struct Stepping {
+    input: convert::FrameInput,
+    transport: Transport,
+    received_at: Instant,
+    reply: Option<oneshot::Sender<Result<Arc<Published>, ServiceError>>>,
+}
+
+/// Runs one numbered frame through the session's detector and trackers and publishes the
+/// update, or counts the frame as dropped.
+fn step_and_publish(session: &Session, metrics: &Metrics, detectors: &Detectors, frame: Stepping) {
+    let Stepping {
+        mut input,
+        transport,
+        received_at,
+        reply,
+    } = frame;
+    let started = Instant::now();
+    let result = prepare(&mut input, session, detectors)
+        .map_err(|message| (message, "no_detector"))
+        .and_then(|()| {
+            lock(&session.trackers)
+                .step(&input)
+                .map_err(|e| (e.to_string(), e.code()))
+        });
+    let outcome = match result {
+        Ok(out) => {
+            metrics.processed(started.elapsed(), input.skipped_boxes);
+            session.processed.fetch_add(1, Ordering::Relaxed);
+            let published = Arc::new(Published {
+                update: Arc::new(out.update),
+                uncertainty: out.uncertainty.map(Arc::new),
+                received_at,
+            });
+            session.keep(&published);
+            if !session.closed.load(Ordering::SeqCst) {
+                session.sink.publish(&published, metrics);
+            }
+            // No receiver is fine: nobody is streaming this session.
+            let _ = session.updates.send(published.clone());
+            Ok(published)
+        }
+        Err((message, code)) => {
+            tracing::warn!(session = %session.id, sequence = input.sequence, "frame dropped: {message}");
+            metrics.dropped(transport, code);
+            session.dropped.fetch_add(1, Ordering::Relaxed);
+            Err(ServiceError::Step(message, code))
+        }
+    };
+    if let Some(reply) = reply {
+        let _ = reply.send(outcome);
     }
 }

@@ -3,7 +3,8 @@
 //!
 //! Key expressions (`<platform>` from the config):
 //! - `tracker/@v1/<platform>/sessions/<session>/in/frames`: frames in, `application/protobuf`
-//!   (`tracker.v1.Frame`; an unset encoding is read as protobuf too) or `application/json`.
+//!   (`tracker.v1.Frame`; an unset encoding is read as protobuf too), `application/json`, or a
+//!   bare `image/png` / `image/jpeg` (numbered by the service in arrival order).
 //! - `tracker/@v1/<platform>/sessions/<session>/out/tracks`: every processed frame's
 //!   `tracker.v1.TrackUpdate` (protobuf), whatever transport the frame came in by. A query on
 //!   this key answers with the session's latest update.
@@ -20,7 +21,6 @@ use std::time::Instant;
 use prost::Message;
 use thiserror::Error;
 use zenoh::bytes::Encoding;
-use zenoh::handlers::FifoChannelHandler;
 use zenoh::key_expr::KeyExpr;
 use zenoh::pubsub::{Publisher, Subscriber};
 use zenoh::query::Queryable;
@@ -30,7 +30,7 @@ use zenoh::{Session, Wait};
 use super::config::{ServiceSettings, ZenohMode};
 use super::metrics::{Metrics, Transport};
 use super::registry::{Published, Registry, ServiceError, SessionSink, Sink};
-use crate::wire::message::Frame;
+use crate::wire::convert::{FrameEncoding, FrameError};
 use crate::wire::{encoding, pb};
 
 #[derive(Debug, Error)]
@@ -203,24 +203,6 @@ impl SessionSink for ZenohSessionSink {
     }
 }
 
-/// How a sample's payload is read.
-fn decode_frame(bytes: &[u8], encoding: &Encoding) -> Result<Frame, ServiceError> {
-    let text = encoding.to_string();
-    let malformed = |m: String| ServiceError::Frame(crate::wire::convert::FrameError::Malformed(m));
-    if text.starts_with(encoding::JSON) {
-        serde_json::from_slice(bytes).map_err(|e| malformed(format!("JSON: {e}")))
-    } else if text.starts_with(encoding::PROTOBUF) || *encoding == Encoding::ZENOH_BYTES {
-        let frame = pb::Frame::decode(bytes).map_err(|e| malformed(format!("protobuf: {e}")))?;
-        Ok(Frame::try_from(frame)?)
-    } else {
-        Err(ServiceError::Frame(
-            crate::wire::convert::FrameError::Malformed(format!(
-                "unsupported sample encoding \"{text}\" (use application/protobuf or application/json)"
-            )),
-        ))
-    }
-}
-
 /// The session id a frames key names (`.../sessions/<id>/in/frames`).
 fn session_of(key: &str) -> Option<&str> {
     let rest = key.strip_suffix("/in/frames")?;
@@ -231,10 +213,7 @@ fn session_of(key: &str) -> Option<&str> {
 /// The declarations that make the service reachable on Zenoh.
 pub struct ZenohBridge {
     session: Session,
-    intake: Option<(
-        tokio::sync::oneshot::Sender<()>,
-        tokio::task::JoinHandle<()>,
-    )>,
+    intake: Option<Subscriber<()>>,
     queryable: Option<Queryable<()>>,
     token: Option<zenoh::liveliness::LivelinessToken>,
 }
@@ -252,12 +231,12 @@ impl ZenohBridge {
             }
         };
         let frames_key = format!("{prefix}/sessions/*/in/frames");
-        let subscriber = session
+        let taking = registry.clone();
+        let intake = session
             .declare_subscriber(frames_key.clone())
+            .callback(move |sample| take(&taking, &sample))
             .await
             .map_err(declare_error(&frames_key))?;
-        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-        let intake = tokio::spawn(intake(subscriber, registry.clone(), stopped));
         let tracks_key = format!("{prefix}/sessions/*/out/tracks");
         let answers = registry.clone();
         let queryable = session
@@ -301,7 +280,7 @@ impl ZenohBridge {
         );
         Ok(ZenohBridge {
             session,
-            intake: Some((stop, intake)),
+            intake: Some(intake),
             queryable: Some(queryable),
             token: Some(token),
         })
@@ -309,9 +288,10 @@ impl ZenohBridge {
 
     /// Stops taking frames (the first step of a shutdown).
     pub async fn stop_intake(&mut self) {
-        if let Some((stop, task)) = self.intake.take() {
-            let _ = stop.send(());
-            let _ = task.await;
+        if let Some(subscriber) = self.intake.take() {
+            if let Err(e) = subscriber.undeclare().await {
+                tracing::warn!("undeclaring the frames subscriber: {e}");
+            }
         }
     }
 
@@ -330,56 +310,32 @@ impl ZenohBridge {
     }
 }
 
-/// Takes frames samples in arrival order until told to stop, then undeclares the subscriber.
-async fn intake(
-    subscriber: Subscriber<FifoChannelHandler<Sample>>,
-    registry: Arc<Registry>,
-    mut stop: tokio::sync::oneshot::Receiver<()>,
-) {
-    loop {
-        let sample = tokio::select! {
-            _ = &mut stop => break,
-            sample = subscriber.recv_async() => match sample {
-                Ok(sample) => sample,
-                Err(_) => break,
-            },
-        };
-        let received_at = Instant::now();
-        registry.metrics.received(Transport::Zenoh);
-        let key = sample.key_expr().as_str().to_string();
-        let heavy = sample.payload().len() > HEAVY_BYTES;
-        let bytes = sample.payload().to_bytes().into_owned();
-        let encoding = sample.encoding().clone();
-        let submit = {
-            let registry = registry.clone();
-            move || {
-                let result = match session_of(&key) {
-                    None => Err(ServiceError::UnknownSession(key.clone())),
-                    Some(id) => decode_frame(&bytes, &encoding).and_then(|frame| {
-                        registry.submit(id, frame, Transport::Zenoh, received_at, false)
-                    }),
-                };
-                if let Err(e) = result {
-                    tracing::warn!("Zenoh frame on {key} dropped: {e}");
-                    registry.metrics.dropped(Transport::Zenoh, e.code());
-                }
+/// One frames sample, on Zenoh's own thread as it arrives: the session is found from the key
+/// and the sample queued as it came (decoding and checking happen at its turn, on a worker),
+/// so intake keeps up with any rate and a flood is shed by the session queue's policy before
+/// anything is spent on it. A sample that cannot be taken is counted and logged.
+fn take(registry: &Registry, sample: &Sample) {
+    let received_at = Instant::now();
+    registry.metrics.received(Transport::Zenoh);
+    let key = sample.key_expr().as_str();
+    let result = session_of(key)
+        .ok_or_else(|| ServiceError::UnknownSession(key.to_string()))
+        .and_then(|id| {
+            let encoding = FrameEncoding::of_media_type(&sample.encoding().to_string())?;
+            if sample.payload().len() > registry.settings().max_frame_bytes {
+                return Err(ServiceError::Frame(FrameError::TooLarge {
+                    got: sample.payload().len(),
+                    limit: registry.settings().max_frame_bytes,
+                }));
             }
-        };
-        // Images and maps are decoded on the blocking pool; the loop waits for each, so
-        // frames keep their arrival order.
-        if heavy {
-            let _ = tokio::task::spawn_blocking(submit).await;
-        } else {
-            submit();
-        }
-    }
-    if let Err(e) = subscriber.undeclare().await {
-        tracing::warn!("undeclaring the frames subscriber: {e}");
+            let bytes = sample.payload().to_bytes().into_owned();
+            registry.submit_sample(id, bytes, encoding, received_at)
+        });
+    if let Err(e) = result {
+        tracing::warn!("Zenoh frame on {key} dropped: {e}");
+        registry.metrics.dropped(Transport::Zenoh, e.code());
     }
 }
-
-/// Samples larger than this are checked on the blocking pool (images and maps, not boxes).
-const HEAVY_BYTES: usize = 64 * 1024;
 
 fn prefix_of(registry: &Registry) -> String {
     prefix(&registry.settings().platform)

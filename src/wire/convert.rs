@@ -35,6 +35,10 @@ pub struct FrameLimits {
 pub enum FrameError {
     #[error("malformed frame: {0}")]
     Malformed(String),
+    #[error("a frame of {got} bytes is larger than the limit of {limit} bytes")]
+    TooLarge { got: usize, limit: usize },
+    #[error("frames are application/json, application/protobuf (application/x-protobuf; on Zenoh also an unset encoding), image/png or image/jpeg; got \"{0}\"")]
+    UnsupportedMedia(String),
     #[error("the frame has no payload (one of image, raw_image, detections, samples, occupancy)")]
     MissingPayload,
     #[error("the frame names session \"{body}\" but was sent to session \"{path}\"")]
@@ -80,6 +84,8 @@ impl FrameError {
     pub fn code(&self) -> &'static str {
         match self {
             FrameError::Malformed(_) => "malformed_frame",
+            FrameError::UnsupportedMedia(_) => "unsupported_media_type",
+            FrameError::TooLarge { .. } => "payload_too_large",
             FrameError::MissingPayload => "missing_payload",
             FrameError::SessionMismatch { .. } => "session_mismatch",
             FrameError::InvalidDetection { .. } => "invalid_detection",
@@ -93,6 +99,72 @@ impl FrameError {
             FrameError::InvalidImage(_) | FrameError::InvalidCamera(_) => "invalid_image",
             FrameError::InvalidMap(_) => "invalid_map",
         }
+    }
+}
+
+/// How a frame's bytes are encoded: the media type of an HTTP body or a Zenoh sample.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FrameEncoding {
+    Json,
+    Protobuf,
+    /// A bare camera image or PNG map: the frame's numbers come from elsewhere or the service.
+    Image(ImageFormat),
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ImageFormat {
+    Png,
+    Jpeg,
+}
+
+impl FrameEncoding {
+    /// The encoding a media type names: its type/subtype, case-insensitive, parameters (and a
+    /// Zenoh schema after `;`) ignored. `zenoh/bytes`, and the empty type of a sample that set
+    /// none, read as protobuf.
+    pub fn of_media_type(media: &str) -> Result<Self, FrameError> {
+        let kind = media
+            .split(';')
+            .next()
+            .unwrap_or("")
+            .trim()
+            .to_ascii_lowercase();
+        Ok(match kind.as_str() {
+            super::encoding::JSON => FrameEncoding::Json,
+            super::encoding::PROTOBUF | "application/x-protobuf" | "zenoh/bytes" | "" => {
+                FrameEncoding::Protobuf
+            }
+            super::encoding::PNG => FrameEncoding::Image(ImageFormat::Png),
+            super::encoding::JPEG => FrameEncoding::Image(ImageFormat::Jpeg),
+            _ => return Err(FrameError::UnsupportedMedia(media.to_string())),
+        })
+    }
+}
+
+/// A frame from its bytes: the one decoder of HTTP bodies and Zenoh samples. A bare image
+/// becomes a frame without numbers (the caller may set them).
+pub fn decode_frame(bytes: &[u8], encoding: FrameEncoding) -> Result<Frame, FrameError> {
+    use prost::Message as _;
+    match encoding {
+        FrameEncoding::Json => {
+            serde_json::from_slice(bytes).map_err(|e| FrameError::Malformed(format!("JSON: {e}")))
+        }
+        FrameEncoding::Protobuf => Frame::try_from(
+            pb::Frame::decode(bytes)
+                .map_err(|e| FrameError::Malformed(format!("protobuf: {e}")))?,
+        ),
+        FrameEncoding::Image(format) => Ok(Frame {
+            session: String::new(),
+            sequence: None,
+            timestamp_ns: None,
+            payload: Payload::Image(CompressedImage {
+                format: match format {
+                    ImageFormat::Png => "png",
+                    ImageFormat::Jpeg => "jpeg",
+                }
+                .into(),
+                data: bytes.to_vec(),
+            }),
+        }),
     }
 }
 
@@ -113,7 +185,30 @@ pub enum FrameContent {
     },
 }
 
-/// A validated frame.
+/// A validated frame whose place in its session may still be open: what the client left out
+/// (`None`), the session fills in when it queues the frame ([`CheckedFrame::numbered`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct CheckedFrame {
+    pub sequence: Option<u64>,
+    pub timestamp_ns: Option<u64>,
+    pub content: FrameContent,
+    /// Boxes of zero width or height, left out (detectors emit a few; no tracker can use them).
+    pub skipped_boxes: usize,
+}
+
+impl CheckedFrame {
+    /// The frame at its place in the session.
+    pub fn numbered(self, sequence: u64, timestamp_ns: u64) -> FrameInput {
+        FrameInput {
+            sequence,
+            timestamp_ns,
+            content: self.content,
+            skipped_boxes: self.skipped_boxes,
+        }
+    }
+}
+
+/// A validated frame at its place in its session.
 #[derive(Clone, Debug, PartialEq)]
 pub struct FrameInput {
     pub sequence: u64,
@@ -141,7 +236,7 @@ pub fn frame_input(
     mode: Mode,
     default_class: &str,
     limits: &FrameLimits,
-) -> Result<FrameInput, FrameError> {
+) -> Result<CheckedFrame, FrameError> {
     let mut skipped_boxes = 0;
     let content = match (mode, frame.payload) {
         (Mode::Particle, Payload::Detections(boxes)) => {
@@ -223,7 +318,7 @@ pub fn frame_input(
             })
         }
     };
-    Ok(FrameInput {
+    Ok(CheckedFrame {
         sequence: frame.sequence,
         timestamp_ns: frame.timestamp_ns,
         content,
@@ -917,8 +1012,8 @@ mod tests {
     fn frame(payload: Payload) -> Frame {
         Frame {
             session: String::new(),
-            sequence: 1,
-            timestamp_ns: 0,
+            sequence: Some(1),
+            timestamp_ns: Some(0),
             payload,
         }
     }
@@ -927,8 +1022,8 @@ mod tests {
     fn protobuf_frames_round_trip_through_the_json_types() {
         let f = Frame {
             session: "s1".into(),
-            sequence: 7,
-            timestamp_ns: 123,
+            sequence: Some(7),
+            timestamp_ns: Some(123),
             payload: Payload::Samples(vec![
                 vec![detection(10.0, 4.0, "car")],
                 vec![detection(11.0, 4.0, "")],
@@ -937,6 +1032,37 @@ mod tests {
         let bytes = pb::Frame::from(&f).encode_to_vec();
         let back = Frame::try_from(pb::Frame::decode(bytes.as_slice()).unwrap()).unwrap();
         assert_eq!(back, f);
+    }
+
+    #[test]
+    fn a_frame_without_numbers_stays_without_them_on_both_encodings() {
+        let f = Frame {
+            sequence: None,
+            timestamp_ns: None,
+            ..frame(Payload::Detections(vec![detection(10.0, 4.0, "car")]))
+        };
+        let bytes = pb::Frame::from(&f).encode_to_vec();
+        let back = Frame::try_from(pb::Frame::decode(bytes.as_slice()).unwrap()).unwrap();
+        assert_eq!(back, f);
+        // Sequence 0 is a number, not an absence.
+        let zero = Frame {
+            sequence: Some(0),
+            ..f.clone()
+        };
+        let bytes = pb::Frame::from(&zero).encode_to_vec();
+        let back = Frame::try_from(pb::Frame::decode(bytes.as_slice()).unwrap()).unwrap();
+        assert_eq!(back.sequence, Some(0));
+        let json: Frame =
+            serde_json::from_str(r#"{"detections": [], "timestamp_ns": "5"}"#).unwrap();
+        assert_eq!((json.sequence, json.timestamp_ns), (None, Some(5)));
+        let whole: Frame = serde_json::from_str(r#"{"detections": [], "sequence": 3.0}"#).unwrap();
+        assert_eq!(whole.sequence, Some(3));
+        for bad in [
+            r#"{"detections": [], "sequence": 3.5}"#,
+            r#"{"detections": [], "sequence": -1}"#,
+        ] {
+            assert!(serde_json::from_str::<Frame>(bad).is_err(), "{bad}");
+        }
     }
 
     #[test]

@@ -15,7 +15,9 @@ use utoipa::ToSchema;
 pub struct BoundingBox2D {
     pub center_x: f64,
     pub center_y: f64,
+    #[schema(minimum = 0.0)]
     pub size_x: f64,
+    #[schema(minimum = 0.0)]
     pub size_y: f64,
 }
 
@@ -30,8 +32,9 @@ pub struct Detection {
     /// The detector's raw score (the session's calibration maps it to P(box is real)).
     pub score: f64,
     /// Covariance of (center_x, center_y, size_x, size_y), pixels²: 16 values (row-major 4×4),
-    /// 4 (the diagonal) or none.
+    /// 4 (the diagonal) or none; symmetric with a non-negative diagonal.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    #[schema(max_items = 16)]
     pub covariance: Vec<f64>,
 }
 
@@ -39,7 +42,8 @@ pub struct Detection {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct CompressedImage {
-    /// `"png"` or `"jpeg"`.
+    /// `"png"` or `"jpeg"` (`"jpg"` too, any case).
+    #[schema(pattern = "^([Pp][Nn][Gg]|[Jj][Pp][Ee]?[Gg])$")]
     pub format: String,
     /// The file's bytes, base64.
     #[serde(with = "base64_bytes")]
@@ -52,8 +56,12 @@ pub struct CompressedImage {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RawImage {
+    #[schema(minimum = 1)]
     pub width: u32,
+    #[schema(minimum = 1)]
     pub height: u32,
+    /// `mono8`, `mono16`, `32FC1` or `rgb8`.
+    #[schema(pattern = "^(mono8|mono16|32FC1|rgb8)$")]
     pub encoding: String,
     /// Bytes per row; 0 or absent: tightly packed.
     #[serde(default)]
@@ -67,8 +75,12 @@ pub struct RawImage {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct OccupancyMap {
+    #[schema(minimum = 1)]
     pub width: u32,
+    #[schema(minimum = 1)]
     pub height: u32,
+    /// `width × height` values in [0, 1].
+    #[schema(min_items = 1)]
     pub probability: Vec<f32>,
 }
 
@@ -80,9 +92,9 @@ pub enum Payload {
     /// grayscale PNG, which occupancy sessions read as a probability map (value / max).
     Image(CompressedImage),
     RawImage(RawImage),
-    /// One pass of the detector.
+    /// One pass of the detector (at most `limits.max_detections` boxes, 4,096 by default).
     Detections(Vec<Detection>),
-    /// K Monte-Carlo passes of the detector.
+    /// K Monte-Carlo passes of the detector (at most `limits.max_samples`, 64 by default).
     Samples(Vec<Vec<Detection>>),
     Occupancy(OccupancyMap),
 }
@@ -93,12 +105,25 @@ pub struct Frame {
     /// Session id; may be left out where the path or key expression names the session.
     #[serde(default, skip_serializing_if = "String::is_empty")]
     pub session: String,
-    /// Strictly increasing within a session.
-    pub sequence: u64,
-    /// Capture time, nanoseconds (any origin, increasing).
-    #[serde(deserialize_with = "u64_or_string")]
-    #[schema(value_type = u64)]
-    pub timestamp_ns: u64,
+    /// Strictly increasing within a session. Absent: the service numbers the frame in arrival
+    /// order (one after the session's last accepted frame).
+    #[serde(
+        default,
+        deserialize_with = "opt_u64_or_string",
+        skip_serializing_if = "Option::is_none"
+    )]
+    #[schema(value_type = Option<u64>, minimum = 0)]
+    pub sequence: Option<u64>,
+    /// Capture time, nanoseconds (any origin, increasing); a number or a decimal string.
+    /// Absent: the arrival time (nanoseconds since the Unix epoch, or one more than the
+    /// session's last timestamp if the clock has not passed it).
+    #[serde(
+        default,
+        deserialize_with = "opt_u64_or_string",
+        skip_serializing_if = "Option::is_none"
+    )]
+    #[schema(value_type = Option<u64>, minimum = 0)]
+    pub timestamp_ns: Option<u64>,
     #[serde(flatten)]
     pub payload: Payload,
 }
@@ -164,14 +189,20 @@ pub struct UncertaintyMap {
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SessionSpec {
-    /// Letters, digits, `_`, `-`, `.`; at most 64 bytes. Absent: the service picks one.
+    /// Letters, digits, `_`, `-`, `.`, not only dots; at most 64 bytes. Absent: the service
+    /// picks one.
     #[serde(default)]
+    #[schema(
+        pattern = "^[A-Za-z0-9_.-]*[A-Za-z0-9_-][A-Za-z0-9_.-]*$",
+        max_length = 64
+    )]
     pub id: Option<String>,
     /// Absent: the service's default mode.
     #[serde(default)]
     pub mode: Option<Mode>,
     /// Seed of the session's random draws. Absent: 0.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "opt_u64_or_string")]
+    #[schema(value_type = Option<u64>, minimum = 0)]
     pub seed: Option<u64>,
     /// Tracker settings: the keys of the tracker config file's section for the mode
     /// (`[particle]`/`[baseline]` or `[occupancy]`), plus for particle sessions `variant`
@@ -228,17 +259,40 @@ pub struct FrameAccepted {
     pub queued: u64,
 }
 
-fn u64_or_string<'de, D: Deserializer<'de>>(d: D) -> Result<u64, D::Error> {
-    #[derive(Deserialize)]
-    #[serde(untagged)]
-    enum Either {
-        Number(u64),
-        Text(String),
+/// A whole number as JSON writes it: `7`, `7.0` (JSON Schema's integers include it) or a
+/// decimal string `"7"` (JavaScript clients cannot hold every u64).
+#[derive(Deserialize)]
+#[serde(untagged)]
+enum WholeNumber {
+    Number(u64),
+    Float(f64),
+    Text(String),
+}
+
+impl WholeNumber {
+    fn value<E: serde::de::Error>(self) -> Result<u64, E> {
+        match self {
+            WholeNumber::Number(n) => Ok(n),
+            // 2^64 itself is not a u64; every whole float below it is exact.
+            WholeNumber::Float(f)
+                if f.fract() == 0.0 && (0.0..18_446_744_073_709_551_616.0).contains(&f) =>
+            {
+                Ok(f as u64)
+            }
+            WholeNumber::Float(f) => Err(E::custom(format!(
+                "{f} is not a whole number from 0 to 2^64 - 1"
+            ))),
+            WholeNumber::Text(s) => s.trim().parse().map_err(|_| {
+                E::custom(format!("\"{s}\" is not a whole number from 0 to 2^64 - 1"))
+            }),
+        }
     }
-    match Either::deserialize(d)? {
-        Either::Number(n) => Ok(n),
-        Either::Text(s) => s.parse().map_err(serde::de::Error::custom),
-    }
+}
+
+pub(crate) fn opt_u64_or_string<'de, D: Deserializer<'de>>(d: D) -> Result<Option<u64>, D::Error> {
+    Option::<WholeNumber>::deserialize(d)?
+        .map(WholeNumber::value)
+        .transpose()
 }
 
 mod base64_bytes {
@@ -268,8 +322,8 @@ mod tests {
                                 "score": 0.9}]}"#,
         )
         .unwrap();
-        assert_eq!(f.sequence, 3);
-        assert_eq!(f.timestamp_ns, 300_000_000);
+        assert_eq!(f.sequence, Some(3));
+        assert_eq!(f.timestamp_ns, Some(300_000_000));
         let Payload::Detections(d) = &f.payload else {
             panic!("{f:?}")
         };
@@ -282,8 +336,8 @@ mod tests {
     fn images_travel_as_base64() {
         let f = Frame {
             session: "s".into(),
-            sequence: 1,
-            timestamp_ns: 0,
+            sequence: Some(1),
+            timestamp_ns: Some(0),
             payload: Payload::Image(CompressedImage {
                 format: "png".into(),
                 data: vec![0, 1, 254, 255],
