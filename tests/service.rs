@@ -149,7 +149,7 @@ async fn http_sessions_frames_and_a_table_of_bad_inputs() {
         ("timestamp going back", "application/json",
             json!({"sequence": 9, "timestamp_ns": 5, "detections": []}).to_string().into_bytes(), 422, "timestamp_not_increasing"),
         ("session named otherwise in the body", "application/json",
-            json!({"session": "other", "sequence": 9, "timestamp_ns": 900_000_000u64, "detections": []}).to_string().into_bytes(), 400, "session_mismatch"),
+            json!({"session": "other", "sequence": 9, "timestamp_ns": 900_000_000u64, "detections": []}).to_string().into_bytes(), 422, "session_mismatch"),
     ];
     let dropped_before = metric(&c, &s, "tracker_frames_dropped_total").await;
     for (what, kind, body, status, code) in &cases {
@@ -496,7 +496,11 @@ async fn zenoh_frames_in_tracks_out_queries_and_drops() {
     let zenoh_drops = |reason: &str| {
         format!("tracker_frames_dropped_total{{transport=\"zenoh\",reason=\"{reason}\"}}")
     };
-    assert_eq!(metric(&c, &s, &zenoh_drops("malformed_frame")).await, 2);
+    assert_eq!(metric(&c, &s, &zenoh_drops("malformed_frame")).await, 1);
+    assert_eq!(
+        metric(&c, &s, &zenoh_drops("unsupported_media_type")).await,
+        1
+    );
     assert_eq!(metric(&c, &s, &zenoh_drops("sequence_conflict")).await, 1);
     let received = metric(&c, &s, "tracker_frames_received_total{transport=\"zenoh\"}").await;
     assert_eq!(received, 25);
