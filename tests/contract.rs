@@ -1,6 +1,7 @@
 //! The OpenAPI document tells the truth: schemathesis (PyPI, pinned in
 //! `tools/requirements-clients.txt`) against the live binary's `/openapi.json`, every check and
-//! every phase, a fixed seed and a bounded number of cases. Zero failures.
+//! every phase, a fixed seed and a bounded number of cases. Zero failures. The one setting
+//! (`tests/schemathesis.toml`) says which 422s answer what a JSON Schema cannot express.
 
 mod common;
 
@@ -16,7 +17,10 @@ fn schemathesis_finds_no_contract_failure() {
     };
     let s = Served::start(&[], &[], Log::File);
     let report = s.dir.path().join("schemathesis");
+    let settings = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/schemathesis.toml");
     let out = Command::new(bin.join("schemathesis"))
+        .arg("--config-file")
+        .arg(&settings)
         .args(["run", &s.url("/openapi.json")])
         .args(["--checks", "all"])
         .args(["--phases", "examples,coverage,fuzzing,stateful"])

@@ -69,6 +69,7 @@ pub fn status_of(code: &str) -> StatusCode {
         "unknown_session" | "not_found" => StatusCode::NOT_FOUND,
         "session_exists" | "sequence_conflict" => StatusCode::CONFLICT,
         "bad_header" => StatusCode::BAD_REQUEST,
+        "upgrade_required" => StatusCode::UPGRADE_REQUIRED,
         "payload_too_large" | "image_too_large" => StatusCode::PAYLOAD_TOO_LARGE,
         "unsupported_media_type" | "unsupported_image" => StatusCode::UNSUPPORTED_MEDIA_TYPE,
         "queue_full" | "queue_overflow" | "session_limit" => StatusCode::TOO_MANY_REQUESTS,
@@ -248,7 +249,9 @@ async fn create_session(
 ) -> Result<Response, ApiError> {
     let (parts, body) = request.into_parts();
     let bytes = read_body(body, CONTROL_BODY_BYTES).await?;
-    let spec: SessionSpec = if bytes.iter().all(u8::is_ascii_whitespace) {
+    let spec: SessionSpec = if bytes.iter().all(u8::is_ascii_whitespace)
+        || bytes.trim_ascii() == b"null"
+    {
         SessionSpec::default()
     } else {
         let malformed = |e: String| {
@@ -320,8 +323,12 @@ struct FrameQuery {
     #[serde(default)]
     wait: bool,
     /// Sequence number of a bare image body (absent: the next in arrival order).
+    #[serde(default, deserialize_with = "crate::wire::message::opt_whole")]
+    #[param(value_type = Option<i64>, minimum = 0)]
     sequence: Option<u64>,
     /// Timestamp (ns) of a bare image body (absent: the arrival time).
+    #[serde(default, deserialize_with = "crate::wire::message::opt_whole")]
+    #[param(value_type = Option<i64>, minimum = 0)]
     timestamp_ns: Option<u64>,
 }
 
@@ -496,7 +503,7 @@ async fn get_tracks(
 /// first; without, the latest update (if any).
 #[utoipa::path(get, path = "/v1/sessions/{id}/events", tag = "tracks",
     params(("id" = String, Path, description = "session id", pattern = "^[A-Za-z0-9_.-]*[A-Za-z0-9_-][A-Za-z0-9_.-]*$", max_length = 64),
-           ("Last-Event-ID" = Option<u64>, Header, description = "resume after this sequence number", minimum = 0, maximum = 18446744073709551615_u64)),
+           ("Last-Event-ID" = Option<u64>, Header, description = "resume after this sequence number", minimum = 0, maximum = 9223372036854775807_i64)),
     responses((status = 200, content_type = "text/event-stream", description = "track updates"),
               (status = 400, body = ErrorBody, description = "bad_header: Last-Event-ID is no sequence number"),
               (status = 404, body = ErrorBody)))]
@@ -512,11 +519,12 @@ async fn events(
             v.to_str()
                 .ok()
                 .and_then(|v| v.trim().parse().ok())
+                .filter(|&n| n <= crate::wire::message::MAX_WHOLE)
                 .ok_or_else(|| {
                     ApiError::new(
                         StatusCode::BAD_REQUEST,
                         "bad_header",
-                        "Last-Event-ID must be a sequence number (a whole number from 0 to 2^64 - 1)",
+                        "Last-Event-ID must be a sequence number (a whole number from 0 to 2^63 - 1)",
                     )
                 })?,
         ),
@@ -578,13 +586,21 @@ async fn events(
 #[utoipa::path(get, path = "/v1/sessions/{id}/stream", tag = "tracks",
     params(("id" = String, Path, description = "session id", pattern = "^[A-Za-z0-9_.-]*[A-Za-z0-9_-][A-Za-z0-9_.-]*$", max_length = 64)),
     responses((status = 101, description = "WebSocket of protobuf StreamMessage"),
-              (status = 404, body = ErrorBody)))]
+              (status = 404, body = ErrorBody),
+              (status = 426, body = ErrorBody, description = "upgrade_required: not a WebSocket handshake")))]
 async fn stream_ws(
     State(app): State<AppState>,
     Path(id): Path<String>,
-    upgrade: WebSocketUpgrade,
+    upgrade: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
 ) -> Result<Response, ApiError> {
     let s = session(&app.registry, &id)?;
+    let upgrade = upgrade.map_err(|e| {
+        ApiError::new(
+            StatusCode::UPGRADE_REQUIRED,
+            "upgrade_required",
+            format!("GET .../stream is a WebSocket: {}", e.body_text()),
+        )
+    })?;
     let live = s.subscribe();
     let shutdown = app.shutdown.clone();
     Ok(upgrade.on_upgrade(move |socket| ws_loop(socket, live, shutdown)))

@@ -56,15 +56,17 @@ pub struct CompressedImage {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RawImage {
+    #[serde(deserialize_with = "whole_u32")]
     #[schema(minimum = 1)]
     pub width: u32,
+    #[serde(deserialize_with = "whole_u32")]
     #[schema(minimum = 1)]
     pub height: u32,
     /// `mono8`, `mono16`, `32FC1` or `rgb8`.
     #[schema(pattern = "^(mono8|mono16|32FC1|rgb8)$")]
     pub encoding: String,
     /// Bytes per row; 0 or absent: tightly packed.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "whole_u32_or_zero")]
     pub step: u32,
     #[serde(with = "base64_bytes")]
     #[schema(value_type = String, format = Byte)]
@@ -75,8 +77,10 @@ pub struct RawImage {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct OccupancyMap {
+    #[serde(deserialize_with = "whole_u32")]
     #[schema(minimum = 1)]
     pub width: u32,
+    #[serde(deserialize_with = "whole_u32")]
     #[schema(minimum = 1)]
     pub height: u32,
     /// `width × height` values in [0, 1].
@@ -109,20 +113,20 @@ pub struct Frame {
     /// order (one after the session's last accepted frame).
     #[serde(
         default,
-        deserialize_with = "opt_u64_or_string",
+        deserialize_with = "opt_whole",
         skip_serializing_if = "Option::is_none"
     )]
-    #[schema(value_type = Option<u64>, minimum = 0)]
+    #[schema(value_type = Option<i64>, minimum = 0)]
     pub sequence: Option<u64>,
     /// Capture time, nanoseconds (any origin, increasing); a number or a decimal string.
     /// Absent: the arrival time (nanoseconds since the Unix epoch, or one more than the
     /// session's last timestamp if the clock has not passed it).
     #[serde(
         default,
-        deserialize_with = "opt_u64_or_string",
+        deserialize_with = "opt_whole",
         skip_serializing_if = "Option::is_none"
     )]
-    #[schema(value_type = Option<u64>, minimum = 0)]
+    #[schema(value_type = Option<i64>, minimum = 0)]
     pub timestamp_ns: Option<u64>,
     #[serde(flatten)]
     pub payload: Payload,
@@ -201,8 +205,8 @@ pub struct SessionSpec {
     #[serde(default)]
     pub mode: Option<Mode>,
     /// Seed of the session's random draws. Absent: 0.
-    #[serde(default, deserialize_with = "opt_u64_or_string")]
-    #[schema(value_type = Option<u64>, minimum = 0)]
+    #[serde(default, deserialize_with = "opt_whole")]
+    #[schema(value_type = Option<i64>, minimum = 0)]
     pub seed: Option<u64>,
     /// Tracker settings: the keys of the tracker config file's section for the mode
     /// (`[particle]`/`[baseline]` or `[occupancy]`), plus for particle sessions `variant`
@@ -259,8 +263,11 @@ pub struct FrameAccepted {
     pub queued: u64,
 }
 
+/// The largest whole number the API takes: the OpenAPI document's integers are `int64`.
+pub const MAX_WHOLE: u64 = i64::MAX as u64;
+
 /// A whole number as JSON writes it: `7`, `7.0` (JSON Schema's integers include it) or a
-/// decimal string `"7"` (JavaScript clients cannot hold every u64).
+/// decimal string `"7"` (JavaScript clients cannot hold every 64-bit integer).
 #[derive(Deserialize)]
 #[serde(untagged)]
 enum WholeNumber {
@@ -270,29 +277,47 @@ enum WholeNumber {
 }
 
 impl WholeNumber {
-    fn value<E: serde::de::Error>(self) -> Result<u64, E> {
-        match self {
-            WholeNumber::Number(n) => Ok(n),
-            // 2^64 itself is not a u64; every whole float below it is exact.
+    /// The number, if it is whole and in 0..=`max`.
+    fn value<E: serde::de::Error>(self, max: u64) -> Result<u64, E> {
+        let out_of_range = |shown: &dyn std::fmt::Display| {
+            E::custom(format!("{shown} is not a whole number from 0 to {max}"))
+        };
+        let n = match &self {
+            WholeNumber::Number(n) => Some(*n),
+            // Whole floats up to 2^53 are exact; beyond, a float names no one integer.
             WholeNumber::Float(f)
-                if f.fract() == 0.0 && (0.0..18_446_744_073_709_551_616.0).contains(&f) =>
+                if f.fract() == 0.0 && (0.0..=9_007_199_254_740_992.0).contains(f) =>
             {
-                Ok(f as u64)
+                Some(*f as u64)
             }
-            WholeNumber::Float(f) => Err(E::custom(format!(
-                "{f} is not a whole number from 0 to 2^64 - 1"
-            ))),
-            WholeNumber::Text(s) => s.trim().parse().map_err(|_| {
-                E::custom(format!("\"{s}\" is not a whole number from 0 to 2^64 - 1"))
-            }),
+            WholeNumber::Float(_) => None,
+            WholeNumber::Text(s) => s.trim().parse().ok(),
+        };
+        match (n, self) {
+            (Some(n), _) if n <= max => Ok(n),
+            (_, WholeNumber::Number(n)) => Err(out_of_range(&n)),
+            (_, WholeNumber::Float(f)) => Err(out_of_range(&f)),
+            (_, WholeNumber::Text(s)) => Err(out_of_range(&format!("\"{s}\""))),
         }
     }
 }
 
-pub(crate) fn opt_u64_or_string<'de, D: Deserializer<'de>>(d: D) -> Result<Option<u64>, D::Error> {
+/// An optional whole number up to [`MAX_WHOLE`] (sequence numbers, timestamps, seeds).
+pub fn opt_whole<'de, D: Deserializer<'de>>(d: D) -> Result<Option<u64>, D::Error> {
     Option::<WholeNumber>::deserialize(d)?
-        .map(WholeNumber::value)
+        .map(|w| w.value(MAX_WHOLE))
         .transpose()
+}
+
+/// A whole number that fits a u32 (image sizes), `7.0` included.
+pub(crate) fn whole_u32<'de, D: Deserializer<'de>>(d: D) -> Result<u32, D::Error> {
+    let n = WholeNumber::deserialize(d)?.value(u64::from(u32::MAX))?;
+    Ok(u32::try_from(n).expect("checked against u32::MAX"))
+}
+
+/// [`whole_u32`], absent = 0.
+pub(crate) fn whole_u32_or_zero<'de, D: Deserializer<'de>>(d: D) -> Result<u32, D::Error> {
+    whole_u32(d)
 }
 
 mod base64_bytes {
