@@ -176,3 +176,136 @@ fn results_beyond_seqinfo_length_are_rejected() {
     let e = failure(&["--gt", &gt, "--results", &res, "--seqs", "S1"]);
     assert!(e.contains("beyond the sequence's 1 frames"), "{e}");
 }
+
+/// MOT15 ground truth as MOTChallenge publishes it for sequences with world coordinates (the
+/// layout of TUD-Stadtmitte's: columns 8–10 are x, y, z on the ground plane). Frame 3 of object
+/// 2 is not considered.
+const GT_WORLD: &str = "\
+1,1,88,99,61.08,218.56,1,4.4852,5.5016,0
+1,2,252,116,49.98,181.52,1,2.8103,10.7183,0
+2,1,91,100,61.08,218.56,1,4.4707,5.4826,0
+2,2,256,116,49.98,181.52,1,2.8231,10.6549,0
+3,1,94,101,61.08,218.56,1,4.4562,5.4636,0
+3,2,260,117,49.98,181.52,0,2.8359,10.5915,0
+4,1,97,101,61.08,218.56,1,4.4417,5.4446,0
+";
+
+/// Results: object 1 tracked throughout (an id switch at frame 3), object 2 in frame 1 only,
+/// one false positive.
+const RESULTS_WORLD: &str = "\
+1,7,89,99,61,218,0.9,-1,-1,-1
+1,8,250,117,50,180,0.8,-1,-1,-1
+2,7,92,100,61,218,0.9,-1,-1,-1
+3,9,95,101,61,218,0.9,-1,-1,-1
+4,9,97,102,61,218,0.9,-1,-1,-1
+4,10,600,100,40,80,0.4,-1,-1,-1
+";
+
+/// The same ground truth with the world coordinates unset (-1), as in TUD-Campus.
+fn without_world(gt: &str) -> String {
+    gt.lines()
+        .map(|l| {
+            let fields: Vec<&str> = l.split(',').collect();
+            format!("{},-1,-1,-1\n", fields[..7].join(","))
+        })
+        .collect()
+}
+
+#[test]
+fn mot15_ground_truth_with_world_coordinates_scores_as_without() {
+    let dir = tempfile::tempdir().unwrap();
+    let world = dir.path().join("world.txt");
+    let unset = dir.path().join("unset.txt");
+    let res = dir.path().join("res.txt");
+    fs::write(&world, GT_WORLD).unwrap();
+    fs::write(&unset, without_world(GT_WORLD)).unwrap();
+    fs::write(&res, RESULTS_WORLD).unwrap();
+    let (world, unset, res) = (
+        world.display().to_string(),
+        unset.display().to_string(),
+        res.display().to_string(),
+    );
+    let reference = eval_json(&["--gt", &unset, "--results", &res]);
+    let m = &reference["combined"];
+    // The case is not trivial: 6 scored boxes, the unconsidered one neither a miss nor an FP.
+    assert_eq!(
+        (m["gt"].as_u64(), m["tp"].as_u64()),
+        (Some(6), Some(5)),
+        "{m}"
+    );
+    assert_eq!(
+        (m["fp"].as_u64(), m["fn"].as_u64()),
+        (Some(1), Some(1)),
+        "{m}"
+    );
+    assert_eq!(m["idsw"].as_u64(), Some(1), "{m}");
+    for benchmark in [None, Some("mot15")] {
+        let mut args = vec!["--gt", world.as_str(), "--results", res.as_str()];
+        if let Some(b) = benchmark {
+            args.extend(["--benchmark", b]);
+        }
+        let v = eval_json(&args);
+        assert_eq!(v["combined"], reference["combined"], "{benchmark:?}");
+        assert_eq!(
+            v["sequences"][0]["metrics"],
+            reference["sequences"][0]["metrics"]
+        );
+    }
+    // Stated as MOT15, the -1 file reads the same too.
+    let v = eval_json(&["--gt", &unset, "--results", &res, "--benchmark", "mot15"]);
+    assert_eq!(v["combined"], reference["combined"]);
+}
+
+#[test]
+fn ground_truth_that_does_not_fit_its_benchmark_is_an_error_naming_the_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let world = dir.path().join("world.txt");
+    let res = dir.path().join("res.txt");
+    fs::write(&world, GT_WORLD).unwrap();
+    fs::write(&res, RESULTS_WORLD).unwrap();
+    let (world_s, res) = (world.display().to_string(), res.display().to_string());
+
+    // Stated MOT17: the world coordinate is no class.
+    let e = failure(&["--gt", &world_s, "--results", &res, "--benchmark", "mot17"]);
+    assert!(
+        e.contains("world.txt:1: field `class`: `4.4852` is not a whole number"),
+        "{e}"
+    );
+
+    // Rows of both layouts: an error at the first row that disagrees.
+    let mixed = dir.path().join("mixed.txt");
+    fs::write(
+        &mixed,
+        format!("{GT_WORLD}5,1,97,101,61.08,218.56,1,1,0.75\n"),
+    )
+    .unwrap();
+    let e = failure(&["--gt", &mixed.display().to_string(), "--results", &res]);
+    assert!(e.contains("mixed.txt:8: field `world_z`"), "{e}");
+    assert!(e.contains("line 1 reads only as MOT15"), "{e}");
+
+    // Stated MOT15 on MOT17 rows.
+    let mot17 = dir.path().join("mot17.txt");
+    fs::write(&mot17, "1,1,88,99,61,218,1,1,0.5\n").unwrap();
+    let e = failure(&[
+        "--gt",
+        &mot17.display().to_string(),
+        "--results",
+        &res,
+        "--benchmark",
+        "mot15",
+    ]);
+    assert!(e.contains("mot17.txt:1: field `world_z`"), "{e}");
+
+    // Not for KITTI.
+    let e = failure(&[
+        "--gt",
+        &world_s,
+        "--results",
+        &res,
+        "--format",
+        "kitti",
+        "--benchmark",
+        "mot15",
+    ]);
+    assert!(e.contains("--benchmark applies to --format mot"), "{e}");
+}

@@ -13,7 +13,7 @@ use crate::eval::rules::EvalClass;
 use crate::formats::calibration::{CalibrationFile, FitInfo, Isotonic, Logistic, Method};
 use crate::formats::kitti::KittiClass;
 use crate::formats::layout::{pair_with, DataFormat, LayoutError, SequenceFiles, Side};
-use crate::formats::mot::MotTrackBox;
+use crate::formats::mot::{GtLayout, MotTrackBox};
 use crate::formats::{kitti, mot, FormatError};
 
 /// A validated `tracker calibrate` invocation.
@@ -29,6 +29,8 @@ pub struct CalibrateConfig {
     pub method: Method,
     pub iou_threshold: f64,
     pub output: PathBuf,
+    /// MOTChallenge ground-truth layout as stated by `--benchmark` (`None`: per file).
+    pub gt_layout: Option<GtLayout>,
 }
 
 #[derive(Debug, Error)]
@@ -124,7 +126,7 @@ fn samples(
     files: &SequenceFiles,
 ) -> Result<Vec<(f64, bool)>, CalibrateError> {
     let (boxes, scores) = read_detections(config, files)?;
-    let frames = sequence_frames(config.format, config.class, files, &boxes)?;
+    let frames = sequence_frames(config.format, config.class, config.gt_layout, files, &boxes)?;
     let seq = prepare(&frames.frames, frames.unmatched, frames.frame_base).map_err(|source| {
         EvalError::Prepare {
             sequence: files.name.clone(),

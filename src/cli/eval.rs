@@ -9,7 +9,7 @@ use crate::eval::report::{EvalReport, NamedMetrics};
 use crate::eval::rules::{self, EvalClass, RulesError};
 use crate::eval::{score_sequence, SequenceScores};
 use crate::formats::layout::{pair_sequences, DataFormat, LayoutError, Pairing, SequenceFiles};
-use crate::formats::mot::MotTrackBox;
+use crate::formats::mot::{GtLayout, MotTrackBox};
 use crate::formats::{kitti, mot, FormatError};
 
 /// A validated `tracker eval` invocation.
@@ -22,6 +22,9 @@ pub struct EvalConfig {
     pub seqs: Option<Vec<String>>,
     /// IoU at which a tracker box counts as a match (CLEAR and identity metrics).
     pub iou_threshold: f64,
+    /// MOTChallenge ground-truth layout as stated by `--benchmark`; `None`: decided per file
+    /// from its rows.
+    pub gt_layout: Option<GtLayout>,
 }
 
 #[derive(Debug, Error)]
@@ -82,7 +85,13 @@ pub fn run(config: &EvalConfig) -> Result<EvalOutcome, EvalError> {
 
 fn score_files(config: &EvalConfig, files: &SequenceFiles) -> Result<SequenceScores, EvalError> {
     let results = mot::read_results(&files.results)?;
-    let frames = sequence_frames(config.format, config.class, files, &results)?;
+    let frames = sequence_frames(
+        config.format,
+        config.class,
+        config.gt_layout,
+        files,
+        &results,
+    )?;
     score_sequence(
         &frames.frames,
         frames.unmatched,
@@ -107,6 +116,7 @@ pub(crate) struct SequenceFrames {
 pub(crate) fn sequence_frames(
     format: DataFormat,
     class: EvalClass,
+    gt_layout: Option<GtLayout>,
     files: &SequenceFiles,
     boxes: &[MotTrackBox],
 ) -> Result<SequenceFrames, EvalError> {
@@ -116,7 +126,7 @@ pub(crate) fn sequence_frames(
     };
     Ok(match format {
         DataFormat::Mot => {
-            let gt = mot::read_ground_truth(&files.gt)?;
+            let (_, gt) = mot::read_ground_truth_as(&files.gt, gt_layout)?;
             let n = rules::mot_frame_count(&gt, boxes, files.seq_length);
             let (frames, unmatched) = rules::mot_frames(&gt, boxes, n).map_err(rules_error)?;
             SequenceFrames {

@@ -23,6 +23,7 @@ use crate::eval::rules::EvalClass;
 use crate::formats::calibration::Method;
 use crate::formats::kitti::KittiClass;
 use crate::formats::layout::DataFormat;
+use crate::formats::mot::GtLayout;
 use crate::formats::particle::Variant;
 
 #[derive(Debug, Parser)]
@@ -148,6 +149,10 @@ pub struct CalibrateArgs {
     /// IoU at which a detection matches a ground-truth box.
     #[arg(long, default_value_t = 0.5)]
     pub iou: f64,
+    /// `--format mot`: the ground truth's benchmark (its columns after `consider`); auto
+    /// decides per file from the rows.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub benchmark: BenchmarkArg,
     /// Where to write the calibration (TOML).
     #[arg(long)]
     pub output: PathBuf,
@@ -173,6 +178,29 @@ fn eval_class(format: DataFormat, class: Option<ClassArg>) -> Result<EvalClass> 
         (DataFormat::Kitti, None | Some(ClassArg::Car)) => EvalClass::Car,
         (DataFormat::Kitti, Some(ClassArg::Pedestrian)) => EvalClass::Pedestrian,
         (DataFormat::Kitti, Some(ClassArg::Cyclist)) => EvalClass::Cyclist,
+    })
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum BenchmarkArg {
+    /// Decide once per file: the first row that fits only one layout decides (-1 or a fraction
+    /// in column 8: MOT15); with no such row, MOT16/17 if the file has an 8th column.
+    Auto,
+    /// `frame,id,x,y,w,h,consider,world_x,world_y,world_z` (no classes).
+    Mot15,
+    /// `frame,id,x,y,w,h,consider,class,visibility`.
+    Mot16,
+    /// The same layout and rules as mot16.
+    Mot17,
+}
+
+/// The ground-truth layout `--benchmark` states (`None`: decided per file).
+fn gt_layout(format: DataFormat, benchmark: BenchmarkArg) -> Result<Option<GtLayout>> {
+    Ok(match (format, benchmark) {
+        (_, BenchmarkArg::Auto) => None,
+        (DataFormat::Kitti, _) => bail!("--benchmark applies to --format mot"),
+        (DataFormat::Mot, BenchmarkArg::Mot15) => Some(GtLayout::Mot15),
+        (DataFormat::Mot, BenchmarkArg::Mot16 | BenchmarkArg::Mot17) => Some(GtLayout::Mot16),
     })
 }
 
@@ -211,6 +239,7 @@ impl CalibrateArgs {
             },
             iou_threshold: self.iou,
             output: self.output.clone(),
+            gt_layout: gt_layout(format, self.benchmark)?,
         })
     }
 }
@@ -249,6 +278,10 @@ pub struct EvalArgs {
     /// IoU at which a tracker box matches a ground-truth box (CLEAR and IDF1; HOTA uses all of 0.05..0.95).
     #[arg(long, default_value_t = 0.5)]
     pub iou: f64,
+    /// `--format mot`: the ground truth's benchmark (its columns after `consider`: MOT15 world
+    /// coordinates, MOT16/17 class and visibility); auto decides per file from the rows.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub benchmark: BenchmarkArg,
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
@@ -268,6 +301,7 @@ impl EvalArgs {
             class: eval_class(format, self.class)?,
             seqs: self.seqs.clone(),
             iou_threshold: self.iou,
+            gt_layout: gt_layout(format, self.benchmark)?,
         })
     }
 }
