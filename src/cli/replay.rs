@@ -99,6 +99,9 @@ pub struct ReplayFigures {
     pub boxes: usize,
     /// Input boxes skipped as unusable (zero width or height), with `--format kitti|mot`.
     pub skipped_boxes: usize,
+    /// With `--format kitti|mot`: the config leaves (almost) every box of the sequence unable
+    /// to start a track (`null` when the scores fit, and for other inputs).
+    pub score_misfit: Option<super::replay_boxes::ScoreMisfitReport>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -130,6 +133,7 @@ pub(crate) fn figures(
         tracker_frames_per_second: rate(tracker),
         boxes,
         skipped_boxes: 0,
+        score_misfit: None,
     }
 }
 

@@ -11,12 +11,15 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
+use serde::Serialize;
 use thiserror::Error;
 
 use super::replay::{figures, progress_bar, write_tracks, ReplayReport};
+use crate::core::calibration::Calibration;
 use crate::core::geometry::BoxCxcywh;
 use crate::core::particle::tracker::{Detection, Frame, IdSource, InputError, ParticleTracker};
 use crate::core::rng::{sequence_seed, Rng};
+use crate::core::score_fit::{ScoreFitCheck, ScoreMisfit, StartGate};
 use crate::formats::kitti::{self, KittiClass};
 use crate::formats::layout::{self, DataFormat, LayoutError, Side};
 use crate::formats::mot::{self, MotTrackBox};
@@ -62,6 +65,97 @@ pub enum BoxReplayError {
         #[source]
         source: std::io::Error,
     },
+}
+
+/// `score_misfit` of a sequence in `replay --json`: the config leaves (almost) every box unable
+/// to start a track ([`crate::core::score_fit`] has the rule).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct ScoreMisfitReport {
+    /// Boxes seen, and how many of them lie below `level`.
+    pub boxes: usize,
+    pub below_level: usize,
+    /// Raw detector scores seen.
+    pub score_min: f64,
+    pub score_max: f64,
+    /// The same boxes' P(real) under the calibration.
+    pub probability_min: f64,
+    pub probability_max: f64,
+    /// The lowest P(real) at which a box can start a reported track.
+    pub level: f64,
+    /// The config file (`null`: built-in defaults), its section and the key that sets `level`,
+    /// and that key's value.
+    pub config: Option<PathBuf>,
+    pub section: &'static str,
+    pub key: &'static str,
+    pub setting: f64,
+    /// The calibration: a `tracker calibrate` file, or `sigmoid` / `identity` / a map's name.
+    pub calibration: String,
+    /// The warning as printed on stderr (without `warning: `).
+    pub message: String,
+}
+
+fn calibration_name(settings: &ParticleSettings) -> String {
+    match (&settings.calibration_file, &settings.tracker.calibration) {
+        (Some(file), _) => file.display().to_string(),
+        (None, Calibration::Identity) => "identity".into(),
+        (None, Calibration::Sigmoid) => "sigmoid".into(),
+        (None, Calibration::Logistic { .. }) => "logistic".into(),
+        (None, Calibration::Isotonic { .. }) => "isotonic".into(),
+    }
+}
+
+fn misfit_report(
+    sequence: &str,
+    misfit: &ScoreMisfit,
+    settings: &ParticleSettings,
+    config: Option<&Path>,
+    variant: Variant,
+) -> ScoreMisfitReport {
+    let t = &misfit.tally;
+    let level = &misfit.level;
+    let section = variant.section();
+    let calibration = calibration_name(settings);
+    let origin = match config {
+        Some(path) => path.display().to_string(),
+        None => "the built-in defaults".into(),
+    };
+    let why = match level.gate {
+        StartGate::Threshold => "boxes below it are dropped",
+        StartGate::ReportMinScore => "no track of such boxes reaches the report score",
+    };
+    let message = format!(
+        "sequence {sequence}: {below} of {boxes} boxes ({share:.1}%) have P(real) below {lvl:.3}, \
+         the lowest at which a box can start a track ([{section}] {key} = {setting} in {origin}: \
+         {why}); expect few or no tracks. Scores {smin:.4} to {smax:.4} map to P(real) \
+         {pmin:.3} to {pmax:.3} under [{section}] calibration = {calibration}: is it made for \
+         another detector? (`tracker calibrate` fits one to these scores; calibration = \
+         \"identity\" reads scores that are probabilities)",
+        below = t.below,
+        boxes = t.boxes,
+        share = 100.0 * t.below as f64 / t.boxes.max(1) as f64,
+        lvl = level.probability,
+        key = level.gate.key(),
+        setting = level.setting,
+        smin = t.score_min,
+        smax = t.score_max,
+        pmin = t.probability_min,
+        pmax = t.probability_max,
+    );
+    ScoreMisfitReport {
+        boxes: t.boxes,
+        below_level: t.below,
+        score_min: t.score_min,
+        score_max: t.score_max,
+        probability_min: t.probability_min,
+        probability_max: t.probability_max,
+        level: level.probability,
+        config: config.map(Path::to_path_buf),
+        section,
+        key: level.gate.key(),
+        setting: level.setting,
+        calibration,
+        message,
+    }
 }
 
 /// Detection files under `input`, by sequence name.
@@ -196,7 +290,13 @@ pub fn run(config: &BoxReplayConfig) -> Result<ReplayReport, BoxReplayError> {
         let mut ids = IdSource::new();
         let mut boxes = Vec::new();
         let mut tracking = Duration::ZERO;
+        // The same check a service session runs per frame; a replay judges the whole sequence.
+        let mut fit = ScoreFitCheck::new(&settings.tracker);
         for (frame, detections) in &frames {
+            fit.observe_scores(
+                &settings.tracker.calibration,
+                detections.iter().map(|d| d.score),
+            );
             let t = Instant::now();
             let out = tracker
                 .step(
@@ -232,6 +332,18 @@ pub fn run(config: &BoxReplayConfig) -> Result<ReplayReport, BoxReplayError> {
         let mut f = figures(name, frames.len(), total, tracking, boxes.len());
         f.skipped_boxes = skipped;
         all_skipped += skipped;
+        if let Some(misfit) = fit.verdict() {
+            let r = misfit_report(
+                &f.name,
+                &misfit,
+                &settings,
+                config.config.as_deref(),
+                config.variant,
+            );
+            // Said here, once per sequence: the command's only other output is the report.
+            eprintln!("warning: {}", r.message);
+            f.score_misfit = Some(r);
+        }
         report.push(f);
     }
     let mut total = figures(

@@ -14,3 +14,4 @@ pub mod matrix;
 pub mod occupancy;
 pub mod particle;
 pub mod rng;
+pub mod score_fit;

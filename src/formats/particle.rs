@@ -190,6 +190,9 @@ pub struct ParticleSettings {
     /// Image size, the unit of the normalised measurement space.
     pub image_width_px: f64,
     pub image_height_px: f64,
+    /// The `tracker calibrate` file `calibration` names (resolved against the config's folder);
+    /// `None` for the built-in maps (`sigmoid`, `identity`). For messages.
+    pub calibration_file: Option<PathBuf>,
 }
 
 /// KITTI's camera: 10 Hz, 1242 × 375.
@@ -213,6 +216,7 @@ pub fn defaults(variant: Variant) -> ParticleSettings {
         frame_interval_s: DEFAULT_FRAME_INTERVAL_S,
         image_width_px: DEFAULT_IMAGE_WIDTH_PX,
         image_height_px: DEFAULT_IMAGE_HEIGHT_PX,
+        calibration_file: None,
     }
 }
 
@@ -314,13 +318,15 @@ fn apply(variant: Variant, s: Section, path: &Path) -> Result<ParticleSettings, 
             "identity" => Calibration::Identity,
             file => {
                 let full = path.parent().unwrap_or(Path::new(".")).join(file);
-                calibration_file::read(&full)
+                let calibration = calibration_file::read(&full)
                     .map_err(|source| ParticleFileError::Calibration {
                         path: path.to_path_buf(),
                         section,
                         source: Box::new(source),
                     })?
-                    .1
+                    .1;
+                out.calibration_file = Some(full);
+                calibration
             }
         };
     }
