@@ -164,3 +164,63 @@ fn calibration_beats_raw_scores_on_held_out_kitti_sequences() {
         map.probability(3.5)
     );
 }
+
+/// MOT15 ground truth with world coordinates in columns 8–10 (as TUD-Stadtmitte's) calibrates
+/// as MOT15, whether `--benchmark` says so or not; stated as MOT17 it is refused at its first
+/// line.
+#[test]
+fn mot15_ground_truth_with_world_coordinates_calibrates() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut rng = Rng::new(3);
+    let (mut gt, mut det) = (String::new(), String::new());
+    for frame in 1..=100 {
+        for person in 0..4 {
+            let x = 40.0 + 150.0 * f64::from(person);
+            let wx = 0.013 * x + 0.5;
+            writeln!(gt, "{frame},{person},{x},100,50,120,1,{wx:.4},7.25,0").unwrap();
+            writeln!(det, "{frame},-1,{x},100,50,120,0.9,-1,-1,-1").unwrap();
+            if rng.chance(0.5) {
+                writeln!(det, "{frame},-1,{},300,50,60,0.3,-1,-1,-1", x + 60.0).unwrap();
+            }
+        }
+    }
+    fs::create_dir_all(dir.path().join("gt/S1/gt")).unwrap();
+    fs::create_dir_all(dir.path().join("det")).unwrap();
+    fs::write(dir.path().join("gt/S1/gt/gt.txt"), gt).unwrap();
+    fs::write(dir.path().join("det/S1.txt"), det).unwrap();
+    let calibrate = |benchmark: &str, out: &str| {
+        run(&[
+            "calibrate",
+            "--format",
+            "mot",
+            "--gt",
+            dir.path().join("gt").to_str().unwrap(),
+            "--detections",
+            dir.path().join("det").to_str().unwrap(),
+            "--benchmark",
+            benchmark,
+            "--output",
+            dir.path().join(out).to_str().unwrap(),
+        ])
+    };
+    for (benchmark, out) in [("auto", "auto.toml"), ("mot15", "mot15.toml")] {
+        let output = calibrate(benchmark, out);
+        assert!(output.status.success(), "{benchmark}: {}", stderr(&output));
+        let (_, map) = calibration::read(&dir.path().join(out)).unwrap();
+        assert!(
+            map.probability(0.9) > 0.9 && map.probability(0.3) < 0.1,
+            "{benchmark}"
+        );
+    }
+    assert_eq!(
+        fs::read(dir.path().join("auto.toml")).unwrap(),
+        fs::read(dir.path().join("mot15.toml")).unwrap()
+    );
+    let output = calibrate("mot17", "mot17.toml");
+    assert!(!output.status.success());
+    assert!(
+        stderr(&output).contains("gt.txt:1: field `class`"),
+        "{}",
+        stderr(&output)
+    );
+}

@@ -186,7 +186,17 @@ fn generated_motchallenge_sequences_agree_with_trackeval_and_motmetrics() {
             for &(id, x, y, w, h) in objects {
                 // A few boxes not to be scored (consider = 0), as MOT15 files may have.
                 let consider = u8::from(!rng.chance(0.03));
-                writeln!(gt, "{},{id},{x},{y},{w},{h},{consider},-1,-1,-1", k + 1).unwrap();
+                // Half the sequences carry world coordinates, as TUD-Stadtmitte's gt does.
+                let world = if s % 2 == 1 {
+                    format!(
+                        "{:.4},{:.4},0",
+                        0.01 * x as f64 + 0.1234,
+                        0.02 * y as f64 + 1.5
+                    )
+                } else {
+                    "-1,-1,-1".to_string()
+                };
+                writeln!(gt, "{},{id},{x},{y},{w},{h},{consider},{world}", k + 1).unwrap();
             }
         }
         let seq = gt_dir.join(format!("SYN-{s:02}/gt"));

@@ -104,16 +104,41 @@ def _max_frame(path: Path, fmt: str) -> int | None:
     return max(frames, default=None)
 
 
-def _mot_benchmark(gt: Path) -> str:
-    """'MOT17' when the gt uses MOT16/17 class ids (column 8 > 0), else 'MOT15'.
+def _fits_mot15(row: list[str]) -> bool:
+    """Columns 8-10 as MOT15 world coordinates: absent, all -1, or three finite numbers."""
+    try:
+        tail = [float(v) for v in row[7:10]]
+    except ValueError:
+        return False
+    if all(v == -1 for v in tail):
+        return True
+    return len(tail) == 3 and all(math.isfinite(v) for v in tail)
 
-    MOT15 gt carries -1 there; TrackEval in MOT17 mode would reject that as an invalid class,
-    while MOT15 mode skips class filtering and distractor removal altogether.
+
+def _fits_mot16(row: list[str]) -> bool:
+    """Column 8 a whole-number class >= 1, column 9 (if any) -1 or a visibility in [0, 1]."""
+    try:
+        cls = float(row[7])
+        vis = float(row[8]) if len(row) > 8 else -1.0
+    except (IndexError, ValueError):
+        return False
+    return cls.is_integer() and cls >= 1 and (vis == -1 or 0 <= vis <= 1)
+
+
+def _mot_benchmark(gt: Path) -> str:
+    """'MOT15' or 'MOT17' for a gt file, decided as `tracker eval --benchmark auto` does.
+
+    The first row that fits only one layout decides; with none, 'MOT17' when a row has an 8th
+    column, else 'MOT15'. MOT15 gt carries -1 or world coordinates in columns 8-10; TrackEval in
+    MOT17 mode would read those as classes, while MOT15 mode skips class filtering and distractor
+    removal altogether.
     """
-    for row in _rows(gt, "mot"):
-        if len(row) > 7 and float(row[7]) > 0:
-            return "MOT17"
-    return "MOT15"
+    rows = _rows(gt, "mot")
+    for row in rows:
+        fits15, fits16 = _fits_mot15(row), _fits_mot16(row)
+        if fits15 != fits16:
+            return "MOT15" if fits15 else "MOT17"
+    return "MOT17" if any(len(row) > 7 for row in rows) else "MOT15"
 
 
 # ---------------------------------------------------------------------------------------------
