@@ -7,6 +7,8 @@
 //! The rule: at least [`MISFIT_MIN_BOXES`] boxes seen, and at least [`MISFIT_SHARE`] of them
 //! with calibrated probability below the start level.
 
+use std::fmt;
+
 use super::calibration::Calibration;
 use super::particle::tracker::{ParticleConfig, SetMode};
 
@@ -129,6 +131,29 @@ impl Default for ScoreTally {
 pub struct ScoreMisfit {
     pub level: StartLevel,
     pub tally: ScoreTally,
+}
+
+/// One line without the config's file and section (which the caller knows): e.g. `120 of 120
+/// boxes have P(real) below 0.465, the lowest at which a box can start a track
+/// (report_min_score = -0.14); scores 0.6 to 1 map to P(real) 0.2 to 0.24`.
+impl fmt::Display for ScoreMisfit {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let (t, l) = (&self.tally, &self.level);
+        write!(
+            f,
+            "{} of {} boxes have P(real) below {:.3}, the lowest at which a box can start a \
+             track ({} = {}); scores {:.4} to {:.4} map to P(real) {:.3} to {:.3}",
+            t.below,
+            t.boxes,
+            l.probability,
+            l.gate.key(),
+            l.setting,
+            t.score_min,
+            t.score_max,
+            t.probability_min,
+            t.probability_max
+        )
+    }
 }
 
 /// The rule applied frame by frame to one stream of boxes (a replayed sequence or a session).
@@ -365,5 +390,12 @@ mod tests {
         assert_eq!(misfit.level.gate, StartGate::ReportMinScore);
         assert_eq!(misfit.tally.below, 41);
         assert!(misfit.tally.probability_max < 0.25);
+        let text = misfit.to_string();
+        assert!(
+            text.starts_with("41 of 41 boxes have P(real) below 0.465")
+                && text.contains("(report_min_score = -0.139642)")
+                && text.contains("scores 0.0000 to 1.0000 map to P(real) 0.124 to 0.240"),
+            "{text}"
+        );
     }
 }
