@@ -290,7 +290,7 @@ pub fn run(config: &BoxReplayConfig) -> Result<ReplayReport, BoxReplayError> {
         let mut ids = IdSource::new();
         let mut boxes = Vec::new();
         let mut tracking = Duration::ZERO;
-        // The same check a service session runs per frame; a replay judges the whole sequence.
+        // The checker service sessions can run per frame; a replay judges the whole sequence.
         let mut fit = ScoreFitCheck::new(&settings.tracker);
         for (frame, detections) in &frames {
             fit.observe_scores(
