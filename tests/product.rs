@@ -324,3 +324,54 @@ fn json_logs_are_one_object_a_line() {
         "{log}"
     );
 }
+
+#[test]
+fn a_session_whose_calibration_does_not_fit_its_scores_says_so_once() {
+    // The KITTI PointRCNN calibration, fed MOT15-like scores (probabilities in [0, 1]).
+    let dir = tempfile::tempdir().unwrap();
+    let config = dir.path().join("service.toml");
+    let kitti =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/kitti_pointrcnn.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "[sessions]\ntracker_config = {:?}\n",
+            kitti.display().to_string()
+        ),
+    )
+    .unwrap();
+    let s = Served::start(&["--config", config.to_str().unwrap()], &[], Log::File);
+    let frame = |score: f64| {
+        json!({"detections": [{"bbox": {"center_x": 300, "center_y": 200, "size_x": 80, "size_y": 50}, "score": score}]}).to_string()
+    };
+    for k in 0..30 {
+        let (status, body) = s.post(
+            "/v1/sessions/mot/frames?wait=true",
+            "application/json",
+            frame(0.5 + 0.01 * f64::from(k)).as_bytes(),
+        );
+        assert_eq!(status, 200, "{body}");
+        // PointRCNN-like scores (logits of a few units) fit it.
+        let (status, body) = s.post(
+            "/v1/sessions/kitti/frames?wait=true",
+            "application/json",
+            frame(6.0).as_bytes(),
+        );
+        assert_eq!(status, 200, "{body}");
+    }
+    let (_, mot) = s.curl(&["/v1/sessions/mot"]);
+    let misfit = json_of(&mot)["score_misfit"]
+        .as_str()
+        .unwrap_or_default()
+        .to_string();
+    assert!(
+        misfit.contains("20 of 20 boxes")
+            && misfit.contains("scores 0.5000 to 0.6900")
+            && misfit.contains("kitti_pointrcnn_car.toml"),
+        "{mot}"
+    );
+    let (_, kitti) = s.curl(&["/v1/sessions/kitti"]);
+    assert!(json_of(&kitti).get("score_misfit").is_none(), "{kitti}");
+    let log = stops_cleanly(s);
+    assert_eq!(log.matches("no track can start").count(), 1, "{log}");
+}

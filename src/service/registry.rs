@@ -213,6 +213,8 @@ pub struct Session {
     sink: Box<dyn SessionSink>,
     /// This session's box-detector head, made on its first camera frame (particle sessions).
     box_head: Mutex<Option<BoxHead>>,
+    /// Why no track can start, once the session's boxes show it (particle sessions).
+    score_misfit: Mutex<Option<String>>,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -243,6 +245,21 @@ impl Session {
     /// The kept MOT rows, oldest frame first: (sequence, rows).
     pub fn rows(&self) -> Vec<(u64, Vec<MotRow>)> {
         lock(&self.rows).iter().cloned().collect()
+    }
+
+    /// Says, once, that the session's settings do not fit its detector's scores.
+    fn misfit(&self, misfit: &crate::core::score_fit::ScoreMisfit) {
+        let settings = if self.config.is_empty() {
+            "the service's session defaults (sessions.tracker_config)"
+        } else {
+            "this session's config"
+        };
+        let message = format!(
+            "{misfit}: no track can start; calibration {} in {settings} does not fit this detector",
+            self.settings.calibration_source()
+        );
+        tracing::warn!(session = %self.id, "{message}");
+        *lock(&self.score_misfit) = Some(message);
     }
 
     /// Keeps a processed frame's update: latest, SSE resumption buffer, export rows.
@@ -294,6 +311,7 @@ impl Session {
             last_sequence: q.last_sequence,
             tracks: self.latest().map_or(0, |p| p.update.tracks.len() as u64),
             idle_s: lock(&self.last_activity).elapsed().as_secs_f64(),
+            score_misfit: lock(&self.score_misfit).clone(),
         }
     }
 }
@@ -449,6 +467,7 @@ impl Registry {
             last_activity: Mutex::new(Instant::now()),
             closed: AtomicBool::new(false),
             box_head: Mutex::new(None),
+            score_misfit: Mutex::new(None),
         });
         sessions.insert(id, session.clone());
         self.metrics.session_created();
@@ -927,6 +946,9 @@ fn step_and_publish(session: &Session, metrics: &Metrics, detectors: &Detectors,
     let outcome = match result {
         Ok(out) => {
             metrics.processed(started.elapsed(), input.skipped_boxes);
+            if let Some(misfit) = out.score_misfit {
+                session.misfit(&misfit);
+            }
             session.processed.fetch_add(1, Ordering::Relaxed);
             let published = Arc::new(Published {
                 update: Arc::new(out.update),

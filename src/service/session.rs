@@ -11,6 +11,7 @@ use thiserror::Error;
 use crate::core::occupancy::tracker::OccupancyTracker;
 use crate::core::particle::tracker::{Detection, Frame, IdSource, InputError, ParticleTracker};
 use crate::core::rng::{sequence_seed, Rng};
+use crate::core::score_fit::{ScoreFitCheck, ScoreMisfit};
 use crate::formats::config::{self as occupancy_config, ConfigFileError, OccupancySettings};
 use crate::formats::particle::{self, ParticleFileError, ParticleSettings, Variant};
 use crate::wire::convert::{self, FrameContent, FrameInput};
@@ -40,6 +41,17 @@ impl TrackerSettings {
         match self {
             TrackerSettings::Particle { default_class, .. } => default_class,
             TrackerSettings::Occupancy(_) => "object",
+        }
+    }
+
+    /// The calibration a particle session maps scores with, as its config names it.
+    pub fn calibration_source(&self) -> String {
+        match self {
+            TrackerSettings::Particle { settings, .. } => match &settings.calibration_file {
+                Some(file) => file.display().to_string(),
+                None => "the built-in sigmoid".into(),
+            },
+            TrackerSettings::Occupancy(_) => String::new(),
         }
     }
 }
@@ -175,6 +187,9 @@ impl StepError {
 pub struct StepOutput {
     pub update: TrackUpdate,
     pub uncertainty: Option<UncertaintyMap>,
+    /// Set once, on the frame after which (almost) no box the session has seen could start a
+    /// track: the calibration or threshold does not fit the detector's scores.
+    pub score_misfit: Option<ScoreMisfit>,
 }
 
 struct ClassFilter {
@@ -189,6 +204,8 @@ enum Trackers {
         filters: Vec<ClassFilter>,
         ids: IdSource,
         max_classes: usize,
+        /// Every class's boxes against the config's start level ([`ScoreFitCheck`]).
+        score_fit: ScoreFitCheck,
     },
     Occupancy {
         tracker: Box<OccupancyTracker>,
@@ -216,6 +233,7 @@ impl SessionTrackers {
     ) -> Result<Self, crate::core::occupancy::tracker::ConfigError> {
         let trackers = match settings {
             TrackerSettings::Particle { settings, .. } => Trackers::Particle {
+                score_fit: ScoreFitCheck::new(&settings.tracker),
                 settings: settings.clone(),
                 filters: Vec::new(),
                 ids: IdSource::new(),
@@ -249,6 +267,7 @@ impl SessionTrackers {
             tracks: Vec::new(),
         };
         let mut uncertainty = None;
+        let mut score_misfit = None;
         match (&mut self.trackers, &frame.content) {
             (
                 Trackers::Particle {
@@ -256,6 +275,7 @@ impl SessionTrackers {
                     filters,
                     ids,
                     max_classes,
+                    score_fit,
                 },
                 FrameContent::Boxes(_) | FrameContent::Samples(_),
             ) => {
@@ -318,6 +338,14 @@ impl SessionTrackers {
                             .push(convert::particle_track(&self.id, &f.class, t));
                     }
                 }
+                let scores: Vec<f64> = match &frame.content {
+                    FrameContent::Boxes(b) => b.values().flatten().map(|d| d.score).collect(),
+                    FrameContent::Samples(s) => {
+                        s.values().flatten().flatten().map(|d| d.score).collect()
+                    }
+                    FrameContent::Occupancy(_) | FrameContent::Camera { .. } => Vec::new(),
+                };
+                score_misfit = score_fit.observe_scores(&settings.tracker.calibration, scores);
             }
             (Trackers::Occupancy { tracker, rng, size }, FrameContent::Occupancy(map)) => {
                 let (w, h) = (map.width(), map.height());
@@ -354,6 +382,7 @@ impl SessionTrackers {
         Ok(StepOutput {
             update,
             uncertainty,
+            score_misfit,
         })
     }
 }

@@ -239,6 +239,11 @@ pub struct SessionInfo {
     pub tracks: u64,
     /// Seconds since the last frame.
     pub idle_s: f64,
+    /// Set when (almost) every box the session has seen is below the level at which a box can
+    /// start a track: the calibration or threshold does not fit the detector's scores (with
+    /// the scores seen and the setting at fault). Also logged once, as a warning.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub score_misfit: Option<String>,
 }
 
 /// Every error body: `{"error": {"code": "...", "message": "..."}}`.
