@@ -32,7 +32,7 @@ fn schemathesis_finds_no_contract_failure() {
             "--workers",
             "1",
         ])
-        .args(["--generation-database", "none", "--request-timeout", "15"])
+        .args(["--generation-database", "none", "--request-timeout", "2"])
         .args(["--no-color", "--report-dir"])
         .arg(&report)
         .env("SCHEMATHESIS_HOOKS", "")

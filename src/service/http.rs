@@ -173,7 +173,8 @@ pub fn router(state: AppState) -> Router {
         Mode,
         ErrorBody,
         ErrorDetail,
-        FrameAccepted
+        FrameAccepted,
+        ExportFormat
     ))
 )]
 pub struct ApiDoc;
@@ -263,7 +264,13 @@ async fn create_session(
         };
         match content_type(&parts.headers).as_str() {
             "" | encoding::JSON => {
-                serde_json::from_slice(&bytes).map_err(|e| malformed(e.to_string()))?
+                // An object, as the schema says (serde would also take an array of the fields).
+                let value: serde_json::Value =
+                    serde_json::from_slice(&bytes).map_err(|e| malformed(e.to_string()))?;
+                if !value.is_object() {
+                    return Err(malformed("a session spec is a JSON object".into()));
+                }
+                serde_json::from_value(value).map_err(|e| malformed(e.to_string()))?
             }
             encoding::PROTOBUF | "application/x-protobuf" => {
                 let config = pb::SessionConfig::decode(bytes.as_ref())
@@ -503,7 +510,7 @@ async fn get_tracks(
 /// first; without, the latest update (if any).
 #[utoipa::path(get, path = "/v1/sessions/{id}/events", tag = "tracks",
     params(("id" = String, Path, description = "session id", pattern = "^[A-Za-z0-9_.-]*[A-Za-z0-9_-][A-Za-z0-9_.-]*$", max_length = 64),
-           ("Last-Event-ID" = Option<u64>, Header, description = "resume after this sequence number", minimum = 0, maximum = 9223372036854775807_i64)),
+           ("Last-Event-ID" = Option<i64>, Header, description = "resume after this sequence number", nullable = false, minimum = 0)),
     responses((status = 200, content_type = "text/event-stream", description = "track updates"),
               (status = 400, body = ErrorBody, description = "bad_header: Last-Event-ID is no sequence number"),
               (status = 404, body = ErrorBody)))]
@@ -674,7 +681,13 @@ async fn uncertainty_png(
 #[into_params(parameter_in = Query)]
 struct ExportQuery {
     /// `mot`: MOTChallenge text, frame = sequence number.
-    format: String,
+    format: ExportFormat,
+}
+
+#[derive(Clone, Copy, Debug, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "snake_case")]
+enum ExportFormat {
+    Mot,
 }
 
 /// The session's kept track updates as MOTChallenge text (`frame,id,x,y,w,h,existence,-1,-1,-1`
@@ -688,15 +701,9 @@ async fn export(
     Path(id): Path<String>,
     query: Result<Query<ExportQuery>, axum::extract::rejection::QueryRejection>,
 ) -> Result<Response, ApiError> {
-    let Query(q) =
-        query.map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, "bad_query", e.body_text()))?;
-    if q.format != "mot" {
-        return Err(ApiError::new(
-            StatusCode::BAD_REQUEST,
-            "bad_query",
-            format!("format must be \"mot\", got \"{}\"", q.format),
-        ));
-    }
+    let Query(ExportQuery {
+        format: ExportFormat::Mot,
+    }) = query.map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, "bad_query", e.body_text()))?;
     let s = session(&app.registry, &id)?;
     let history = s.rows();
     let text = tokio::task::spawn_blocking(move || {

@@ -146,7 +146,10 @@ pub fn decode_frame(bytes: &[u8], encoding: FrameEncoding) -> Result<Frame, Fram
     use prost::Message as _;
     match encoding {
         FrameEncoding::Json => {
-            serde_json::from_slice(bytes).map_err(|e| FrameError::Malformed(format!("JSON: {e}")))
+            let malformed = |e: serde_json::Error| FrameError::Malformed(format!("JSON: {e}"));
+            let value: serde_json::Value = serde_json::from_slice(bytes).map_err(malformed)?;
+            check_json_shape(&value, "frame")?;
+            serde_json::from_value(value).map_err(malformed)
         }
         FrameEncoding::Protobuf => Frame::try_from(
             pb::Frame::decode(bytes)
@@ -166,6 +169,43 @@ pub fn decode_frame(bytes: &[u8], encoding: FrameEncoding) -> Result<Frame, Fram
             }),
         }),
     }
+}
+
+/// Objects where the schema has objects: serde would also read a struct from an array of its
+/// fields (`"bbox": [1, 2, 3, 4]`), which the OpenAPI document does not allow. Arrays are the
+/// values of `detections` (of boxes), `samples` (of arrays of boxes), `covariance` and
+/// `probability` (of numbers), and nowhere else.
+fn check_json_shape(value: &serde_json::Value, path: &str) -> Result<(), FrameError> {
+    use serde_json::Value;
+    let not = |what: &str, at: &str| FrameError::Malformed(format!("JSON: {at} must be {what}"));
+    let Value::Object(fields) = value else {
+        return Err(not("an object", path));
+    };
+    for (key, v) in fields {
+        let at = format!("{path}.{key}");
+        match (key.as_str(), v) {
+            ("detections", Value::Array(boxes)) => {
+                for (i, b) in boxes.iter().enumerate() {
+                    check_json_shape(b, &format!("{at}[{i}]"))?;
+                }
+            }
+            ("samples", Value::Array(passes)) => {
+                for (p, pass) in passes.iter().enumerate() {
+                    let Value::Array(boxes) = pass else {
+                        return Err(not("an array of boxes", &format!("{at}[{p}]")));
+                    };
+                    for (i, b) in boxes.iter().enumerate() {
+                        check_json_shape(b, &format!("{at}[{p}][{i}]"))?;
+                    }
+                }
+            }
+            ("covariance" | "probability", Value::Array(_)) => {}
+            (_, Value::Array(_)) => return Err(not("no array", &at)),
+            (_, Value::Object(_)) => check_json_shape(v, &at)?,
+            _ => {}
+        }
+    }
+    Ok(())
 }
 
 /// A frame's validated content, ready for the trackers.
@@ -1057,6 +1097,10 @@ mod tests {
         assert_eq!((json.sequence, json.timestamp_ns), (None, Some(5)));
         let whole: Frame = serde_json::from_str(r#"{"detections": [], "sequence": 3.0}"#).unwrap();
         assert_eq!(whole.sequence, Some(3));
+        let decode = |text: &str| decode_frame(text.as_bytes(), FrameEncoding::Json);
+        assert!(decode(r#"{"detections": [{"bbox": [1, 2, 3, 4], "score": 1}]}"#).is_err());
+        assert!(decode(r#"[null, 1, 2]"#).is_err());
+        assert!(decode(r#"{"samples": [[{"bbox": {"center_x": 1, "center_y": 2, "size_x": 3, "size_y": 4}, "score": 1, "covariance": [1, 1, 1, 1]}]]}"#).is_ok());
         for bad in [
             r#"{"detections": [], "sequence": 3.5}"#,
             r#"{"detections": [], "sequence": -1}"#,
