@@ -98,7 +98,7 @@ fn a_missing_runtime_or_model_is_a_clear_error() {
     assert!(!out.status.success());
     let err = common::stderr(&out);
     assert!(
-        err.contains("setup_onnxruntime.sh") && err.contains("/nonexistent"),
+        err.contains("tracker setup") && err.contains("/nonexistent"),
         "{err}"
     );
     let dir = tempfile::tempdir().unwrap();

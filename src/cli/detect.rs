@@ -122,7 +122,7 @@ impl DetectOutcome {
 
 pub fn run(args: &DetectArgs) -> Result<DetectOutcome> {
     let dir = match args.model.as_str() {
-        "occupancy" => occupancy::models_dir().join("occupancy"),
+        "occupancy" => occupancy::models_dir()?.join("occupancy"),
         name => boxes::resolve(name),
     };
     if dir.join(boxes::BACKBONE_FILE).is_file() || boxes::NAMED.contains(&args.model.as_str()) {

@@ -11,6 +11,7 @@ pub mod replay;
 pub mod replay_boxes;
 pub mod replay_images;
 pub mod serve;
+pub mod setup;
 pub mod synth;
 
 use std::io::Write;
@@ -52,6 +53,9 @@ pub enum Command {
     Load(load::LoadArgs),
     /// Exit 0 when the service at --url answers 200 (for container health checks: no curl needed).
     Healthcheck(serve::HealthcheckArgs),
+    /// Install the ONNX Runtime library and the models into the per-user data directory, so the
+    /// binary works from any directory.
+    Setup(setup::SetupArgs),
     /// Generate test scenes with ground truth.
     Synth {
         #[command(subcommand)]
@@ -387,6 +391,7 @@ pub fn run(cli: Cli, stdout: &mut impl Write, stderr: &mut impl Write) -> Result
             emit(stdout, args.json, &report, report.table())
         }
         Command::Synth { command } => synth::run(&command, stdout),
+        Command::Setup(args) => setup::run(&args, stdout, stderr),
         Command::Serve(args) => serve::run(&args),
         Command::Healthcheck(args) => serve::healthcheck(&args, stdout),
         Command::Detect(args) => {

@@ -26,41 +26,44 @@ use std::sync::{Arc, Mutex};
 use ort::session::Session;
 use ort::value::{Tensor, TensorElementType, TensorRef};
 
+use super::assets;
 use super::image::{self, ImageTensor};
-use super::model::{check_contract, models_dir, open, run_error as run, ModelError};
+use super::model::{check_contract, open, run_error as run, ModelError};
 
 pub const BACKBONE_FILE: &str = "backbone.onnx";
 pub const HEAD_FILE: &str = "box_head.onnx";
 
 /// The detectors known by name: the shipped synthetic one and the COCO CenterNet that
-/// `scripts/setup_centernet.sh` converts.
+/// `tracker setup` (or, in a checkout, `scripts/setup_centernet.sh`) converts.
 pub const NAMED: [&str; 2] = ["synthetic", "centernet-coco"];
 
-/// The folder of a named detector, or `name` itself as a folder.
-pub fn resolve(name: &str) -> PathBuf {
+/// The folder of a named detector, found in [`assets`]' search order, or `name` itself as a
+/// folder.
+fn find(name: &str) -> Result<PathBuf, String> {
+    let places = assets::Places::from_process();
     match name {
-        "synthetic" => models_dir().join("detector"),
-        "centernet-coco" => std::env::var_os("TRACKER_CENTERNET_DIR")
-            .map(PathBuf::from)
-            .unwrap_or_else(|| {
-                Path::new(env!("CARGO_MANIFEST_DIR")).join(".models/centernet-coco")
-            }),
-        other => PathBuf::from(other),
+        "synthetic" => assets::shipped_models(&places)
+            .map(|dir| dir.join("detector"))
+            .map_err(|e| format!("detector synthetic: {e}")),
+        "centernet-coco" => assets::centernet_dir(&places).map_err(|e| e.to_string()),
+        other => Ok(PathBuf::from(other)),
     }
 }
 
-/// Whether a detector's two graphs are where [`resolve`] looks (a cheap check before loading).
+/// The folder of a named detector, or `name` itself as a folder. A named detector that is not
+/// found anywhere resolves to its name; [`installed`] says where it was looked for.
+pub fn resolve(name: &str) -> PathBuf {
+    find(name).unwrap_or_else(|_| PathBuf::from(name))
+}
+
+/// Whether a detector's two graphs are where [`resolve`] looks (a cheap check before loading);
+/// the error names the places looked in and `tracker setup`.
 pub fn installed(name: &str) -> Result<PathBuf, String> {
-    let dir = resolve(name);
+    let dir = find(name)?;
     for file in [BACKBONE_FILE, HEAD_FILE] {
         if !dir.join(file).is_file() {
-            let hint = if name == "centernet-coco" {
-                " (run scripts/setup_centernet.sh, or set TRACKER_CENTERNET_DIR to its output folder)"
-            } else {
-                ""
-            };
             return Err(format!(
-                "detector {name}: {} not found{hint}",
+                "detector {name}: {} not found",
                 dir.join(file).display()
             ));
         }

@@ -7,6 +7,7 @@ use ort::session::Session;
 use ort::value::{TensorElementType, ValueType};
 use thiserror::Error;
 
+use super::assets::{self, AssetError};
 use super::runtime::{self, RuntimeError};
 use crate::core::occupancy::map::MapError;
 
@@ -22,6 +23,8 @@ pub enum ModelError {
     Run(String),
     #[error(transparent)]
     Map(#[from] MapError),
+    #[error(transparent)]
+    Asset(#[from] AssetError),
 }
 
 impl ModelError {
@@ -126,7 +129,9 @@ pub(crate) fn open(path: &Path, intra_threads: usize) -> Result<Session, ModelEr
     };
     if !path.is_file() {
         return Err(fail(
-            "not found (the models ship in models/; set TRACKER_MODELS to their folder)".into(),
+            "not found (the shipped models are written by `tracker setup` or on first use; \
+             TRACKER_MODELS overrides their folder)"
+                .into(),
         ));
     }
     Session::builder(&env)
@@ -137,9 +142,9 @@ pub(crate) fn open(path: &Path, intra_threads: usize) -> Result<Session, ModelEr
         .map_err(|e| fail(e.to_string()))
 }
 
-/// The folder the shipped models live in: `$TRACKER_MODELS`, else `models/` of this checkout.
-pub fn models_dir() -> PathBuf {
-    std::env::var_os("TRACKER_MODELS")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("models"))
+/// The folder the shipped models live in: `$TRACKER_MODELS`, else the data directory's copy,
+/// else the checkout's `models/`, else the binary's own copy written into the data directory
+/// ([`assets::shipped_models`]).
+pub fn models_dir() -> Result<PathBuf, AssetError> {
+    assets::shipped_models(&assets::Places::from_process())
 }

@@ -107,7 +107,7 @@ impl OccupancyNet {
 
     /// The shipped network.
     pub fn shipped(intra_threads: usize) -> Result<Self, ModelError> {
-        Self::load(&models_dir().join("occupancy"), intra_threads)
+        Self::load(&models_dir()?.join("occupancy"), intra_threads)
     }
 
     /// Threads for a single stream: every core, up to 4.
