@@ -104,7 +104,7 @@ fn tried_list(tried: &[Candidate]) -> String {
         .map(|c| match (&c.source, &c.path) {
             (Source::Env(name), None) => format!("${name} (unset)"),
             (Source::DataDir, None) => "data directory (neither HOME nor XDG_DATA_HOME set)".into(),
-            (Source::Checkout, None) => return String::new(),
+            (Source::Checkout, None) => String::new(),
             (source, Some(path)) => format!("{} ({source})", path.display()),
         })
         .filter(|s| !s.is_empty())
@@ -506,9 +506,7 @@ mod tests {
                  {CHECKOUT_LIB} (checkout)); run `tracker setup`"
             )
         );
-        let mut nothing = Places::default();
-        nothing.checkout = None;
-        let e = locate("lib", &nothing.ort_candidates(), |_| true).unwrap_err();
+        let e = locate("lib", &Places::default().ort_candidates(), |_| true).unwrap_err();
         assert!(
             e.to_string()
                 .contains("data directory (neither HOME nor XDG_DATA_HOME set)"),
