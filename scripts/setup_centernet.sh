@@ -21,6 +21,10 @@
 #                                   (it must still match the integrity below)
 #   TRACKER_CENTERNET_BOX_DROPOUT   dropout p in front of the box branch (default 0.1)
 #
+# `tracker setup` runs this script and the converter (compiled into the binary) from a temporary
+# copy of this layout, with TRACKER_CENTERNET_DIR and TRACKER_MODELS_VENV in the data directory:
+# keep those variables, the layout and --force as they are.
+#
 # The last line of stdout is the output folder; progress goes to stderr. Re-running is cheap:
 # when both files exist and the stamp beside them matches the package, its integrity, the
 # dropout and the hashes of the converter and its requirements, nothing is downloaded.

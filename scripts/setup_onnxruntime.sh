@@ -4,6 +4,8 @@
 #   export ORT_DYLIB_PATH=$(scripts/setup_onnxruntime.sh | tail -n1)
 # Needs python3 with pip, and the package registry; nothing is installed system-wide, and no
 # Python is needed at run time (the wheel is only unzipped).
+# `tracker setup` runs this script (compiled into the binary) with TRACKER_ORT_DIR set to the
+# data directory: keep TRACKER_ORT_DIR and the last line of stdout as they are.
 set -euo pipefail
 
 version=1.31.1

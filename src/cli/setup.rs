@@ -96,7 +96,10 @@ pub fn run(args: &SetupArgs, stdout: &mut impl Write, stderr: &mut impl Write) -
     if nothing_done {
         writeln!(stdout, "nothing to do: everything was already in place")?;
     }
-    if args.data_dir.is_some() && Places::from_process().data_dir.as_ref() != Some(&data_dir) {
+    let default_dir = Places::from_process()
+        .data_dir
+        .map(|d| d.canonicalize().unwrap_or(d));
+    if args.data_dir.is_some() && default_dir.as_ref() != Some(&data_dir) {
         writeln!(
             stdout,
             "note: other commands look in this directory only with TRACKER_DATA_DIR={}",

@@ -279,7 +279,7 @@ pub fn centernet_dir(places: &Places) -> Result<PathBuf, LookupError> {
 pub enum AssetError {
     #[error(transparent)]
     Lookup(#[from] LookupError),
-    #[error("writing the shipped models to {}: {source}", path.display())]
+    #[error("writing the shipped models to {}: {source} (TRACKER_DATA_DIR moves the data directory; TRACKER_MODELS names a copy of models/)", path.display())]
     Write {
         path: PathBuf,
         #[source]
