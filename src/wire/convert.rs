@@ -172,9 +172,10 @@ pub fn decode_frame(bytes: &[u8], encoding: FrameEncoding) -> Result<Frame, Fram
 }
 
 /// Objects where the schema has objects: serde would also read a struct from an array of its
-/// fields (`"bbox": [1, 2, 3, 4]`), which the OpenAPI document does not allow. Arrays are the
-/// values of `detections` (of boxes), `samples` (of arrays of boxes), `covariance` and
-/// `probability` (of numbers), and nowhere else.
+/// fields (`"bbox": [1, 2, 3, 4]`), which the OpenAPI document does not allow. The frame, each
+/// box and each of `bbox`, `image`, `raw_image` and `occupancy` must be JSON objects;
+/// `detections` holds boxes, `samples` arrays of boxes. Other keys are left to serde (unknown
+/// top-level keys are ignored, as the schema allows; the inner structs refuse theirs).
 fn check_json_shape(value: &serde_json::Value, path: &str) -> Result<(), FrameError> {
     use serde_json::Value;
     let not = |what: &str, at: &str| FrameError::Malformed(format!("JSON: {at} must be {what}"));
@@ -199,9 +200,7 @@ fn check_json_shape(value: &serde_json::Value, path: &str) -> Result<(), FrameEr
                     }
                 }
             }
-            ("covariance" | "probability", Value::Array(_)) => {}
-            (_, Value::Array(_)) => return Err(not("no array", &at)),
-            (_, Value::Object(_)) => check_json_shape(v, &at)?,
+            ("bbox" | "image" | "raw_image" | "occupancy", v) => check_json_shape(v, &at)?,
             _ => {}
         }
     }
