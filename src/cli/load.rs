@@ -77,6 +77,10 @@ pub struct LoadReport {
     pub latency_ms_max: f64,
     /// Mean tracker compute per frame in the service, ms.
     pub compute_ms_mean: f64,
+    /// The service's own view: the processed frames' age from arrival to publication, p50 and
+    /// p99, as the upper bounds of their `tracker_frame_age_seconds` buckets, ms.
+    pub service_age_ms_p50: f64,
+    pub service_age_ms_p99: f64,
     /// The service's counters over the run (deltas).
     pub received: u64,
     pub processed: u64,
@@ -96,6 +100,7 @@ impl LoadReport {
              sent      {} frames ({:.0}/s)\n\
              updates   {} received ({:.0}/s)\n\
              latency   p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms (send → update received; tracker compute mean {:.3} ms)\n\
+             in service arrival → publication: p50 ≤ {} ms, p99 ≤ {} ms (age histogram buckets)\n\
              service   received {}, processed {}, dropped {}{} — sent = processed + dropped: {}\n",
             self.sessions,
             self.rate_per_session,
@@ -109,6 +114,8 @@ impl LoadReport {
             self.latency_ms_p99,
             self.latency_ms_max,
             self.compute_ms_mean,
+            self.service_age_ms_p50,
+            self.service_age_ms_p99,
             self.received,
             self.processed,
             self.dropped,
@@ -144,6 +151,35 @@ struct Scrape {
     queued: u64,
     step_sum_s: f64,
     step_count: u64,
+    /// `tracker_frame_age_seconds` buckets: (upper bound s, cumulative count).
+    age_buckets: Vec<(f64, u64)>,
+}
+
+impl Scrape {
+    /// The upper bound of the age-histogram bucket holding quantile `q` of the frames
+    /// processed between `before` and `self`, ms (`inf` beyond the last bound).
+    fn age_quantile_ms(&self, before: &Scrape, q: f64) -> f64 {
+        let delta: Vec<(f64, u64)> = self
+            .age_buckets
+            .iter()
+            .map(|&(le, n)| {
+                let was = before
+                    .age_buckets
+                    .iter()
+                    .find(|b| b.0 == le)
+                    .map_or(0, |b| b.1);
+                (le, n.saturating_sub(was))
+            })
+            .collect();
+        let Some(&(_, total)) = delta.last() else {
+            return f64::NAN;
+        };
+        let wanted = (q * total as f64).ceil() as u64;
+        delta
+            .iter()
+            .find(|&&(_, n)| n >= wanted)
+            .map_or(f64::NAN, |&(le, _)| le * 1e3)
+    }
 }
 
 async fn scrape(client: &reqwest::Client, http: &str) -> Result<Scrape> {
@@ -177,6 +213,18 @@ async fn scrape(client: &reqwest::Client, http: &str) -> Result<Scrape> {
             s.step_sum_s = v;
         } else if name == "tracker_frame_processing_seconds_count" {
             s.step_count = v as u64;
+        } else if let Some(labels) = name.strip_prefix("tracker_frame_age_seconds_bucket") {
+            let le = labels
+                .split("le=\"")
+                .nth(1)
+                .and_then(|r| r.split('"').next())
+                .unwrap_or("");
+            let le = if le == "+Inf" {
+                f64::INFINITY
+            } else {
+                le.parse().unwrap_or(f64::NAN)
+            };
+            s.age_buckets.push((le, v as u64));
         }
     }
     Ok(s)
@@ -461,6 +509,8 @@ async fn drive(args: &LoadArgs) -> Result<LoadReport> {
         } else {
             f64::NAN
         },
+        service_age_ms_p50: after.age_quantile_ms(&before, 0.5),
+        service_age_ms_p99: after.age_quantile_ms(&before, 0.99),
         received: after.received - before.received,
         processed,
         dropped,

@@ -28,9 +28,70 @@ impl Transport {
 }
 
 /// Upper bounds of the processing-time histogram, seconds.
-const BUCKETS_S: [f64; 12] = [
+const STEP_BUCKETS_S: [f64; 12] = [
     1e-5, 2.5e-5, 5e-5, 1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 1e-1,
 ];
+
+/// Upper bounds of the frame-age histogram (arrival to publication), seconds.
+const AGE_BUCKETS_S: [f64; 12] = [
+    1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 5e-2, 1e-1, 2.5e-1, 1.0,
+];
+
+/// The `# HELP` and `# TYPE` lines of a metric.
+fn block(text: &mut String, name: &str, kind: &str, help: &str) {
+    let _ = writeln!(text, "# HELP {name} {help}\n# TYPE {name} {kind}");
+}
+
+/// A Prometheus histogram of durations with fixed bounds.
+#[derive(Debug)]
+struct Histogram<const N: usize> {
+    buckets: [AtomicU64; N],
+    count: AtomicU64,
+    sum_ns: AtomicU64,
+}
+
+impl<const N: usize> Default for Histogram<N> {
+    fn default() -> Self {
+        Histogram {
+            buckets: std::array::from_fn(|_| AtomicU64::new(0)),
+            count: AtomicU64::new(0),
+            sum_ns: AtomicU64::new(0),
+        }
+    }
+}
+
+impl<const N: usize> Histogram<N> {
+    fn observe(&self, bounds: &[f64; N], took: Duration) {
+        let s = took.as_secs_f64();
+        for (bound, count) in bounds.iter().zip(&self.buckets) {
+            if s <= *bound {
+                count.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+        self.count.fetch_add(1, Ordering::Relaxed);
+        self.sum_ns.fetch_add(
+            u64::try_from(took.as_nanos()).unwrap_or(u64::MAX),
+            Ordering::Relaxed,
+        );
+    }
+
+    fn render(&self, text: &mut String, bounds: &[f64; N], name: &str, help: &str) {
+        block(text, name, "histogram", help);
+        for (bound, count) in bounds.iter().zip(&self.buckets) {
+            let _ = writeln!(
+                text,
+                "{name}_bucket{{le=\"{bound}\"}} {}",
+                count.load(Ordering::Relaxed)
+            );
+        }
+        let count = self.count.load(Ordering::Relaxed);
+        let _ = writeln!(
+            text,
+            "{name}_bucket{{le=\"+Inf\"}} {count}\n{name}_sum {}\n{name}_count {count}",
+            self.sum_ns.load(Ordering::Relaxed) as f64 / 1e9
+        );
+    }
+}
 
 #[derive(Debug, Default)]
 pub struct Metrics {
@@ -42,9 +103,8 @@ pub struct Metrics {
     publish_errors: AtomicU64,
     sessions_created: AtomicU64,
     sessions_closed: Mutex<BTreeMap<&'static str, u64>>,
-    step_buckets: [AtomicU64; BUCKETS_S.len()],
-    step_count: AtomicU64,
-    step_sum_ns: AtomicU64,
+    steps: Histogram<{ STEP_BUCKETS_S.len() }>,
+    ages: Histogram<{ AGE_BUCKETS_S.len() }>,
 }
 
 /// Figures of the moment that the counters do not hold.
@@ -69,15 +129,12 @@ impl Metrics {
         self.processed.fetch_add(1, Ordering::Relaxed);
         self.skipped_boxes
             .fetch_add(skipped_boxes as u64, Ordering::Relaxed);
-        let s = took.as_secs_f64();
-        for (bound, count) in BUCKETS_S.iter().zip(&self.step_buckets) {
-            if s <= *bound {
-                count.fetch_add(1, Ordering::Relaxed);
-            }
-        }
-        self.step_count.fetch_add(1, Ordering::Relaxed);
-        self.step_sum_ns
-            .fetch_add(took.as_nanos() as u64, Ordering::Relaxed);
+        self.steps.observe(&STEP_BUCKETS_S, took);
+    }
+
+    /// A processed frame's age when its update was published.
+    pub fn published_age(&self, age: Duration) {
+        self.ages.observe(&AGE_BUCKETS_S, age);
     }
 
     pub fn published(&self, channel: &'static str) {
@@ -131,9 +188,6 @@ impl Metrics {
     /// The Prometheus text exposition.
     pub fn render(&self, gauges: Gauges) -> String {
         let mut text = String::new();
-        let block = |text: &mut String, name: &str, kind: &str, help: &str| {
-            let _ = writeln!(text, "# HELP {name} {help}\n# TYPE {name} {kind}");
-        };
         block(
             &mut text,
             "tracker_frames_received_total",
@@ -250,26 +304,17 @@ impl Metrics {
                 "tracker_sessions_closed_total{{reason=\"{reason}\"}} {n}"
             );
         }
-        block(
+        self.steps.render(
             &mut text,
+            &STEP_BUCKETS_S,
             "tracker_frame_processing_seconds",
-            "histogram",
             "Tracker time per frame.",
         );
-        for (bound, count) in BUCKETS_S.iter().zip(&self.step_buckets) {
-            let _ = writeln!(
-                text,
-                "tracker_frame_processing_seconds_bucket{{le=\"{bound}\"}} {}",
-                count.load(Ordering::Relaxed)
-            );
-        }
-        let count = self.step_count.load(Ordering::Relaxed);
-        let _ = writeln!(
-            text,
-            "tracker_frame_processing_seconds_bucket{{le=\"+Inf\"}} {count}\n\
-             tracker_frame_processing_seconds_sum {}\n\
-             tracker_frame_processing_seconds_count {count}",
-            self.step_sum_ns.load(Ordering::Relaxed) as f64 / 1e9
+        self.ages.render(
+            &mut text,
+            &AGE_BUCKETS_S,
+            "tracker_frame_age_seconds",
+            "Time from a processed frame's arrival to the publication of its update (queue wait, decoding, detector, tracker, publication).",
         );
         block(
             &mut text,

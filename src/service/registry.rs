@@ -701,6 +701,32 @@ struct RunQueue {
     stopped: bool,
 }
 
+/// The nice value of worker threads: below the threads that take frames in and publish
+/// updates (HTTP, Zenoh, the runtime), so that when the workers have more than the CPU can do,
+/// intake still runs at once and the queues shed the excess instead of the transports
+/// buffering it (Linux's scheduler gives a thread at nice 10 about a tenth of the weight of
+/// one at 0).
+const WORKER_NICE: i32 = 10;
+
+/// Lowers the calling thread's scheduling priority to [`WORKER_NICE`] (Linux: nice values are
+/// per thread). Elsewhere, or if refused, the thread keeps its priority.
+fn yield_to_intake() {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: gettid and setpriority take plain integers and touch no memory of ours.
+        let done = unsafe {
+            let tid = libc::gettid();
+            libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, WORKER_NICE)
+        };
+        if done != 0 {
+            tracing::debug!(
+                "worker thread keeps its priority: {}",
+                std::io::Error::last_os_error()
+            );
+        }
+    }
+}
+
 impl Workers {
     fn start(threads: usize, metrics: Arc<Metrics>, limits: FrameLimits) -> Arc<Self> {
         let workers = Arc::new(Workers {
@@ -714,7 +740,10 @@ impl Workers {
             let w = workers.clone();
             std::thread::Builder::new()
                 .name(format!("tracker-worker-{i}"))
-                .spawn(move || w.run())
+                .spawn(move || {
+                    yield_to_intake();
+                    w.run()
+                })
                 .expect("spawning a worker thread");
         }
         workers
@@ -961,6 +990,7 @@ fn step_and_publish(session: &Session, metrics: &Metrics, detectors: &Detectors,
             }
             // No receiver is fine: nobody is streaming this session.
             let _ = session.updates.send(published.clone());
+            metrics.published_age(received_at.elapsed());
             Ok(published)
         }
         Err((message, code)) => {
