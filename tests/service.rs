@@ -94,11 +94,17 @@ async fn http_sessions_frames_and_a_table_of_bad_inputs() {
     assert_eq!(status, 201, "{info}");
     assert_eq!(info["mode"], "particle");
     // Sessions draw from seed ^ fnv1a(id) (as replay does per sequence): this twin draws as "cam".
-    let twin_seed = 7 ^ tracker::core::rng::fnv1a("cam") ^ tracker::core::rng::fnv1a("twin");
+    // API seeds are int64 (below 2^63), so the twin's name is one whose hash shares cam's top bit.
+    let fnv = tracker::core::rng::fnv1a;
+    let twin = (0..)
+        .map(|k| format!("twin{k}"))
+        .find(|t| (fnv("cam") ^ fnv(t)) >> 63 == 0)
+        .unwrap();
+    let twin_seed = 7 ^ fnv("cam") ^ fnv(&twin);
     let (status, _) = post_json(
         &c,
         &url(&s, "/v1/sessions"),
-        &json!({"id": "twin", "seed": twin_seed}),
+        &json!({"id": twin, "seed": twin_seed}),
     )
     .await;
     assert_eq!(status, 201);
@@ -108,9 +114,9 @@ async fn http_sessions_frames_and_a_table_of_bad_inputs() {
         (409, Some("session_exists"))
     );
     let frames = url(&s, "/v1/sessions/cam/frames?wait=true");
-    let twin = url(&s, "/v1/sessions/twin/frames?wait=true");
+    let twin_frames = url(&s, &format!("/v1/sessions/{twin}/frames?wait=true"));
     for k in 1..=3 {
-        for u in [&frames, &twin] {
+        for u in [&frames, &twin_frames] {
             let (status, body) = post_json(&c, u, &boxes_frame(k, 100.0 + 4.0 * k as f64)).await;
             assert_eq!(status, 200, "{body}");
         }
@@ -190,7 +196,7 @@ async fn http_sessions_frames_and_a_table_of_bad_inputs() {
 
     // The session goes on exactly as its twin, which never saw the bad inputs.
     let (_, a) = post_json(&c, &frames, &boxes_frame(10, 140.0)).await;
-    let (_, b) = post_json(&c, &twin, &boxes_frame(10, 140.0)).await;
+    let (_, b) = post_json(&c, &twin_frames, &boxes_frame(10, 140.0)).await;
     let strip = |v: &Value| {
         let mut tracks = v["tracks"].clone();
         for t in tracks.as_array_mut().unwrap() {

@@ -570,15 +570,7 @@ impl Registry {
         } else {
             (None, None)
         };
-        let mut q = lock(&session.queue);
-        if session.closed.load(Ordering::SeqCst) {
-            return Err(ServiceError::UnknownSession(id.to_string()));
-        }
-        if q.pending.len() >= self.settings.sessions.queue_frames
-            && self.settings.sessions.queue_policy == QueuePolicy::Reject
-        {
-            return Err(ServiceError::QueueFull(self.settings.sessions.queue_frames));
-        }
+        let mut q = self.queue_with_room(&session)?;
         let input = q.place(checked, unix_now_ns())?;
         let sequence = input.sequence;
         let queued = self.enqueue(
@@ -620,15 +612,7 @@ impl Registry {
                 .submit(id, frame, Transport::Zenoh, received_at, false)
                 .map(|_| ());
         };
-        let mut q = lock(&session.queue);
-        if session.closed.load(Ordering::SeqCst) {
-            return Err(ServiceError::UnknownSession(id.to_string()));
-        }
-        if q.pending.len() >= self.settings.sessions.queue_frames
-            && self.settings.sessions.queue_policy == QueuePolicy::Reject
-        {
-            return Err(ServiceError::QueueFull(self.settings.sessions.queue_frames));
-        }
+        let mut q = self.queue_with_room(&session)?;
         self.enqueue(
             &session,
             &mut q,
@@ -640,6 +624,24 @@ impl Registry {
             },
         );
         Ok(())
+    }
+
+    /// The session's queue, locked, if it takes one more frame: the session is open and, under
+    /// the `reject` policy, its queue is not full.
+    fn queue_with_room<'a>(
+        &self,
+        session: &'a Session,
+    ) -> Result<MutexGuard<'a, Queue>, ServiceError> {
+        let q = lock(&session.queue);
+        if session.closed.load(Ordering::SeqCst) {
+            return Err(ServiceError::UnknownSession(session.id.clone()));
+        }
+        let capacity = self.settings.sessions.queue_frames;
+        if q.pending.len() >= capacity && self.settings.sessions.queue_policy == QueuePolicy::Reject
+        {
+            return Err(ServiceError::QueueFull(capacity));
+        }
+        Ok(q)
     }
 
     /// Puts a frame at the end of the session's queue (a full queue under `latest_wins` drops
