@@ -316,24 +316,23 @@ async fn drive(args: &LoadArgs) -> Result<LoadReport> {
     let prefix = format!("tracker/@v1/{}/sessions", args.platform);
     let sent_at: Arc<Mutex<HashMap<(usize, u64), Instant>>> = Arc::default();
     let latencies: Arc<Mutex<Vec<f64>>> = Arc::default();
-    let updates = session
-        .declare_subscriber(format!("{prefix}/*/out/tracks"))
-        .await
-        .map_err(z)?;
-    let collector = {
+    // Updates are timed in Zenoh's own thread as they arrive (a callback, not a channel that
+    // this process's runtime drains later), so the client's own load adds as little as it can.
+    let updates = {
         let (sent_at, latencies) = (sent_at.clone(), latencies.clone());
-        tokio::spawn(async move {
-            while let Ok(sample) = updates.recv_async().await {
+        session
+            .declare_subscriber(format!("{prefix}/*/out/tracks"))
+            .callback(move |sample| {
                 let now = Instant::now();
                 let Ok(u) = pb::TrackUpdate::decode(sample.payload().to_bytes().as_ref()) else {
-                    continue;
+                    return;
                 };
                 let Some(index) = u
                     .session
                     .strip_prefix("load_")
                     .and_then(|i| i.parse::<usize>().ok())
                 else {
-                    continue;
+                    return;
                 };
                 let sent = sent_at
                     .lock()
@@ -345,8 +344,9 @@ async fn drive(args: &LoadArgs) -> Result<LoadReport> {
                         .unwrap_or_else(|e| e.into_inner())
                         .push(now.duration_since(sent).as_secs_f64() * 1e3);
                 }
-            }
-        })
+            })
+            .await
+            .map_err(z)?
     };
     // Declarations propagate before the first frame.
     tokio::time::sleep(Duration::from_millis(500)).await;
@@ -479,7 +479,7 @@ async fn drive(args: &LoadArgs) -> Result<LoadReport> {
     }
     tokio::time::sleep(Duration::from_millis(200)).await;
     let rss_end = pid.and_then(rss_mib);
-    collector.abort();
+    drop(updates);
     let mut lat = latencies.lock().unwrap_or_else(|e| e.into_inner()).clone();
     lat.sort_by(f64::total_cmp);
     let mut dropped_by_reason: Vec<(String, u64)> = after
