@@ -8,7 +8,7 @@
 //! service's `/metrics`). With `--spawn` the command starts `tracker serve` as a child process
 //! on the given ports and samples its resident memory.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -314,7 +314,11 @@ async fn drive(args: &LoadArgs) -> Result<LoadReport> {
     }
 
     let prefix = format!("tracker/@v1/{}/sessions", args.platform);
-    let sent_at: Arc<Mutex<HashMap<(usize, u64), Instant>>> = Arc::default();
+    // Send times by session, then sequence number. An update for frame k retires every earlier
+    // frame of its session too (those were shed, or their updates already came), so the book
+    // stays small however many frames the service drops.
+    let sent_at: Arc<Mutex<Vec<BTreeMap<u64, Instant>>>> =
+        Arc::new(Mutex::new(vec![BTreeMap::new(); args.sessions]));
     let latencies: Arc<Mutex<Vec<f64>>> = Arc::default();
     // Updates are timed in Zenoh's own thread as they arrive (a callback, not a channel that
     // this process's runtime drains later), so the client's own load adds as little as it can.
@@ -334,10 +338,15 @@ async fn drive(args: &LoadArgs) -> Result<LoadReport> {
                 else {
                     return;
                 };
-                let sent = sent_at
-                    .lock()
-                    .unwrap_or_else(|e| e.into_inner())
-                    .remove(&(index, u.sequence));
+                let sent = {
+                    let mut books = sent_at.lock().unwrap_or_else(|e| e.into_inner());
+                    let Some(book) = books.get_mut(index) else {
+                        return;
+                    };
+                    let sent = book.remove(&u.sequence);
+                    *book = book.split_off(&u.sequence);
+                    sent
+                };
                 if let Some(sent) = sent {
                     latencies
                         .lock()
@@ -419,10 +428,7 @@ async fn drive(args: &LoadArgs) -> Result<LoadReport> {
                     )),
                 };
                 let bytes = message.encode_to_vec();
-                sent_at
-                    .lock()
-                    .unwrap_or_else(|e| e.into_inner())
-                    .insert((index, k), Instant::now());
+                sent_at.lock().unwrap_or_else(|e| e.into_inner())[index].insert(k, Instant::now());
                 let ok = match transport {
                     LoadTransport::Zenoh => publisher.put(bytes).await.is_ok(),
                     LoadTransport::Http => client

@@ -388,7 +388,7 @@ fn resolve(
         occupancy,
         max_sessions: positive("sessions.max_sessions", s.max_sessions.unwrap_or(256))?,
         idle_timeout_s,
-        queue_frames: positive("sessions.queue_frames", s.queue_frames.unwrap_or(8))?,
+        queue_frames: positive("sessions.queue_frames", s.queue_frames.unwrap_or(4))?,
         queue_policy: s.queue_policy.unwrap_or(QueuePolicy::LatestWins),
         history_frames: positive("sessions.history_frames", s.history_frames.unwrap_or(2_000))?,
         workers: match s.workers.unwrap_or(0) {
