@@ -62,7 +62,7 @@ fn every_route_answers(s: &Served, session: &str) {
 }
 
 /// Sends samples over Zenoh with the Zenoh project's own Python binding: four that cannot be
-/// taken and two good frames without numbers.
+/// taken, two good frames without numbers, and a bare PNG map for the occupancy session.
 fn zenoh_samples(s: &Served, python: &std::path::Path) {
     let script = r#"
 import json, sys, time, zenoh
@@ -85,11 +85,15 @@ session.put(key.format("a"), b"1,2,3", encoding=zenoh.Encoding.TEXT_CSV)
 session.put(key.format("a"), json.dumps({"detections": [{"bbox": {"center_x": 1, "center_y": 1, "size_x": -5, "size_y": 1}, "score": 1}]}), encoding=zenoh.Encoding.APPLICATION_JSON)
 session.put(key.format("z"), good, encoding=zenoh.Encoding.APPLICATION_JSON)
 session.put(key.format("z"), good, encoding=zenoh.Encoding.APPLICATION_JSON)
+session.put(key.format("map"), open(sys.argv[2], "rb").read(), encoding=zenoh.Encoding.IMAGE_PNG)
 time.sleep(0.5)
 session.close()
 "#;
+    let png = s.dir.path().join("map.png");
+    std::fs::write(&png, map_png(28)).unwrap();
     let out = Command::new(python)
         .args(["-c", script, &format!("tcp/127.0.0.1:{}", s.zenoh)])
+        .arg(&png)
         .output()
         .expect("the clients' python runs");
     assert!(
@@ -255,6 +259,15 @@ fn a_served_binary_stays_up(
                 let (_, body) = s.curl(&["/v1/sessions/z"]);
                 serde_json::from_str::<Value>(&body)
                     .is_ok_and(|v| v["last_sequence"] == 2 && v["frames_processed"] == 2)
+            },
+        );
+        eventually(
+            Duration::from_secs(10),
+            "a bare PNG over Zenoh, numbered",
+            || {
+                let (_, body) = s.curl(&["/v1/sessions/map"]);
+                serde_json::from_str::<Value>(&body)
+                    .is_ok_and(|v| v["last_sequence"] == 3 && v["frames_processed"] == 3)
             },
         );
         // Session a kept its state through the bad samples.
