@@ -32,7 +32,8 @@ pub enum Calibration {
     },
 }
 
-fn sigmoid(x: f64) -> f64 {
+/// The logistic function, without overflow at either end.
+pub fn sigmoid(x: f64) -> f64 {
     if x >= 0.0 {
         1.0 / (1.0 + (-x).exp())
     } else {

@@ -9,7 +9,7 @@
 
 use std::fmt;
 
-use super::calibration::Calibration;
+use super::calibration::{sigmoid, Calibration};
 use super::particle::tracker::{ParticleConfig, SetMode};
 
 /// Fewer boxes than this say nothing about a detector's scores.
@@ -47,15 +47,6 @@ pub struct StartLevel {
     pub gate: StartGate,
     /// The key's value as configured (the threshold, or `report_min_score` in log-odds).
     pub setting: f64,
-}
-
-fn sigmoid(x: f64) -> f64 {
-    if x >= 0.0 {
-        1.0 / (1.0 + (-x).exp())
-    } else {
-        let e = x.exp();
-        e / (1.0 + e)
-    }
 }
 
 /// The start level `config` sets, or `None` when no setting bars a box for certain (stochastic
