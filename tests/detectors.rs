@@ -3,6 +3,8 @@
 //! on a model that breaks it, and the COCO CenterNet that `scripts/setup_centernet.sh` converts,
 //! on real KITTI frames.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use serde_json::Value;
@@ -258,15 +260,18 @@ fn detect_prints_boxes_covariances_samples_and_an_overlay() {
     assert_eq!((drawn.width(), drawn.height()), (320, 240));
 }
 
-fn kitti_frame(seq: &str, frame: &str) -> PathBuf {
-    root()
-        .join("../shared/data/kitti/images/training")
+fn kitti_frame(data: &Path, seq: &str, frame: &str) -> PathBuf {
+    data.join("kitti/images/training")
         .join(seq)
         .join(format!("{frame}.png"))
 }
 
 #[test]
 fn centernet_coco_finds_cars_and_people_in_kitti_frames() {
+    let Some(data) = common::shared_data("centernet_coco_finds_cars_and_people_in_kitti_frames")
+    else {
+        return;
+    };
     let dir = boxes::installed("centernet-coco").unwrap_or_else(|e| {
         panic!("{e}: scripts/test.sh runs scripts/setup_centernet.sh before the tests")
     });
@@ -288,7 +293,11 @@ fn centernet_coco_finds_cars_and_people_in_kitti_frames() {
     };
     // 0001/000010: two parked cars close by (left at x ≈ 170–350, right at x ≈ 780–1010)
     // and a row of distant ones.
-    let found = detect(&mut head, &rgb(&kitti_frame("0001", "000010")), &options);
+    let found = detect(
+        &mut head,
+        &rgb(&kitti_frame(&data, "0001", "000010")),
+        &options,
+    );
     assert_eq!((found.width, found.height), (1242, 375));
     assert!(count(&found, "car") >= 6, "{:?}", found.detections);
     for (x1, x2) in [(167.0, 351.0), (779.0, 1011.0)] {
@@ -306,7 +315,7 @@ fn centernet_coco_finds_cars_and_people_in_kitti_frames() {
         .iter()
         .map(|f| {
             count(
-                &detect(&mut head, &rgb(&kitti_frame("0016", f)), &options),
+                &detect(&mut head, &rgb(&kitti_frame(&data, "0016", f)), &options),
                 "person",
             )
         })
