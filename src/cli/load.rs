@@ -201,11 +201,7 @@ async fn scrape(client: &reqwest::Client, http: &str) -> Result<Scrape> {
         } else if name == "tracker_frames_processed_total" {
             s.processed = v as u64;
         } else if let Some(labels) = name.strip_prefix("tracker_frames_dropped_total") {
-            let reason = labels
-                .split("reason=\"")
-                .nth(1)
-                .and_then(|r| r.split('"').next())
-                .unwrap_or("?");
+            let reason = label(labels, "reason").unwrap_or("?");
             *s.dropped.entry(reason.to_string()).or_default() += v as u64;
         } else if name == "tracker_queued_frames" {
             s.queued = v as u64;
@@ -214,11 +210,7 @@ async fn scrape(client: &reqwest::Client, http: &str) -> Result<Scrape> {
         } else if name == "tracker_frame_processing_seconds_count" {
             s.step_count = v as u64;
         } else if let Some(labels) = name.strip_prefix("tracker_frame_age_seconds_bucket") {
-            let le = labels
-                .split("le=\"")
-                .nth(1)
-                .and_then(|r| r.split('"').next())
-                .unwrap_or("");
+            let le = label(labels, "le").unwrap_or("");
             let le = if le == "+Inf" {
                 f64::INFINITY
             } else {
@@ -228,6 +220,14 @@ async fn scrape(client: &reqwest::Client, http: &str) -> Result<Scrape> {
         }
     }
     Ok(s)
+}
+
+/// The value of label `name` in a Prometheus label set (`{a="x",name="y"}`).
+fn label<'a>(labels: &'a str, name: &str) -> Option<&'a str> {
+    labels
+        .split(&format!("{name}=\""))
+        .nth(1)
+        .and_then(|r| r.split('"').next())
 }
 
 fn rss_mib(pid: u32) -> Option<f64> {

@@ -15,7 +15,6 @@ use serde::Serialize;
 use thiserror::Error;
 
 use super::replay::{figures, progress_bar, write_tracks, ReplayReport};
-use crate::core::calibration::Calibration;
 use crate::core::geometry::BoxCxcywh;
 use crate::core::particle::tracker::{Detection, Frame, IdSource, InputError, ParticleTracker};
 use crate::core::rng::{sequence_seed, Rng};
@@ -94,16 +93,6 @@ pub struct ScoreMisfitReport {
     pub message: String,
 }
 
-fn calibration_name(settings: &ParticleSettings) -> String {
-    match (&settings.calibration_file, &settings.tracker.calibration) {
-        (Some(file), _) => file.display().to_string(),
-        (None, Calibration::Identity) => "identity".into(),
-        (None, Calibration::Sigmoid) => "sigmoid".into(),
-        (None, Calibration::Logistic { .. }) => "logistic".into(),
-        (None, Calibration::Isotonic { .. }) => "isotonic".into(),
-    }
-}
-
 fn misfit_report(
     sequence: &str,
     misfit: &ScoreMisfit,
@@ -114,7 +103,7 @@ fn misfit_report(
     let t = &misfit.tally;
     let level = &misfit.level;
     let section = variant.section();
-    let calibration = calibration_name(settings);
+    let calibration = settings.calibration_name();
     let origin = match config {
         Some(path) => path.display().to_string(),
         None => "the built-in defaults".into(),

@@ -195,6 +195,20 @@ pub struct ParticleSettings {
     pub calibration_file: Option<PathBuf>,
 }
 
+impl ParticleSettings {
+    /// The calibration as a message names it: its `tracker calibrate` file, or the built-in
+    /// map (`identity`, `sigmoid`, `logistic`, `isotonic`).
+    pub fn calibration_name(&self) -> String {
+        match (&self.calibration_file, &self.tracker.calibration) {
+            (Some(file), _) => file.display().to_string(),
+            (None, Calibration::Identity) => "identity".into(),
+            (None, Calibration::Sigmoid) => "sigmoid".into(),
+            (None, Calibration::Logistic { .. }) => "logistic".into(),
+            (None, Calibration::Isotonic { .. }) => "isotonic".into(),
+        }
+    }
+}
+
 /// KITTI's camera: 10 Hz, 1242 × 375.
 pub const DEFAULT_FRAME_INTERVAL_S: f64 = 0.1;
 pub const DEFAULT_IMAGE_WIDTH_PX: f64 = 1242.0;

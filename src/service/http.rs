@@ -250,9 +250,7 @@ async fn create_session(
 ) -> Result<Response, ApiError> {
     let (parts, body) = request.into_parts();
     let bytes = read_body(body, CONTROL_BODY_BYTES).await?;
-    let spec: SessionSpec = if bytes.iter().all(u8::is_ascii_whitespace)
-        || bytes.trim_ascii() == b"null"
-    {
+    let spec: SessionSpec = if bytes.iter().all(u8::is_ascii_whitespace) {
         SessionSpec::default()
     } else {
         let malformed = |e: String| {
@@ -264,13 +262,15 @@ async fn create_session(
         };
         match content_type(&parts.headers).as_str() {
             "" | encoding::JSON => {
-                // An object, as the schema says (serde would also take an array of the fields).
-                let value: serde_json::Value =
-                    serde_json::from_slice(&bytes).map_err(|e| malformed(e.to_string()))?;
-                if !value.is_object() {
-                    return Err(malformed("a session spec is a JSON object".into()));
+                // An object or null, as the schema says (serde would also take an array of the
+                // fields); null, like an empty body, means every default.
+                match serde_json::from_slice(&bytes).map_err(|e| malformed(e.to_string()))? {
+                    serde_json::Value::Null => SessionSpec::default(),
+                    value @ serde_json::Value::Object(_) => {
+                        serde_json::from_value(value).map_err(|e| malformed(e.to_string()))?
+                    }
+                    _ => return Err(malformed("a session spec is a JSON object".into())),
                 }
-                serde_json::from_value(value).map_err(|e| malformed(e.to_string()))?
             }
             encoding::PROTOBUF | "application/x-protobuf" => {
                 let config = pb::SessionConfig::decode(bytes.as_ref())
@@ -299,28 +299,43 @@ async fn create_session(
 
 /// One session.
 #[utoipa::path(get, path = "/v1/sessions/{id}", tag = "sessions",
-    params(("id" = String, Path, description = "session id", pattern = "^[A-Za-z0-9_.-]*[A-Za-z0-9_-][A-Za-z0-9_.-]*$", max_length = 64)),
+    params(SessionId),
     responses((status = 200, body = SessionInfo), (status = 404, body = ErrorBody)))]
 async fn get_session(
     State(app): State<AppState>,
-    Path(id): Path<String>,
+    Path(SessionId { id }): Path<SessionId>,
 ) -> Result<Json<SessionInfo>, ApiError> {
     Ok(Json(session(&app.registry, &id)?.info()))
 }
 
 /// Close a session (its queued frames are dropped).
 #[utoipa::path(delete, path = "/v1/sessions/{id}", tag = "sessions",
-    params(("id" = String, Path, description = "session id", pattern = "^[A-Za-z0-9_.-]*[A-Za-z0-9_-][A-Za-z0-9_.-]*$", max_length = 64)),
+    params(SessionId),
     responses((status = 204), (status = 404, body = ErrorBody)))]
 async fn delete_session(
     State(app): State<AppState>,
-    Path(id): Path<String>,
+    Path(SessionId { id }): Path<SessionId>,
 ) -> Result<StatusCode, ApiError> {
     app.registry
         .remove(&id, "deleted")
         .ok_or_else(|| ApiError::from(ServiceError::UnknownSession(id.clone())))?;
     tracing::info!(session = %id, "session deleted");
     Ok(StatusCode::NO_CONTENT)
+}
+
+/// The session a route names: the schema's pattern is what [`valid_name`] accepts (ids that
+/// break it name no session: 404, or 400 `invalid_session_id` where a frame would create one).
+///
+/// [`valid_name`]: super::config::valid_name
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Path)]
+struct SessionId {
+    /// session id
+    #[param(
+        pattern = "^[A-Za-z0-9_.-]*[A-Za-z0-9_-][A-Za-z0-9_.-]*$",
+        max_length = 64
+    )]
+    id: String,
 }
 
 #[derive(Debug, Default, Deserialize, utoipa::IntoParams)]
@@ -345,7 +360,7 @@ struct FrameQuery {
 /// arrival order (one after the session's last accepted frame); one without a timestamp gets
 /// its arrival time (ns since the Unix epoch, kept increasing).
 #[utoipa::path(post, path = "/v1/sessions/{id}/frames", tag = "frames",
-    params(("id" = String, Path, description = "session id", pattern = "^[A-Za-z0-9_.-]*[A-Za-z0-9_-][A-Za-z0-9_.-]*$", max_length = 64), FrameQuery),
+    params(SessionId, FrameQuery),
     request_body(content = Frame, description = "JSON, protobuf or a bare image"),
     responses(
         (status = 200, body = TrackUpdate, description = "processed (with wait=true)"),
@@ -361,7 +376,7 @@ struct FrameQuery {
     ))]
 async fn post_frame(
     State(app): State<AppState>,
-    Path(id): Path<String>,
+    Path(SessionId { id }): Path<SessionId>,
     query: Result<Query<FrameQuery>, axum::extract::rejection::QueryRejection>,
     request: Request,
 ) -> Result<Response, ApiError> {
@@ -468,11 +483,11 @@ struct TracksQuery {
 
 /// The session's latest track update (sequence 0 and no tracks before the first frame).
 #[utoipa::path(get, path = "/v1/sessions/{id}/tracks", tag = "tracks",
-    params(("id" = String, Path, description = "session id", pattern = "^[A-Za-z0-9_.-]*[A-Za-z0-9_-][A-Za-z0-9_.-]*$", max_length = 64), TracksQuery),
+    params(SessionId, TracksQuery),
     responses((status = 200, body = TrackUpdate), (status = 404, body = ErrorBody)))]
 async fn get_tracks(
     State(app): State<AppState>,
-    Path(id): Path<String>,
+    Path(SessionId { id }): Path<SessionId>,
     Query(q): Query<TracksQuery>,
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
@@ -509,14 +524,14 @@ async fn get_tracks(
 /// number, data = the TrackUpdate JSON). With `Last-Event-ID` the kept updates after it come
 /// first; without, the latest update (if any).
 #[utoipa::path(get, path = "/v1/sessions/{id}/events", tag = "tracks",
-    params(("id" = String, Path, description = "session id", pattern = "^[A-Za-z0-9_.-]*[A-Za-z0-9_-][A-Za-z0-9_.-]*$", max_length = 64),
+    params(SessionId,
            ("Last-Event-ID" = Option<i64>, Header, description = "resume after this sequence number", nullable = false, minimum = 0)),
     responses((status = 200, content_type = "text/event-stream", description = "track updates"),
               (status = 400, body = ErrorBody, description = "bad_header: Last-Event-ID is no sequence number"),
               (status = 404, body = ErrorBody)))]
 async fn events(
     State(app): State<AppState>,
-    Path(id): Path<String>,
+    Path(SessionId { id }): Path<SessionId>,
     headers: HeaderMap,
 ) -> Result<Sse<impl Stream<Item = Result<Event, Infallible>>>, ApiError> {
     let s = session(&app.registry, &id)?;
@@ -591,13 +606,13 @@ async fn events(
 /// WebSocket of binary `tracker.v1.StreamMessage`s: every track update, and for occupancy
 /// sessions every uncertainty map (raw 8-bit pixels).
 #[utoipa::path(get, path = "/v1/sessions/{id}/stream", tag = "tracks",
-    params(("id" = String, Path, description = "session id", pattern = "^[A-Za-z0-9_.-]*[A-Za-z0-9_-][A-Za-z0-9_.-]*$", max_length = 64)),
+    params(SessionId),
     responses((status = 101, description = "WebSocket of protobuf StreamMessage"),
               (status = 404, body = ErrorBody),
               (status = 426, body = ErrorBody, description = "upgrade_required: not a WebSocket handshake")))]
 async fn stream_ws(
     State(app): State<AppState>,
-    Path(id): Path<String>,
+    Path(SessionId { id }): Path<SessionId>,
     upgrade: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
 ) -> Result<Response, ApiError> {
     let s = session(&app.registry, &id)?;
@@ -652,13 +667,13 @@ async fn ws_loop(
 
 /// The latest uncertainty map of an occupancy session, 8-bit grayscale PNG.
 #[utoipa::path(get, path = "/v1/sessions/{id}/uncertainty.png", tag = "tracks",
-    params(("id" = String, Path, description = "session id", pattern = "^[A-Za-z0-9_.-]*[A-Za-z0-9_-][A-Za-z0-9_.-]*$", max_length = 64)),
+    params(SessionId),
     responses((status = 200, content_type = "image/png", description = "0 = certain, 255 = u of 1"),
               (status = 204, description = "no map yet: a particle session, or an occupancy session before its first frame"),
               (status = 404, body = ErrorBody, description = "unknown_session")))]
 async fn uncertainty_png(
     State(app): State<AppState>,
-    Path(id): Path<String>,
+    Path(SessionId { id }): Path<SessionId>,
 ) -> Result<Response, ApiError> {
     let s = session(&app.registry, &id)?;
     let Some(map) = s.latest().and_then(|p| p.uncertainty.clone()) else {
@@ -693,12 +708,12 @@ enum ExportFormat {
 /// The session's kept track updates as MOTChallenge text (`frame,id,x,y,w,h,existence,-1,-1,-1`
 /// with frame = sequence number), what `tracker replay` writes for the same frames.
 #[utoipa::path(get, path = "/v1/sessions/{id}/export", tag = "tracks",
-    params(("id" = String, Path, description = "session id", pattern = "^[A-Za-z0-9_.-]*[A-Za-z0-9_-][A-Za-z0-9_.-]*$", max_length = 64), ExportQuery),
+    params(SessionId, ExportQuery),
     responses((status = 200, content_type = "text/plain", description = "MOT text"),
               (status = 404, body = ErrorBody), (status = 400, body = ErrorBody)))]
 async fn export(
     State(app): State<AppState>,
-    Path(id): Path<String>,
+    Path(SessionId { id }): Path<SessionId>,
     query: Result<Query<ExportQuery>, axum::extract::rejection::QueryRejection>,
 ) -> Result<Response, ApiError> {
     let Query(ExportQuery {

@@ -130,6 +130,11 @@ enum Work {
 
 struct Pending {
     work: Work,
+    arrival: Arrival,
+}
+
+/// Where a frame came from and who waits for its outcome.
+struct Arrival {
     transport: Transport,
     received_at: Instant,
     reply: Option<oneshot::Sender<Result<Arc<Published>, ServiceError>>>,
@@ -256,7 +261,7 @@ impl Session {
         };
         let message = format!(
             "{misfit}: no track can start; calibration {} in {settings} does not fit this detector",
-            self.settings.calibration_source()
+            self.settings.calibration_name()
         );
         tracing::warn!(session = %self.id, "{message}");
         *lock(&self.score_misfit) = Some(message);
@@ -485,9 +490,9 @@ impl Registry {
         session.closed.store(true, Ordering::SeqCst);
         let pending: Vec<Pending> = lock(&session.queue).pending.drain(..).collect();
         for p in pending {
-            self.metrics.dropped(p.transport, "session_closed");
+            self.metrics.dropped(p.arrival.transport, "session_closed");
             session.dropped.fetch_add(1, Ordering::Relaxed);
-            if let Some(reply) = p.reply {
+            if let Some(reply) = p.arrival.reply {
                 let _ = reply.send(Err(ServiceError::SessionClosed));
             }
         }
@@ -578,9 +583,11 @@ impl Registry {
             &mut q,
             Pending {
                 work: Work::Ready(input),
-                transport,
-                received_at,
-                reply,
+                arrival: Arrival {
+                    transport,
+                    received_at,
+                    reply,
+                },
             },
         );
         drop(q);
@@ -618,9 +625,11 @@ impl Registry {
             &mut q,
             Pending {
                 work: Work::Sample { bytes, encoding },
-                transport: Transport::Zenoh,
-                received_at,
-                reply: None,
+                arrival: Arrival {
+                    transport: Transport::Zenoh,
+                    received_at,
+                    reply: None,
+                },
             },
         );
         Ok(())
@@ -649,9 +658,10 @@ impl Registry {
     fn enqueue(&self, session: &Arc<Session>, q: &mut Queue, pending: Pending) -> usize {
         if q.pending.len() >= self.settings.sessions.queue_frames {
             if let Some(old) = q.pending.pop_front() {
-                self.metrics.dropped(old.transport, "queue_overflow");
+                self.metrics
+                    .dropped(old.arrival.transport, "queue_overflow");
                 session.dropped.fetch_add(1, Ordering::Relaxed);
-                if let Some(reply) = old.reply {
+                if let Some(reply) = old.arrival.reply {
                     let _ = reply.send(Err(ServiceError::Overflowed));
                 }
             }
@@ -878,42 +888,27 @@ fn prepare(
 /// Takes the session's next frame (decoding and checking a Zenoh sample first) and processes
 /// it. Returns whether more frames wait (the session stays scheduled) or not (it is not).
 fn process_one(session: &Session, workers: &Workers) -> bool {
-    let (metrics, detectors) = (workers.metrics.as_ref(), &workers.detectors);
-    let Some(pending) = lock(&session.queue).pending.pop_front() else {
-        return unschedule(session);
-    };
-    let Pending {
-        work,
-        transport,
-        received_at,
-        reply,
-    } = pending;
-    let input = match work {
-        Work::Ready(input) => Ok(input),
-        Work::Sample { bytes, encoding } => {
-            // The arrival time, for a frame that carries no timestamp.
-            let arrived_ns = unix_now_ns().saturating_sub(
-                u64::try_from(received_at.elapsed().as_nanos()).unwrap_or(u64::MAX),
-            );
-            take_sample(session, &bytes, encoding, &workers.limits, arrived_ns)
+    let next = lock(&session.queue).pending.pop_front();
+    if let Some(Pending { work, arrival }) = next {
+        let input = match work {
+            Work::Ready(input) => Ok(input),
+            Work::Sample { bytes, encoding } => {
+                // The arrival time, for a frame that carries no timestamp.
+                let arrived_ns = unix_now_ns().saturating_sub(
+                    u64::try_from(arrival.received_at.elapsed().as_nanos()).unwrap_or(u64::MAX),
+                );
+                take_sample(session, &bytes, encoding, &workers.limits, arrived_ns)
+            }
+        };
+        match input {
+            Ok(input) => step_and_publish(session, workers, input, arrival),
+            Err(e) => {
+                tracing::warn!(session = %session.id, "Zenoh frame dropped: {e}");
+                workers.metrics.dropped(arrival.transport, e.code());
+                session.dropped.fetch_add(1, Ordering::Relaxed);
+            }
         }
-    };
-    let input = match input {
-        Ok(input) => input,
-        Err(e) => {
-            tracing::warn!(session = %session.id, "Zenoh frame dropped: {e}");
-            metrics.dropped(transport, e.code());
-            session.dropped.fetch_add(1, Ordering::Relaxed);
-            return unschedule(session);
-        }
-    };
-    let frame = Stepping {
-        input,
-        transport,
-        received_at,
-        reply,
-    };
-    step_and_publish(session, metrics, detectors, frame);
+    }
     unschedule(session)
 }
 
@@ -949,23 +944,20 @@ fn take_sample(
     lock(&session.queue).place(checked, arrived_ns)
 }
 
-/// A numbered frame on its way through the trackers.
-struct Stepping {
-    input: convert::FrameInput,
-    transport: Transport,
-    received_at: Instant,
-    reply: Option<oneshot::Sender<Result<Arc<Published>, ServiceError>>>,
-}
-
 /// Runs one numbered frame through the session's detector and trackers and publishes the
 /// update, or counts the frame as dropped.
-fn step_and_publish(session: &Session, metrics: &Metrics, detectors: &Detectors, frame: Stepping) {
-    let Stepping {
-        mut input,
+fn step_and_publish(
+    session: &Session,
+    workers: &Workers,
+    mut input: convert::FrameInput,
+    arrival: Arrival,
+) {
+    let (metrics, detectors) = (workers.metrics.as_ref(), &workers.detectors);
+    let Arrival {
         transport,
         received_at,
         reply,
-    } = frame;
+    } = arrival;
     let started = Instant::now();
     let result = prepare(&mut input, session, detectors)
         .map_err(|message| (message, "no_detector"))

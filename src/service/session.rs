@@ -44,13 +44,11 @@ impl TrackerSettings {
         }
     }
 
-    /// The calibration a particle session maps scores with, as its config names it.
-    pub fn calibration_source(&self) -> String {
+    /// The calibration a particle session maps scores with, as its config names it
+    /// ([`ParticleSettings::calibration_name`]); empty for occupancy sessions.
+    pub fn calibration_name(&self) -> String {
         match self {
-            TrackerSettings::Particle { settings, .. } => match &settings.calibration_file {
-                Some(file) => file.display().to_string(),
-                None => "the built-in sigmoid".into(),
-            },
+            TrackerSettings::Particle { settings, .. } => settings.calibration_name(),
             TrackerSettings::Occupancy(_) => String::new(),
         }
     }
@@ -338,14 +336,16 @@ impl SessionTrackers {
                             .push(convert::particle_track(&self.id, &f.class, t));
                     }
                 }
-                let scores: Vec<f64> = match &frame.content {
-                    FrameContent::Boxes(b) => b.values().flatten().map(|d| d.score).collect(),
-                    FrameContent::Samples(s) => {
-                        s.values().flatten().flatten().map(|d| d.score).collect()
+                let calibration = &settings.tracker.calibration;
+                let score = |d: &Detection| d.score;
+                score_misfit = match &frame.content {
+                    FrameContent::Boxes(b) => {
+                        score_fit.observe_scores(calibration, b.values().flatten().map(score))
                     }
-                    FrameContent::Occupancy(_) | FrameContent::Camera { .. } => Vec::new(),
+                    FrameContent::Samples(s) => score_fit
+                        .observe_scores(calibration, s.values().flatten().flatten().map(score)),
+                    FrameContent::Occupancy(_) | FrameContent::Camera { .. } => None,
                 };
-                score_misfit = score_fit.observe_scores(&settings.tracker.calibration, scores);
             }
             (Trackers::Occupancy { tracker, rng, size }, FrameContent::Occupancy(map)) => {
                 let (w, h) = (map.width(), map.height());

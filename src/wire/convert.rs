@@ -148,7 +148,7 @@ pub fn decode_frame(bytes: &[u8], encoding: FrameEncoding) -> Result<Frame, Fram
         FrameEncoding::Json => {
             let malformed = |e: serde_json::Error| FrameError::Malformed(format!("JSON: {e}"));
             let value: serde_json::Value = serde_json::from_slice(bytes).map_err(malformed)?;
-            check_json_shape(&value, "frame")?;
+            check_json_shape(&value)?;
             serde_json::from_value(value).map_err(malformed)
         }
         FrameEncoding::Protobuf => Frame::try_from(
@@ -176,31 +176,38 @@ pub fn decode_frame(bytes: &[u8], encoding: FrameEncoding) -> Result<Frame, Fram
 /// box and each of `bbox`, `image`, `raw_image` and `occupancy` must be JSON objects;
 /// `detections` holds boxes, `samples` arrays of boxes. Other keys are left to serde (unknown
 /// top-level keys are ignored, as the schema allows; the inner structs refuse theirs).
-fn check_json_shape(value: &serde_json::Value, path: &str) -> Result<(), FrameError> {
+fn check_json_shape(value: &serde_json::Value) -> Result<(), FrameError> {
+    json_shape(value)
+        .map_err(|(at, what)| FrameError::Malformed(format!("JSON: frame{at} must be {what}")))
+}
+
+/// [`check_json_shape`]'s walk. The error's path below `value` is built on the way out, so a
+/// well-formed frame costs no allocation.
+fn json_shape(value: &serde_json::Value) -> Result<(), (String, &'static str)> {
     use serde_json::Value;
-    let not = |what: &str, at: &str| FrameError::Malformed(format!("JSON: {at} must be {what}"));
     let Value::Object(fields) = value else {
-        return Err(not("an object", path));
+        return Err((String::new(), "an object"));
     };
     for (key, v) in fields {
-        let at = format!("{path}.{key}");
+        let below = |(at, what): (String, &'static str)| (format!(".{key}{at}"), what);
         match (key.as_str(), v) {
             ("detections", Value::Array(boxes)) => {
                 for (i, b) in boxes.iter().enumerate() {
-                    check_json_shape(b, &format!("{at}[{i}]"))?;
+                    json_shape(b).map_err(|(at, what)| below((format!("[{i}]{at}"), what)))?;
                 }
             }
             ("samples", Value::Array(passes)) => {
                 for (p, pass) in passes.iter().enumerate() {
                     let Value::Array(boxes) = pass else {
-                        return Err(not("an array of boxes", &format!("{at}[{p}]")));
+                        return Err(below((format!("[{p}]"), "an array of boxes")));
                     };
                     for (i, b) in boxes.iter().enumerate() {
-                        check_json_shape(b, &format!("{at}[{p}][{i}]"))?;
+                        json_shape(b)
+                            .map_err(|(at, what)| below((format!("[{p}][{i}]{at}"), what)))?;
                     }
                 }
             }
-            ("bbox" | "image" | "raw_image" | "occupancy", v) => check_json_shape(v, &at)?,
+            ("bbox" | "image" | "raw_image" | "occupancy", v) => json_shape(v).map_err(below)?,
             _ => {}
         }
     }

@@ -66,7 +66,7 @@ pub struct RawImage {
     #[schema(pattern = "^(mono8|mono16|32FC1|rgb8)$")]
     pub encoding: String,
     /// Bytes per row; 0 or absent: tightly packed.
-    #[serde(default, deserialize_with = "whole_u32_or_zero")]
+    #[serde(default, deserialize_with = "whole_u32")]
     pub step: u32,
     #[serde(with = "base64_bytes")]
     #[schema(value_type = String, format = Byte)]
@@ -318,11 +318,6 @@ pub fn opt_whole<'de, D: Deserializer<'de>>(d: D) -> Result<Option<u64>, D::Erro
 pub(crate) fn whole_u32<'de, D: Deserializer<'de>>(d: D) -> Result<u32, D::Error> {
     let n = WholeNumber::deserialize(d)?.value(u64::from(u32::MAX))?;
     Ok(u32::try_from(n).expect("checked against u32::MAX"))
-}
-
-/// [`whole_u32`], absent = 0.
-pub(crate) fn whole_u32_or_zero<'de, D: Deserializer<'de>>(d: D) -> Result<u32, D::Error> {
-    whole_u32(d)
 }
 
 mod base64_bytes {
