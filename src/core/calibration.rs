@@ -32,6 +32,16 @@ pub enum Calibration {
     },
 }
 
+/// log(p / (1 − p)), with p kept within [`LOGIT_CLAMP`, 1 − `LOGIT_CLAMP`] so 0 and 1 give
+/// finite values.
+pub fn logit(p: f64) -> f64 {
+    let p = p.clamp(LOGIT_CLAMP, 1.0 - LOGIT_CLAMP);
+    (p / (1.0 - p)).ln()
+}
+
+/// How close to 0 or 1 [`logit`] lets a probability come.
+pub const LOGIT_CLAMP: f64 = 1e-9;
+
 /// The logistic function, without overflow at either end.
 pub fn sigmoid(x: f64) -> f64 {
     if x >= 0.0 {

@@ -10,7 +10,7 @@
 pub const EPS: f64 = f64::EPSILON;
 
 /// A box given by its top-left corner and size, in pixels (the MOTChallenge layout).
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct BoxXywh {
     pub x: f64,
     pub y: f64,
@@ -22,7 +22,7 @@ pub struct BoxXywh {
 /// of the trackers' states). Converting from [`BoxXywh`] and back is not exact in floating
 /// point, so every path that must agree bit for bit (replay and the service) converts at the
 /// same place with the same expression: [`BoxCxcywh::from_xywh`] and [`BoxCxcywh::to_xywh`].
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct BoxCxcywh {
     pub cx: f64,
     pub cy: f64,
@@ -51,7 +51,7 @@ impl BoxCxcywh {
 }
 
 /// A box given by its top-left and bottom-right corners, in pixels (the KITTI layout).
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct BoxXyxy {
     pub x1: f64,
     pub y1: f64,

@@ -5,7 +5,7 @@
 //! polar method.
 
 /// Deterministic generator; clone it to fork a stream.
-#[derive(Clone, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct Rng {
     s: [u64; 4],
     /// Second normal of the last polar draw.

@@ -11,6 +11,7 @@ pub mod layout;
 pub mod mot;
 pub mod occupancy;
 pub mod particle;
+pub mod state;
 
 use std::fmt;
 use std::path::{Path, PathBuf};

@@ -49,7 +49,7 @@ pub use super::motion::Motion;
 pub use super::motion::Outliers;
 use super::motion::{BoxState, Cut, Measurement, Moments, CX, CY, H, UNCUT, W};
 use crate::core::association::log_add;
-use crate::core::calibration::Calibration;
+use crate::core::calibration::{logit, Calibration};
 use crate::core::geometry::{iou, BoxCxcywh, BoxXywh, BoxXyxy};
 use crate::core::rng::Rng;
 
@@ -1588,12 +1588,6 @@ fn report(
             detected,
         }
     }
-}
-
-/// log(p / (1 − p)), with p kept within [1e-9, 1 − 1e-9].
-fn logit(p: f64) -> f64 {
-    let p = p.clamp(1e-9, 1.0 - 1e-9);
-    (p / (1.0 - p)).ln()
 }
 
 /// (pass, box) of a flat box index.
