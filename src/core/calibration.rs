@@ -33,14 +33,51 @@ pub enum Calibration {
 }
 
 /// log(p / (1 − p)), with p kept within [`LOGIT_CLAMP`, 1 − `LOGIT_CLAMP`] so 0 and 1 give
-/// finite values.
-pub fn logit(p: f64) -> f64 {
-    let p = p.clamp(LOGIT_CLAMP, 1.0 - LOGIT_CLAMP);
-    (p / (1.0 - p)).ln()
+/// finite values. Computed in the precision of `p`: `f64` for scores and existence, `f32` for
+/// map pixels (in `f32`, 1 − 1e-9 rounds to 1, so only the clamp at 0 acts there).
+pub fn logit<P: Precision>(p: P) -> P {
+    let p = p.clamp(P::LOGIT_LOW, P::LOGIT_HIGH);
+    (p / (P::ONE - p)).ln()
 }
 
 /// How close to 0 or 1 [`logit`] lets a probability come.
 pub const LOGIT_CLAMP: f64 = 1e-9;
+
+/// The float types [`logit`] computes in (`f64` and `f32`).
+pub trait Precision:
+    Copy + PartialOrd + std::ops::Sub<Output = Self> + std::ops::Div<Output = Self>
+{
+    const ONE: Self;
+    /// [`LOGIT_CLAMP`] and 1 − [`LOGIT_CLAMP`] in this precision.
+    const LOGIT_LOW: Self;
+    const LOGIT_HIGH: Self;
+    fn clamp(self, low: Self, high: Self) -> Self;
+    fn ln(self) -> Self;
+}
+
+impl Precision for f64 {
+    const ONE: f64 = 1.0;
+    const LOGIT_LOW: f64 = LOGIT_CLAMP;
+    const LOGIT_HIGH: f64 = 1.0 - LOGIT_CLAMP;
+    fn clamp(self, low: f64, high: f64) -> f64 {
+        f64::clamp(self, low, high)
+    }
+    fn ln(self) -> f64 {
+        f64::ln(self)
+    }
+}
+
+impl Precision for f32 {
+    const ONE: f32 = 1.0;
+    const LOGIT_LOW: f32 = LOGIT_CLAMP as f32;
+    const LOGIT_HIGH: f32 = 1.0 - LOGIT_CLAMP as f32;
+    fn clamp(self, low: f32, high: f32) -> f32 {
+        f32::clamp(self, low, high)
+    }
+    fn ln(self) -> f32 {
+        f32::ln(self)
+    }
+}
 
 /// The logistic function, without overflow at either end.
 pub fn sigmoid(x: f64) -> f64 {

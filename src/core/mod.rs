@@ -10,7 +10,6 @@ pub mod association;
 pub mod calibration;
 pub mod geometry;
 pub mod logexp;
-pub mod matrix;
 pub mod occupancy;
 pub mod particle;
 pub mod rng;

@@ -7,6 +7,8 @@
 //! "matched last frame" memory is not cleared, so a gap with no tracker output at all neither
 //! fragments a track nor loses its continuation bonus.
 
+use nalgebra::DMatrix;
+
 use super::prepare::EvalSequence;
 use super::solve_max;
 use crate::core::assignment::AssignmentSolver;
@@ -71,7 +73,6 @@ pub fn evaluate(seq: &EvalSequence, iou_threshold: f64) -> ClearCounts {
 
     let mut solver = AssignmentSolver::new();
     let mut pairs = Vec::new();
-    let mut score = Vec::new();
     for frame in &seq.frames {
         if frame.gt_ids.is_empty() {
             res.fp += frame.tracker_ids.len() as u64;
@@ -84,22 +85,17 @@ pub fn evaluate(seq: &EvalSequence, iou_threshold: f64) -> ClearCounts {
             }
             continue;
         }
-        let cols = frame.tracker_ids.len();
-        score.clear();
-        for (r, &g) in frame.gt_ids.iter().enumerate() {
-            for (c, &t) in frame.tracker_ids.iter().enumerate() {
-                let similarity = frame.similarity.get(r, c);
-                let continuing = previous_frame_tracker[g] == Some(t);
-                let s = if similarity < iou_threshold - EPS {
-                    0.0
-                } else {
-                    CONTINUATION_BONUS * f64::from(u8::from(continuing)) + similarity
-                };
-                score.push(s);
+        let score = DMatrix::from_fn(frame.gt_ids.len(), frame.tracker_ids.len(), |r, c| {
+            let similarity = frame.similarity[(r, c)];
+            let continuing = previous_frame_tracker[frame.gt_ids[r]] == Some(frame.tracker_ids[c]);
+            if similarity < iou_threshold - EPS {
+                0.0
+            } else {
+                CONTINUATION_BONUS * f64::from(u8::from(continuing)) + similarity
             }
-        }
-        solve_max(&mut solver, frame.gt_ids.len(), cols, &score, &mut pairs);
-        pairs.retain(|&(r, c)| score[r * cols + c] > EPS);
+        });
+        solve_max(&mut solver, &score, &mut pairs);
+        pairs.retain(|&(r, c)| score[(r, c)] > EPS);
 
         for &g in &frame.gt_ids {
             gt_frames[g] += 1;
@@ -118,7 +114,7 @@ pub fn evaluate(seq: &EvalSequence, iou_threshold: f64) -> ClearCounts {
             if !was_tracked[g] {
                 gt_track_starts[g] += 1;
             }
-            res.motp_sum += frame.similarity.get(r, c);
+            res.motp_sum += frame.similarity[(r, c)];
         }
         let matches = pairs.len() as u64;
         res.tp += matches;

@@ -3,6 +3,8 @@
 //! global alignment score, then detection accuracy (DetA), association accuracy (AssA) and
 //! localisation accuracy (LocA) per α. The reported HOTA, DetA, AssA and LocA are the means over α.
 
+use nalgebra::DMatrix;
+
 use super::pairs::PairTable;
 use super::prepare::EvalSequence;
 use super::solve_max;
@@ -83,19 +85,22 @@ pub fn evaluate(seq: &EvalSequence) -> HotaCounts {
     let mut gt_frames = vec![0.0f64; ng];
     let mut tracker_frames = vec![0.0f64; nt];
     let mut column_sums = Vec::new();
+    let mut row = Vec::new();
     for frame in &seq.frames {
         let sim = &frame.similarity;
         column_sums.clear();
-        column_sums.resize(sim.cols(), 0.0);
-        for r in 0..sim.rows() {
+        column_sums.resize(sim.ncols(), 0.0);
+        for r in 0..sim.nrows() {
             for (c, sum) in column_sums.iter_mut().enumerate() {
-                *sum += sim.get(r, c);
+                *sum += sim[(r, c)];
             }
         }
         for (r, &g) in frame.gt_ids.iter().enumerate() {
-            let row_sum = numpy_sum(sim.row(r));
+            row.clear();
+            row.extend(sim.row(r).iter());
+            let row_sum = numpy_sum(&row);
             for (c, &t) in frame.tracker_ids.iter().enumerate() {
-                let s = sim.get(r, c);
+                let s = sim[(r, c)];
                 let denominator = column_sums[c] + row_sum - s;
                 // Pairs that never overlap add exactly 0 and need no entry.
                 if denominator > EPS && s != 0.0 {
@@ -119,7 +124,6 @@ pub fn evaluate(seq: &EvalSequence) -> HotaCounts {
     let mut loca_sum = [0.0f64; NUM_ALPHAS];
     let mut solver = AssignmentSolver::new();
     let mut pairs = Vec::new();
-    let mut score = Vec::new();
     for frame in &seq.frames {
         let (rows, cols) = (frame.gt_ids.len(), frame.tracker_ids.len());
         if rows == 0 || cols == 0 {
@@ -129,17 +133,14 @@ pub fn evaluate(seq: &EvalSequence) -> HotaCounts {
             }
             continue;
         }
-        score.clear();
-        for (r, &g) in frame.gt_ids.iter().enumerate() {
-            for (c, &t) in frame.tracker_ids.iter().enumerate() {
-                score.push(alignment(&pairs_table, g, t) * frame.similarity.get(r, c));
-            }
-        }
-        solve_max(&mut solver, rows, cols, &score, &mut pairs);
+        let score = DMatrix::from_fn(rows, cols, |r, c| {
+            alignment(&pairs_table, frame.gt_ids[r], frame.tracker_ids[c]) * frame.similarity[(r, c)]
+        });
+        solve_max(&mut solver, &score, &mut pairs);
         for (a, &alpha) in alphas.iter().enumerate() {
             let mut matched = 0usize;
             for &(r, c) in &pairs {
-                let s = frame.similarity.get(r, c);
+                let s = frame.similarity[(r, c)];
                 if s >= alpha - EPS {
                     matched += 1;
                     loca_sum[a] += s;

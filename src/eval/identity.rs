@@ -2,11 +2,12 @@
 //! ground-truth identities to tracker identities that maximises the number of frames in which a
 //! matched pair overlaps at IoU ≥ threshold, then IDTP/IDFP/IDFN over all frames.
 
+use nalgebra::DMatrix;
+
 use super::pairs::PairTable;
 use super::prepare::EvalSequence;
 use super::solve_max;
 use crate::core::assignment::AssignmentSolver;
-use crate::core::matrix::Matrix;
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct IdentityCounts {
@@ -46,7 +47,7 @@ pub fn evaluate(seq: &EvalSequence, iou_threshold: f64) -> IdentityCounts {
     for frame in &seq.frames {
         for (r, &g) in frame.gt_ids.iter().enumerate() {
             for (c, &t) in frame.tracker_ids.iter().enumerate() {
-                if frame.similarity.get(r, c) >= iou_threshold {
+                if frame.similarity[(r, c)] >= iou_threshold {
                     *overlap_frames.entry(g, t) += 1.0;
                 }
             }
@@ -64,19 +65,13 @@ pub fn evaluate(seq: &EvalSequence, iou_threshold: f64) -> IdentityCounts {
     let overlap = overlap_frames.into_sorted();
     let gts = dense_index(overlap.iter().map(|((g, _), _)| *g));
     let trackers = dense_index(overlap.iter().map(|((_, t), _)| *t));
-    let mut weights = Matrix::zeros(gts.len(), trackers.len());
+    let mut weights = DMatrix::zeros(gts.len(), trackers.len());
     for ((g, t), frames) in &overlap {
-        weights.set(position(&gts, *g), position(&trackers, *t), *frames);
+        weights[(position(&gts, *g), position(&trackers, *t))] = *frames;
     }
     let mut pairs = Vec::new();
-    solve_max(
-        &mut AssignmentSolver::new(),
-        weights.rows(),
-        weights.cols(),
-        weights.as_slice(),
-        &mut pairs,
-    );
-    let idtp: f64 = pairs.iter().map(|&(r, c)| weights.get(r, c)).sum();
+    solve_max(&mut AssignmentSolver::new(), &weights, &mut pairs);
+    let idtp: f64 = pairs.iter().map(|&(r, c)| weights[(r, c)]).sum();
     IdentityCounts {
         idtp: idtp as u64,
         idfp: (tracker_total - idtp) as u64,

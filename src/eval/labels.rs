@@ -15,22 +15,16 @@ pub fn label_boxes(seq: &EvalSequence, iou_threshold: f64) -> Vec<(u64, bool)> {
     let mut labels = Vec::with_capacity(seq.num_tracker_dets);
     let mut solver = AssignmentSolver::new();
     let mut pairs = Vec::new();
-    let mut score = Vec::new();
     for frame in &seq.frames {
         let (rows, cols) = (frame.gt_ids.len(), frame.tracker_ids.len());
-        score.clear();
-        score.extend(frame.similarity.as_slice().iter().map(|&s| {
-            if s < iou_threshold - EPS {
-                0.0
-            } else {
-                s
-            }
-        }));
+        let score = frame
+            .similarity
+            .map(|s| if s < iou_threshold - EPS { 0.0 } else { s });
         let mut matched = vec![false; cols];
         if rows > 0 && cols > 0 {
-            solve_max(&mut solver, rows, cols, &score, &mut pairs);
+            solve_max(&mut solver, &score, &mut pairs);
             for &(r, c) in &pairs {
-                if score[r * cols + c] > EPS {
+                if score[(r, c)] > EPS {
                     matched[c] = true;
                 }
             }

@@ -30,6 +30,8 @@ pub mod prepare;
 pub mod report;
 pub mod rules;
 
+use nalgebra::DMatrix;
+
 use crate::core::assignment::AssignmentSolver;
 use clear::ClearCounts;
 use hota::HotaCounts;
@@ -92,17 +94,16 @@ pub fn score_sequence(
     })
 }
 
-/// Maximum-score matching of a row-major `rows × cols` score matrix (scores are IoU-derived:
-/// finite by construction).
-fn solve_max(
-    solver: &mut AssignmentSolver,
-    rows: usize,
-    cols: usize,
-    score: &[f64],
-    pairs: &mut Vec<(usize, usize)>,
-) {
-    let cost: Vec<f64> = score.iter().map(|s| -s).collect();
+/// Maximum-score matching of a score matrix (scores are IoU-derived: finite by construction).
+fn solve_max(solver: &mut AssignmentSolver, score: &DMatrix<f64>, pairs: &mut Vec<(usize, usize)>) {
+    let cost: Vec<f64> = row_major(score).map(|s| -s).collect();
     solver
-        .solve(rows, cols, &cost, pairs)
+        .solve(score.nrows(), score.ncols(), &cost, pairs)
         .expect("scores built from IoUs are finite");
+}
+
+/// The entries of `m` row by row (the order the assignment solver reads; nalgebra stores
+/// columns).
+fn row_major(m: &DMatrix<f64>) -> impl Iterator<Item = f64> + '_ {
+    (0..m.nrows()).flat_map(move |r| (0..m.ncols()).map(move |c| m[(r, c)]))
 }

@@ -14,11 +14,11 @@
 
 use std::collections::BTreeSet;
 
+use nalgebra::DMatrix;
 use thiserror::Error;
 
 use crate::core::assignment::{AssignmentError, AssignmentSolver};
 use crate::core::geometry::{intersection_over_area, iou, BoxXyxy, EPS};
-use crate::core::matrix::Matrix;
 
 /// The IoU at which preprocessing pairs tracker boxes with ground truth.
 pub const PREPROCESSING_IOU: f64 = 0.5;
@@ -90,7 +90,7 @@ pub struct EvalFrame {
     pub gt_ids: Vec<usize>,
     pub tracker_ids: Vec<usize>,
     /// `gt_ids.len() × tracker_ids.len()` IoU.
-    pub similarity: Matrix,
+    pub similarity: DMatrix<f64>,
 }
 
 /// One sequence ready to score.
@@ -143,17 +143,15 @@ pub fn prepare(
                 id,
             });
         }
-        let similarity = Matrix::from_fn(frame.gt.len(), frame.tracker.len(), |g, t| {
+        let similarity = DMatrix::from_fn(frame.gt.len(), frame.tracker.len(), |g, t| {
             iou(&frame.gt[g].bbox, &frame.tracker[t].bbox)
         });
 
         let mut keep_tracker = vec![true; frame.tracker.len()];
         let mut matched_tracker = vec![false; frame.tracker.len()];
         if !frame.gt.is_empty() && !frame.tracker.is_empty() {
-            let cost: Vec<f64> = similarity
-                .as_slice()
-                .iter()
-                .map(|&s| {
+            let cost: Vec<f64> = super::row_major(&similarity)
+                .map(|s| {
                     if s < PREPROCESSING_IOU - EPS {
                         -0.0
                     } else {
@@ -195,7 +193,9 @@ pub fn prepare(
             .collect();
         kept_gt_raw.push(gt_rows.iter().map(|&g| frame.gt[g].id).collect());
         kept_tracker_raw.push(tracker_cols.iter().map(|&t| frame.tracker[t].id).collect());
-        out.push(similarity.select(&gt_rows, &tracker_cols));
+        out.push(DMatrix::from_fn(gt_rows.len(), tracker_cols.len(), |r, c| {
+            similarity[(gt_rows[r], tracker_cols[c])]
+        }));
     }
 
     let gt_map = dense_ids(&kept_gt_raw);
@@ -270,7 +270,7 @@ mod tests {
         let seq = prepare(&[frame], UnmatchedRules::NONE, 1).unwrap();
         assert_eq!(seq.frames[0].gt_ids, vec![0]);
         assert_eq!(seq.frames[0].tracker_ids, vec![0]);
-        assert_eq!(seq.frames[0].similarity.get(0, 0), 1.0);
+        assert_eq!(seq.frames[0].similarity[(0, 0)], 1.0);
         assert_eq!((seq.num_gt_ids, seq.num_tracker_ids), (1, 1));
     }
 

@@ -30,6 +30,7 @@
 //! the same seed with another noise level gives the same objects and ground truth, only the
 //! maps differ.
 
+use crate::core::calibration::logit;
 use crate::core::geometry::BoxXywh;
 use crate::eval::rules::MOT_PEDESTRIAN;
 
@@ -247,10 +248,6 @@ struct PixelNoise {
     /// arithmetic as for any other pixel, done once per sequence.
     background: f32,
     noisy_background: Vec<f32>,
-}
-
-fn logit(p: f32) -> f32 {
-    (p / (1.0 - p)).ln()
 }
 
 fn noisy(logit: f32, sd: f32, z: f32) -> f32 {

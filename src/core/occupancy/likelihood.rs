@@ -314,17 +314,24 @@ impl Axis {
     }
 }
 
+/// A rectangle of the image that a measurement covers: columns `x0..x0 + width`, rows
+/// `y0..y0 + height` (half-open), in image pixels.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Region {
+    pub x0: i64,
+    pub y0: i64,
+    pub width: usize,
+    pub height: usize,
+}
+
 /// A set of pixels a track is scored on (a cluster with its margin, or the unoccupied pixels
 /// near a track), with per-ring summed-area tables over its region. The tables keep only the
 /// table columns and rows that the boxes to be scored can read (see `build_for`), so they
 /// stay small enough for the cache. Reusable: a build keeps the storage of the previous one.
 #[derive(Clone, Debug, Default)]
 pub struct Measurement {
-    /// Region of the image covered, half-open pixel ranges.
-    pub x0: i64,
-    pub y0: i64,
-    width: usize,
-    height: usize,
+    /// Region of the image covered.
+    region: Region,
     layers: usize,
     cols: Axis,
     rows: Axis,
@@ -336,37 +343,30 @@ pub struct Measurement {
 }
 
 impl Measurement {
-    /// Builds the tables for the region `x0..x0+width, y0..y0+height` from its pixels' codes
-    /// (row-major, `width × height`), [`NOT_MEMBER`] for pixels outside the set, so that any
-    /// box can be scored.
-    pub fn build(
-        &mut self,
-        tables: &LogTables,
-        x0: i64,
-        y0: i64,
-        width: usize,
-        height: usize,
-        codes: &[u16],
-    ) {
-        let (cols, rows) = (Axis::full(width), Axis::full(height));
-        self.build_axes(tables, x0, y0, width, height, codes, cols, rows);
+    /// Builds the tables for `region` from its pixels' codes (row-major, `width × height`),
+    /// [`NOT_MEMBER`] for pixels outside the set, so that any box can be scored.
+    pub fn build(&mut self, tables: &LogTables, region: Region, codes: &[u16]) {
+        let (cols, rows) = (Axis::full(region.width), Axis::full(region.height));
+        self.build_axes(tables, region, codes, cols, rows);
     }
 
     /// As [`build`](Self::build), keeping only what scoring `boxes` reads: [`gain`](Self::gain)
     /// is then valid for these boxes only (and any box whose edges, grown by every ring, fall
     /// where theirs do).
-    #[allow(clippy::too_many_arguments)]
     pub fn build_for(
         &mut self,
         tables: &LogTables,
-        x0: i64,
-        y0: i64,
-        width: usize,
-        height: usize,
+        region: Region,
         codes: &[u16],
         boxes: &[PixelBox],
     ) {
         let g = tables.rings() as i64;
+        let Region {
+            x0,
+            y0,
+            width,
+            height,
+        } = region;
         let (w, h) = (width as i64, height as i64);
         let clamp = |v: i64, n: i64| v.clamp(0, n) as usize;
         // The extremes of each edge over the boxes (clamping is monotone, so it can follow).
@@ -401,27 +401,21 @@ impl Measurement {
             )
         };
         let (cols, rows) = (Axis::new(lx, hx), Axis::new(ly, hy));
-        self.build_axes(tables, x0, y0, width, height, codes, cols, rows);
+        self.build_axes(tables, region, codes, cols, rows);
     }
 
-    #[allow(clippy::too_many_arguments)]
     fn build_axes(
         &mut self,
         tables: &LogTables,
-        x0: i64,
-        y0: i64,
-        width: usize,
-        height: usize,
+        region: Region,
         codes: &[u16],
         cols: Axis,
         rows: Axis,
     ) {
+        let (width, height) = (region.width, region.height);
         debug_assert_eq!(codes.len(), width * height);
         let layers = tables.rings() + 1;
-        self.x0 = x0;
-        self.y0 = y0;
-        self.width = width;
-        self.height = height;
+        self.region = region;
         self.layers = layers;
         self.cols = cols;
         self.rows = rows;
@@ -456,9 +450,9 @@ impl Measurement {
             return 0.0;
         }
         let stride = self.cols.len * layers;
-        let (w, h) = (self.width as i64, self.height as i64);
-        let (x1, x2) = (b.x1 - self.x0, b.x2 - self.x0);
-        let (y1, y2) = (b.y1 - self.y0, b.y2 - self.y0);
+        let (w, h) = (self.region.width as i64, self.region.height as i64);
+        let (x1, x2) = (b.x1 - self.region.x0, b.x2 - self.region.x0);
+        let (y1, y2) = (b.y1 - self.region.y0, b.y2 - self.region.y0);
         let sat = &self.sat[..stride * self.rows.len];
         let (cols, rows) = (&self.cols, &self.rows);
         let grow = layers as i64 - 1;
@@ -1087,7 +1081,13 @@ mod tests {
                     .zip(&member)
                     .map(|(&c, &m)| if m { c } else { NOT_MEMBER })
                     .collect();
-                m.build(&tables, x0, y0, w, h, &local);
+                let region = Region {
+                    x0,
+                    y0,
+                    width: w,
+                    height: h,
+                };
+                m.build(&tables, region, &local);
                 let absent = tables.absent_sum(&local);
                 let boxes: Vec<PixelBox> = (0..30)
                     .map(|j| {
@@ -1121,7 +1121,7 @@ mod tests {
                 } else {
                     &boxes[..]
                 };
-                few.build_for(&tables, x0, y0, w, h, &local, subset);
+                few.build_for(&tables, region, &local, subset);
                 for (j, b) in boxes.iter().enumerate() {
                     let b = *b;
                     let local = PixelBox {

@@ -21,23 +21,28 @@
 //! Pixels near p = 0.5 have u ≈ 1 and likelihood ≈ ½ whatever the hypothesis, so they move the
 //! likelihood ratio by almost nothing: an uncertain region neither confirms a new track nor kills
 //! an existing one quickly, which is the point of the method.
-
-// Index loops mirror the matrix and grid formulas they implement.
-#![allow(clippy::needless_range_loop)]
+//!
+//! Each stage has its file: steps 1–2 [`super::cluster`]; 3 [`super::motion`]; 4
+//! [`super::association`]; 5 [`super::particles`] (the hypotheses, their weights, the refit)
+//! on the pixels of [`super::region`]; 6 [`super::lifecycle`]. What persists between steps is
+//! [`OccupancyState`] ([`super::state`]); this file holds the settings, the step that runs the
+//! stages in order, and the reports.
 
 use thiserror::Error;
 
-use super::cluster::{cluster_runs, find_runs, Cluster, Run};
-use super::likelihood::{LogTables, Measurement, ModelError, PixelBox, PixelModel, NOT_MEMBER};
-use super::map::{extend_unoccupied_codes, pixel_codes, OccupancyMap};
+use super::association::Association;
+use super::cluster::{cluster_runs, find_runs, Run};
+use super::lifecycle::{births, prune};
+use super::likelihood::{LogTables, Measurement, ModelError, PixelBox, PixelModel};
+use super::map::OccupancyMap;
+use super::motion::{corners, pixel_box, predict};
 use super::normal::Ziggurat;
-use crate::core::logexp::{exp_nonpositive_in_place, softplus_difference_in_place};
+use super::particles::Particles;
+use super::region::{extent, guide_box, ClusterEvidence, PixelSet};
+pub use super::motion::STATE;
+pub use super::state::{InvalidState, OccupancyState, TrackState};
+use crate::core::calibration::{logit, sigmoid};
 use crate::core::rng::Rng;
-
-/// State dimension: centre x, centre y, width, height (pixels) and their rates (pixels/s).
-pub const STATE: usize = 8;
-type Vector = [f64; STATE];
-type Covariance = [[f64; STATE]; STATE];
 
 /// Tracker parameters (see `configs/occupancy.toml` and `docs/OCCUPANCY.md`).
 #[derive(Clone, Debug, PartialEq)]
@@ -61,7 +66,8 @@ pub struct OccupancyConfig {
     pub kill_existence: f64,
     /// Tracks at or above this existence probability are reported.
     pub report_existence: f64,
-    /// Bound on |log likelihood ratio|, so that certainty can always be revised.
+    /// Bound on |log likelihood ratio|, so that certainty can always be revised; at most
+    /// [`MAX_LOG_ODDS`].
     pub max_log_odds: f64,
     /// Acceleration noise of centre and size, as a fraction of the box size per s².
     pub acceleration_std_fraction: f64,
@@ -124,6 +130,11 @@ pub enum ConfigError {
     },
 }
 
+/// The largest `max_log_odds`: existence 1 − 1.0e-9 and its complement are as close to 1 and 0
+/// as [`crate::core::calibration::logit`] resolves, and within this bound the existence update
+/// never reaches them.
+pub const MAX_LOG_ODDS: f64 = 20.7;
+
 impl OccupancyConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
         self.pixel.validate()?;
@@ -169,6 +180,21 @@ impl OccupancyConfig {
         positive("rate_floor_px_s", self.rate_floor_px_s)?;
         positive("min_size_px", self.min_size_px)?;
         positive("min_residual_side_px", self.min_residual_side_px)?;
+        if self.max_log_odds > MAX_LOG_ODDS {
+            return Err(ConfigError::Range {
+                name: "max_log_odds",
+                expected: "at most 20.7",
+                value: self.max_log_odds,
+            });
+        }
+        // A new track's odds lie within the bound like every other track's.
+        if logit(self.birth_existence).abs() > self.max_log_odds {
+            return Err(ConfigError::Range {
+                name: "birth_existence",
+                expected: "a probability whose log odds lie within ±max_log_odds",
+                value: self.birth_existence,
+            });
+        }
         if self.particles > 100_000 {
             return Err(ConfigError::Range {
                 name: "particles",
@@ -213,97 +239,25 @@ pub struct OccupancyOutput {
     pub tracks: Vec<TrackReport>,
 }
 
-#[derive(Clone, Debug, PartialEq)]
-struct Track {
-    id: u64,
-    mean: Vector,
-    cov: Covariance,
-    log_odds: f64,
-    age: u32,
+
+/// What every stage of one step reads: the settings, the tables derived from them, and the map.
+pub(super) struct StepContext<'a> {
+    pub config: &'a OccupancyConfig,
+    pub tables: &'a LogTables,
+    pub normal: &'a Ziggurat,
+    pub map: &'a OccupancyMap,
 }
 
-fn logit(p: f64) -> f64 {
-    (p / (1.0 - p)).ln()
-}
-
-fn sigmoid(x: f64) -> f64 {
-    1.0 / (1.0 + (-x).exp())
-}
-
-/// Lower-triangular Cholesky factor, with diagonal jitter when rounding made `a` indefinite.
-fn cholesky(a: &Covariance) -> Covariance {
-    let mut jitter = 0.0;
-    // Jitter up to 1e11 covers any finite covariance; a non-finite one gets a unit factor (the
-    // track is then ended by `prune`, which drops tracks with non-finite state).
-    for _ in 0..21 {
-        let mut l = [[0.0; STATE]; STATE];
-        let mut ok = true;
-        'outer: for i in 0..STATE {
-            for j in 0..=i {
-                let mut sum = a[i][j] + if i == j { jitter } else { 0.0 };
-                for k in 0..j {
-                    sum -= l[i][k] * l[j][k];
-                }
-                if i == j {
-                    if sum <= 0.0 || !sum.is_finite() {
-                        ok = false;
-                        break 'outer;
-                    }
-                    l[i][i] = sum.sqrt();
-                } else {
-                    l[i][j] = sum / l[j][j];
-                }
-            }
-        }
-        if ok {
-            return l;
-        }
-        jitter = if jitter == 0.0 { 1e-9 } else { jitter * 10.0 };
-    }
-    let mut identity = [[0.0; STATE]; STATE];
-    for (i, row) in identity.iter_mut().enumerate() {
-        row[i] = 1.0;
-    }
-    identity
-}
-
-fn box_iou(a: (f64, f64, f64, f64), b: (f64, f64, f64, f64)) -> f64 {
-    let (ax1, ay1, ax2, ay2) = a;
-    let (bx1, by1, bx2, by2) = b;
-    let iw = (ax2.min(bx2) - ax1.max(bx1)).max(0.0);
-    let ih = (ay2.min(by2) - ay1.max(by1)).max(0.0);
-    let inter = iw * ih;
-    let union = (ax2 - ax1) * (ay2 - ay1) + (bx2 - bx1) * (by2 - by1) - inter;
-    if union > 0.0 {
-        inter / union
-    } else {
-        0.0
-    }
-}
-
-fn corners(mean: &Vector) -> (f64, f64, f64, f64) {
-    (
-        mean[0] - mean[2] / 2.0,
-        mean[1] - mean[3] / 2.0,
-        mean[0] + mean[2] / 2.0,
-        mean[1] + mean[3] / 2.0,
-    )
-}
-
-/// Reused per-frame buffers.
+/// Reused per-frame buffers: they hold nothing from one step to the next, so they are not part
+/// of the state.
 #[derive(Debug, Default)]
 struct Scratch {
     runs: Vec<Run>,
-    /// Box hypotheses (cx, cy, w, h) of the update in progress.
-    particles: Vec<[f64; 4]>,
-    /// The same, snapped to pixels.
-    boxes: Vec<PixelBox>,
-    gains: Vec<f64>,
-    /// Per guided hypothesis, log guide density − log prior density (see `draw_particles`).
-    deltas: Vec<f64>,
-    /// A measurement region's codes, `NOT_MEMBER` outside the pixel set.
-    local_codes: Vec<u16>,
+    particles: Particles,
+    pixels: PixelSet,
     measurement: Measurement,
+    /// The other tracks' predicted boxes, for the track being updated.
+    others: Vec<PixelBox>,
     /// Occupied runs of a taken cluster that no track's box covers.
     residual: Vec<Run>,
 }
@@ -312,28 +266,45 @@ struct Scratch {
 #[derive(Debug)]
 pub struct OccupancyTracker {
     config: OccupancyConfig,
+    /// The pixel likelihood's tables and the normal sampler: fixed by `config`.
     tables: LogTables,
     normal: Ziggurat,
-    tracks: Vec<Track>,
-    next_id: u64,
+    /// Everything a step changes.
+    state: OccupancyState,
     scratch: Scratch,
 }
 
 impl OccupancyTracker {
     pub fn new(config: OccupancyConfig) -> Result<Self, ConfigError> {
         config.validate()?;
-        Ok(OccupancyTracker {
+        Ok(Self::with_state(config, OccupancyState::default()))
+    }
+
+    /// A tracker that continues from `state` (see [`OccupancyTracker::state`]).
+    pub fn from_state(config: OccupancyConfig, state: OccupancyState) -> Result<Self, InvalidState> {
+        config.validate()?;
+        state.validate()?;
+        Ok(Self::with_state(config, state))
+    }
+
+    fn with_state(config: OccupancyConfig, state: OccupancyState) -> Self {
+        OccupancyTracker {
             tables: LogTables::new(&config.pixel),
             normal: Ziggurat::new(),
             config,
-            tracks: Vec::new(),
-            next_id: 1,
+            state,
             scratch: Scratch::default(),
-        })
+        }
     }
 
     pub fn config(&self) -> &OccupancyConfig {
         &self.config
+    }
+
+    /// What the tracker carries to the next step: with the caller's generator, all that
+    /// [`OccupancyTracker::from_state`] needs to continue exactly.
+    pub fn state(&self) -> &OccupancyState {
+        &self.state
     }
 
     /// Advances by one map taken `dt_s` seconds after the previous one.
@@ -344,251 +315,92 @@ impl OccupancyTracker {
         } else {
             0.0
         };
-        let mut scratch = std::mem::take(&mut self.scratch);
-        let probability = map.probabilities();
-        find_runs(probability, width, &mut scratch.runs);
-        let clusters = cluster_runs(&scratch.runs, self.config.gap_px);
+        let config = &self.config;
+        let frame = StepContext {
+            config,
+            tables: &self.tables,
+            normal: &self.normal,
+            map,
+        };
+        let scratch = &mut self.scratch;
+        let state = &mut self.state;
 
-        for track in &mut self.tracks {
-            predict(&self.config, track, dt_s);
+        find_runs(map.probabilities(), width, &mut scratch.runs);
+        let clusters = cluster_runs(&scratch.runs, config.gap_px);
+        for track in &mut state.tracks {
+            predict(config, track, dt_s);
         }
+        let association = Association::greedy(config, &state.tracks, &clusters);
 
-        // Greedy association, best IoU first; ties by track then cluster order.
-        let mut candidates: Vec<(f64, usize, usize)> = Vec::new();
-        for (t, track) in self.tracks.iter().enumerate() {
-            let predicted = corners(&track.mean);
-            for (c, cluster) in clusters.iter().enumerate() {
-                let cb = (
-                    f64::from(cluster.x1),
-                    f64::from(cluster.y1),
-                    f64::from(cluster.x2),
-                    f64::from(cluster.y2),
-                );
-                let iou = box_iou(predicted, cb);
-                if iou >= self.config.association_min_iou && iou > 0.0 {
-                    candidates.push((iou, t, c));
-                }
-            }
-        }
-        candidates.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
-        let mut cluster_of: Vec<Option<usize>> = vec![None; self.tracks.len()];
-        let mut cluster_taken = vec![false; clusters.len()];
-        for &(_, t, c) in &candidates {
-            if cluster_of[t].is_none() && !cluster_taken[c] {
-                cluster_of[t] = Some(c);
-                cluster_taken[c] = true;
-            }
-        }
-        // A track left without a cluster of its own whose prediction overlaps a taken one
-        // shares it: objects that touch or occlude each other form one cluster, and each of
-        // their tracks then explains its own part of it (the other part is far from its box and
-        // scores as "no object", at no cost). Shared clusters do not guide the proposal.
-        for &(_, t, c) in &candidates {
-            if cluster_of[t].is_none() {
-                cluster_of[t] = Some(c);
-            }
-        }
-
-        let mut users = vec![0usize; clusters.len()];
-        for c in cluster_of.iter().flatten() {
-            users[*c] += 1;
-        }
-        let predicted: Vec<PixelBox> = self
-            .tracks
-            .iter()
-            .map(|t| PixelBox::snap(t.mean[0], t.mean[1], t.mean[2], t.mean[3]))
-            .collect();
-        let mut others: Vec<PixelBox> = Vec::new();
-        let mut measurement = std::mem::take(&mut scratch.measurement);
-        for (t, track) in self.tracks.iter_mut().enumerate() {
-            others.clear();
-            others.extend(
-                predicted
-                    .iter()
-                    .enumerate()
-                    .filter(|&(o, _)| o != t)
-                    .map(|(_, b)| *b),
-            );
+        let predicted: Vec<PixelBox> = state.tracks.iter().map(|t| pixel_box(&t.mean)).collect();
+        for (t, track) in state.tracks.iter_mut().enumerate() {
+            let cluster = association.cluster_of[t];
             // The cluster guides the proposal when this track is the only one explaining it:
             // the part of the cluster's box within reach of the prediction (so that a neighbour
             // that joined the cluster far from the prediction does not pull the box over it,
             // while an object that shrank, grew or left a merged track's other half is found).
-            let guide = cluster_of[t]
-                .filter(|&c| users[c] == 1)
+            let guide = cluster
+                .filter(|&c| association.users[c] == 1)
                 .and_then(|c| guide_box(&clusters[c], track));
-            let l = draw_particles(&self.config, track, guide, &self.normal, rng, &mut scratch);
-            let region = match cluster_of[t] {
-                Some(c) => cluster_measurement(
-                    &self.tables,
-                    &self.config,
-                    track,
-                    &clusters[c],
-                    probability,
-                    width,
-                    height,
-                    &mut scratch.local_codes,
-                    &others,
-                    particle_extent(&scratch.boxes),
-                ),
-                None => absence_measurement(
-                    &self.config,
-                    track,
-                    probability,
-                    width,
-                    height,
-                    &mut scratch.local_codes,
-                ),
-            };
-            let matched = cluster_of[t].is_some();
-            let codes = std::mem::take(&mut scratch.local_codes);
-            score_and_refit(
-                &self.config,
-                &self.tables,
+            scratch.particles.draw(&frame, track, guide, rng);
+            match cluster {
+                Some(c) => {
+                    scratch.others.clear();
+                    scratch.others.extend(
+                        predicted
+                            .iter()
+                            .enumerate()
+                            .filter(|&(o, _)| o != t)
+                            .map(|(_, b)| *b),
+                    );
+                    let evidence = ClusterEvidence {
+                        cluster: &clusters[c],
+                        others: &scratch.others,
+                        particles: extent(&scratch.particles.pixel_boxes),
+                    };
+                    scratch.pixels.cluster(&frame, track, evidence);
+                }
+                None => scratch.pixels.absence(&frame, track),
+            }
+            scratch.particles.score_and_refit(
+                &frame,
                 track,
-                &mut measurement,
-                region,
-                &codes,
-                matched,
-                &l,
-                &mut scratch,
+                &scratch.pixels,
+                &mut scratch.measurement,
+                cluster.is_some(),
             );
-            scratch.local_codes = codes;
             track.age += 1;
         }
-        scratch.measurement = measurement;
 
-        // Births from the part of a taken cluster that no track's updated box explains: an
-        // object that appeared touching a tracked one joined its cluster. Boxes are grown by the
-        // gap a cluster bridges and by their uncertainty; the left-over part must be at least
-        // `min_residual_side_px` across both ways and compact: the slivers a box lagging its
-        // object leaves are thinner or ragged. (Looking for these parts before the updates,
-        // around the predicted boxes, started more tracks on such slivers.)
-        let covering: Vec<PixelBox> = self
-            .tracks
-            .iter()
-            .map(|t| {
-                let grow = |i: usize| f64::from(self.config.gap_px) + t.cov[i][i].sqrt();
-                PixelBox::snap(
-                    t.mean[0],
-                    t.mean[1],
-                    t.mean[2] + 2.0 * (grow(0) + grow(2) / 2.0),
-                    t.mean[3] + 2.0 * (grow(1) + grow(3) / 2.0),
-                )
-            })
-            .collect();
-        let mut residual_births = Vec::new();
-        for (c, cluster) in clusters.iter().enumerate() {
-            if !cluster_taken[c] || cluster.pixels < self.config.min_birth_pixels {
-                continue;
-            }
-            residual_runs(cluster, &covering, &mut scratch.residual);
-            for part in cluster_runs(&scratch.residual, self.config.gap_px) {
-                let side = f64::from((part.x2 - part.x1).min(part.y2 - part.y1));
-                let area = f64::from(part.x2 - part.x1) * f64::from(part.y2 - part.y1);
-                if part.pixels >= self.config.min_birth_pixels
-                    && side >= self.config.min_residual_side_px
-                    && part.pixels as f64 >= RESIDUAL_MIN_FILL * area
-                {
-                    residual_births.push(part);
-                }
-            }
-        }
-        for part in &residual_births {
-            let track = self.birth(part);
-            self.tracks.push(track);
-        }
-        for (c, cluster) in clusters.iter().enumerate() {
-            if !cluster_taken[c] && cluster.pixels >= self.config.min_birth_pixels {
-                let track = self.birth(cluster);
-                self.tracks.push(track);
-            }
-        }
-
-        self.prune(width, height);
-        self.scratch = scratch;
+        births(
+            config,
+            state,
+            &clusters,
+            &association.taken,
+            &mut scratch.residual,
+        );
+        prune(config, &mut state.tracks, width, height);
         OccupancyOutput {
             tracks: self.report(width, height),
         }
     }
 
-    fn birth(&mut self, cluster: &Cluster) -> Track {
-        let (x1, y1, x2, y2) = (
-            f64::from(cluster.x1),
-            f64::from(cluster.y1),
-            f64::from(cluster.x2),
-            f64::from(cluster.y2),
-        );
-        let (w, h) = (x2 - x1, y2 - y1);
-        let mut cov = [[0.0; STATE]; STATE];
-        let position = [0.1 * w, 0.1 * h, 0.1 * w, 0.1 * h];
-        for (i, s) in position.iter().enumerate() {
-            cov[i][i] = s.max(self.config.position_floor_px).powi(2);
-            cov[i + 4][i + 4] = self.config.birth_rate_std_px_s.powi(2);
-        }
-        let id = self.next_id;
-        self.next_id += 1;
-        Track {
-            id,
-            mean: [(x1 + x2) / 2.0, (y1 + y2) / 2.0, w, h, 0.0, 0.0, 0.0, 0.0],
-            cov,
-            log_odds: logit(self.config.birth_existence),
-            age: 0,
-        }
-    }
-
-    fn prune(&mut self, width: usize, height: usize) {
-        let kill = logit(self.config.kill_existence);
-        let min_visible = self.config.min_visible_fraction;
-        let min_size = self.config.min_size_px;
-        // A track whose box has (mostly) left the image can no longer be observed: it ends.
-        self.tracks.retain(|t| {
-            t.log_odds >= kill
-                && t.mean.iter().all(|v| v.is_finite())
-                && t.cov.iter().flatten().all(|v| v.is_finite())
-                && visible_fraction(&t.mean, width, height) >= min_visible
-                && t.mean[2] >= min_size
-                && t.mean[3] >= min_size
-        });
-        // Duplicates: the more certain (then the older) track stays.
-        let mut order: Vec<usize> = (0..self.tracks.len()).collect();
-        order.sort_by(|&a, &b| {
-            let (ta, tb) = (&self.tracks[a], &self.tracks[b]);
-            tb.log_odds.total_cmp(&ta.log_odds).then(ta.id.cmp(&tb.id))
-        });
-        let mut keep = vec![true; self.tracks.len()];
-        for (i, &a) in order.iter().enumerate() {
-            if !keep[a] {
-                continue;
-            }
-            for &b in &order[i + 1..] {
-                if keep[b]
-                    && box_iou(corners(&self.tracks[a].mean), corners(&self.tracks[b].mean))
-                        > self.config.duplicate_iou
-                {
-                    keep[b] = false;
-                }
-            }
-        }
-        let mut k = 0;
-        self.tracks.retain(|_| {
-            k += 1;
-            keep[k - 1]
-        });
-    }
-
     /// Confirmed tracks, boxes clipped to the image (what can be seen of the object).
     fn report(&self, width: usize, height: usize) -> Vec<TrackReport> {
-        self.tracks
+        self.state
+            .tracks
             .iter()
             .filter(|t| sigmoid(t.log_odds) >= self.config.report_existence)
             .map(|t| {
                 let mut box_covariance = [[0.0; 4]; 4];
                 for (i, row) in box_covariance.iter_mut().enumerate() {
-                    row.copy_from_slice(&t.cov[i][..4]);
+                    for (j, v) in row.iter_mut().enumerate() {
+                        *v = t.cov[(i, j)];
+                    }
                 }
-                let (x1, y1, x2, y2) = corners(&t.mean);
-                let (x1, x2) = (x1.clamp(0.0, width as f64), x2.clamp(0.0, width as f64));
-                let (y1, y2) = (y1.clamp(0.0, height as f64), y2.clamp(0.0, height as f64));
+                let b = corners(&t.mean);
+                let (x1, x2) = (b.x1.clamp(0.0, width as f64), b.x2.clamp(0.0, width as f64));
+                let (y1, y2) = (b.y1.clamp(0.0, height as f64), b.y2.clamp(0.0, height as f64));
                 TrackReport {
                     id: t.id,
                     cx: (x1 + x2) / 2.0,
@@ -607,642 +419,18 @@ impl OccupancyTracker {
 
     /// Every live track, reported or not (for tests and diagnostics): (id, existence).
     pub fn existence(&self) -> Vec<(u64, f64)> {
-        self.tracks
+        self.state
+            .tracks
             .iter()
             .map(|t| (t.id, sigmoid(t.log_odds)))
             .collect()
     }
 }
 
-/// Share of a box's area inside the image.
-fn visible_fraction(mean: &Vector, width: usize, height: usize) -> f64 {
-    let (x1, y1, x2, y2) = corners(mean);
-    let area = (x2 - x1) * (y2 - y1);
-    let visible = (x2.min(width as f64) - x1.max(0.0)).max(0.0)
-        * (y2.min(height as f64) - y1.max(0.0)).max(0.0);
-    if area > 0.0 {
-        visible / area
-    } else {
-        0.0
-    }
-}
-
-fn predict(config: &OccupancyConfig, track: &mut Track, dt: f64) {
-    let m = &mut track.mean;
-    for i in 0..4 {
-        m[i] += dt * m[i + 4];
-    }
-    m[2] = m[2].max(1.0);
-    m[3] = m[3].max(1.0);
-    // P ← F P Fᵀ with F = [[I, dt·I], [0, I]].
-    let p = track.cov;
-    let mut fp = p;
-    for i in 0..4 {
-        for j in 0..STATE {
-            fp[i][j] = p[i][j] + dt * p[i + 4][j];
-        }
-    }
-    let mut fpf = fp;
-    for i in 0..STATE {
-        for j in 0..4 {
-            fpf[i][j] = fp[i][j] + dt * fp[i][j + 4];
-        }
-    }
-    // Discrete white-noise acceleration, scaled by the box size.
-    let size = (m[2] * m[3]).sqrt();
-    let q = (config.acceleration_std_fraction * size).powi(2);
-    for i in 0..4 {
-        fpf[i][i] += q * dt.powi(4) / 4.0;
-        fpf[i][i + 4] += q * dt.powi(3) / 2.0;
-        fpf[i + 4][i] += q * dt.powi(3) / 2.0;
-        fpf[i + 4][i + 4] += q * dt * dt;
-    }
-    track.cov = fpf;
-    let p_exist = config.survival * sigmoid(track.log_odds);
-    track.log_odds = logit(p_exist.clamp(1e-300, 1.0 - 1e-16)).max(-config.max_log_odds);
-}
-
-/// A left-over part of a cluster starts a track only if it fills at least this share of its
-/// bounding box: what a box lagging behind its object (or an occluded object's track) leaves
-/// is an L-shaped or ragged strip, an object that joined the cluster is compact.
-const RESIDUAL_MIN_FILL: f64 = 0.6;
-
-/// The runs of `cluster` outside every one of `boxes`, in raster order.
-fn residual_runs(cluster: &Cluster, boxes: &[PixelBox], out: &mut Vec<Run>) {
-    out.clear();
-    let mut cuts: Vec<(i64, i64)> = Vec::new();
-    for run in &cluster.runs {
-        let y = i64::from(run.y);
-        cuts.clear();
-        cuts.extend(
-            boxes
-                .iter()
-                .filter(|b| b.y1 <= y && y < b.y2)
-                .map(|b| (b.x1, b.x2)),
-        );
-        cuts.sort_unstable();
-        let mut x = i64::from(run.x1);
-        let end = i64::from(run.x2);
-        for &(a, b) in &cuts {
-            if a > x {
-                let stop = a.min(end);
-                if stop > x {
-                    out.push(Run {
-                        y: run.y,
-                        x1: x as u32,
-                        x2: stop as u32,
-                    });
-                }
-            }
-            x = x.max(b);
-            if x >= end {
-                break;
-            }
-        }
-        if x < end {
-            out.push(Run {
-                y: run.y,
-                x1: x as u32,
-                x2: end as u32,
-            });
-        }
-    }
-}
-
-/// The smallest box holding every one of `boxes` (None for none).
-fn particle_extent(boxes: &[PixelBox]) -> Option<PixelBox> {
-    let first = *boxes.first()?;
-    Some(boxes.iter().fold(first, |e, b| PixelBox {
-        x1: e.x1.min(b.x1),
-        y1: e.y1.min(b.y1),
-        x2: e.x2.max(b.x2),
-        y2: e.y2.max(b.y2),
-    }))
-}
-
-/// A measurement's region of the image, half-open pixel ranges from (x0, y0).
-#[derive(Clone, Copy, Debug)]
-struct Region {
-    x0: i64,
-    y0: i64,
-    width: usize,
-    height: usize,
-}
-
-/// How far, in standard deviations, particle boxes are expected to reach from the prediction.
-const REACH_SIGMAS: f64 = 3.0;
-
-/// A matched track's measurement: the occupied pixels of its cluster, and every unoccupied
-/// pixel of the region the hypotheses can touch — the cluster's box and the predicted box
-/// (grown by three standard deviations), both grown by the margin and the likelihood's rings.
-/// Occupied pixels of other clusters are not part of it. Covering the whole reach matters: a
-/// box that spreads over empty pixels must pay for them wherever it spreads.
-#[allow(clippy::too_many_arguments)]
-fn cluster_measurement(
-    tables: &LogTables,
-    config: &OccupancyConfig,
-    track: &Track,
-    cluster: &Cluster,
-    probability: &[f32],
-    width: usize,
-    height: usize,
-    local: &mut Vec<u16>,
-    others: &[PixelBox],
-    particles: Option<PixelBox>,
-) -> Region {
-    let grow = i64::from(config.margin_px) + tables.rings() as i64;
-    let sd = |i: usize| track.cov[i][i].sqrt();
-    let (px1, py1, px2, py2) = corners(&track.mean);
-    let reach_x = REACH_SIGMAS * (sd(0) + sd(2) / 2.0);
-    let reach_y = REACH_SIGMAS * (sd(1) + sd(3) / 2.0);
-    let x0 =
-        (i64::from(cluster.x1).min((px1 - reach_x).floor() as i64) - grow).clamp(0, width as i64);
-    let y0 =
-        (i64::from(cluster.y1).min((py1 - reach_y).floor() as i64) - grow).clamp(0, height as i64);
-    let x1 =
-        (i64::from(cluster.x2).max((px2 + reach_x).ceil() as i64) + grow).clamp(0, width as i64);
-    let y1 =
-        (i64::from(cluster.y2).max((py2 + reach_y).ceil() as i64) + grow).clamp(0, height as i64);
-    // Every hypothesis drawn, grown by the rings, lies inside too: each box pays for every
-    // pixel it spreads over (and is scored on the tables' unclamped fast path).
-    let rings = tables.rings() as i64;
-    let (x0, y0, x1, y1) = match particles {
-        Some(p) => (
-            x0.min(p.x1 - rings).clamp(0, width as i64),
-            y0.min(p.y1 - rings).clamp(0, height as i64),
-            x1.max(p.x2 + rings).clamp(0, width as i64),
-            y1.max(p.y2 + rings).clamp(0, height as i64),
-        ),
-        None => (x0, y0, x1, y1),
-    };
-    let (rw, rh) = ((x1 - x0) as usize, (y1 - y0) as usize);
-    // The region's unoccupied pixels (the occupied ones of other clusters are left out)...
-    unoccupied_codes(probability, width, x0, y0, rw, rh, local);
-    // ... and the cluster's own occupied pixels: after this, the codes of 256..512 in the
-    // region are exactly the cluster's pixels.
-    for run in &cluster.runs {
-        let (y, a, b) = (run.y as usize, run.x1 as usize, run.x2 as usize);
-        let at = (y - y0 as usize) * rw + (a - x0 as usize);
-        pixel_codes(
-            &probability[y * width + a..y * width + b],
-            &mut local[at..at + b - a],
-        );
-    }
-    // Occupied pixels inside another track's predicted box (and not inside this one's) are
-    // that track's to explain: without this, a box grows over a touching neighbour, whose
-    // pixels read as evidence for any box that covers them.
-    let own = PixelBox::snap(track.mean[0], track.mean[1], track.mean[2], track.mean[3]);
-    for other in others {
-        let (ax, bx) = (
-            (other.x1 - x0).clamp(0, rw as i64) as usize,
-            (other.x2 - x0).clamp(0, rw as i64) as usize,
-        );
-        let (ay, by) = (
-            (other.y1 - y0).clamp(0, rh as i64) as usize,
-            (other.y2 - y0).clamp(0, rh as i64) as usize,
-        );
-        for ry in ay..by {
-            for rx in ax..bx {
-                let (x, y) = (x0 + rx as i64, y0 + ry as i64);
-                let inside_own = x >= own.x1 && x < own.x2 && y >= own.y1 && y < own.y2;
-                let c = &mut local[ry * rw + rx];
-                if (256..NOT_MEMBER).contains(c) && !inside_own {
-                    *c = NOT_MEMBER;
-                }
-            }
-        }
-    }
-    Region {
-        x0,
-        y0,
-        width: rw,
-        height: rh,
-    }
-}
-
-// `extend_unoccupied_codes` leaves occupied pixels out with 512.
-const _: () = assert!(NOT_MEMBER == 512);
-
-/// The codes of the image rectangle `x0..x0+rw, y0..y0+rh` into `out` (row-major), with
-/// [`NOT_MEMBER`] for its occupied pixels. One pass, written without branches so that it
-/// vectorises; `out` is written, not first cleared.
-fn unoccupied_codes(
-    probability: &[f32],
-    width: usize,
-    x0: i64,
-    y0: i64,
-    rw: usize,
-    rh: usize,
-    out: &mut Vec<u16>,
-) {
-    out.clear();
-    out.reserve(rw * rh);
-    let row_start = |ry: usize| (y0 as usize + ry) * width + x0 as usize;
-    for ry in 0..rh {
-        if ry + PREFETCH_ROWS < rh {
-            prefetch(&probability[row_start(ry + PREFETCH_ROWS)..][..rw]);
-        }
-        extend_unoccupied_codes(&probability[row_start(ry)..][..rw], out);
-    }
-}
-
-/// How many rows ahead [`unoccupied_codes`] asks for the map's cache lines: a region's rows
-/// lie a map row apart, too far for the hardware prefetchers, and the map has usually left
-/// the cache since the pass that found its runs.
-const PREFETCH_ROWS: usize = 8;
-
-/// Asks the CPU to bring the cache lines of `values` into the cache (a hint only: no effect
-/// on any result).
-#[inline]
-fn prefetch(values: &[f32]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-        const PER_LINE: usize = 64 / std::mem::size_of::<f32>();
-        for chunk in values.chunks(PER_LINE) {
-            // SAFETY: SSE is part of x86-64, and a prefetch reads nothing (any address is
-            // allowed; these are inside `values`).
-            unsafe { _mm_prefetch::<_MM_HINT_T0>(chunk.as_ptr().cast()) };
-        }
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = values;
-}
-
-/// The unoccupied pixels around a track's predicted box: evidence that it is not there.
-#[allow(clippy::too_many_arguments)]
-fn absence_measurement(
-    config: &OccupancyConfig,
-    track: &Track,
-    probability: &[f32],
-    width: usize,
-    height: usize,
-    local: &mut Vec<u16>,
-) -> Region {
-    let b = PixelBox::snap(track.mean[0], track.mean[1], track.mean[2], track.mean[3]);
-    let m = i64::from(config.absence_margin_px);
-    let x0 = (b.x1 - m).clamp(0, width as i64);
-    let y0 = (b.y1 - m).clamp(0, height as i64);
-    let x1 = (b.x2 + m).clamp(0, width as i64);
-    let y1 = (b.y2 + m).clamp(0, height as i64);
-    let (rw, rh) = ((x1 - x0) as usize, (y1 - y0) as usize);
-    unoccupied_codes(probability, width, x0, y0, rw, rh, local);
-    Region {
-        x0,
-        y0,
-        width: rw,
-        height: rh,
-    }
-}
-
-/// The guide of a track's proposal: its cluster's bounding box, cut to the reach of the
-/// prediction (the predicted box grown by [`REACH_SIGMAS`] standard deviations of its edges),
-/// as (cx, cy, w, h); None when they do not meet.
-fn guide_box(c: &Cluster, track: &Track) -> Option<[f64; 4]> {
-    let sd = |i: usize| track.cov[i][i].sqrt();
-    let (px1, py1, px2, py2) = corners(&track.mean);
-    let reach_x = REACH_SIGMAS * (sd(0) + sd(2) / 2.0);
-    let reach_y = REACH_SIGMAS * (sd(1) + sd(3) / 2.0);
-    let x1 = f64::from(c.x1).max(px1 - reach_x);
-    let y1 = f64::from(c.y1).max(py1 - reach_y);
-    let x2 = f64::from(c.x2).min(px2 + reach_x);
-    let y2 = f64::from(c.y2).min(py2 + reach_y);
-    (x2 - x1 >= 1.0 && y2 - y1 >= 1.0).then(|| [(x1 + x2) / 2.0, (y1 + y2) / 2.0, x2 - x1, y2 - y1])
-}
-
-/// The motion prior is heavy-tailed: with probability ε a box does not
-/// follow the constant-velocity model but lands anywhere within about [`JUMP_SPREAD`] of its
-/// size around the prediction (a track that spanned two objects that parted, an object whose
-/// visible part changed faster than the model expects). Only guided particles reach there;
-/// unguided ones lie near the prediction, where the jump's density is negligible. The refit
-/// stays the Gaussian one (treating a jump as a restart of the rates made tracks worse).
-/// ε = 0.02: ln(ε / (1 − ε)) and ln(1 − ε).
-const JUMP_LOG_ODDS: f64 = -3.891_820_298_110_627;
-const JUMP_LN_STAY: f64 = -0.020_202_707_317_519_466;
-/// Standard deviation of the jump component, as a share of the box's width or height.
-const JUMP_SPREAD: f64 = 0.5;
-
-/// Spread of the cluster-guided half of the proposal, relative to the box's width (for the
-/// centre's x and the width) or height (centre's y, height), plus 1 px.
-const GUIDE_SPREAD: f64 = 0.05;
-
-/// log N(x; mean, L Lᵀ) up to the constant shared by every particle of one update.
-/// `l_inv_diag` holds 1 / l[i][i].
-fn log_gauss4(
-    x: &[f64; 4],
-    mean: &[f64; 4],
-    l: &[[f64; 4]; 4],
-    l_inv_diag: &[f64; 4],
-    log_det_l: f64,
-) -> f64 {
-    let mut y = [0.0; 4];
-    let mut q = 0.0;
-    for i in 0..4 {
-        let mut r = x[i] - mean[i];
-        for j in 0..i {
-            r -= l[i][j] * y[j];
-        }
-        y[i] = r * l_inv_diag[i];
-        q += y[i] * y[i];
-    }
-    -0.5 * q - log_det_l
-}
-
-/// out = mean + L z, L lower triangular.
-#[inline]
-fn lower_times(out: &mut [f64; 4], mean: &[f64; 4], l: &[[f64; 4]; 4], z: &[f64; 4]) {
-    for i in 0..4 {
-        let mut v = mean[i];
-        for j in 0..=i {
-            v += l[i][j] * z[j];
-        }
-        out[i] = v;
-    }
-}
-
-// Particle update of one track.
-//
-// The likelihood depends on the box (cx, cy, w, h) only, so particles are drawn in box space
-// from the predicted box marginal, and the posterior of the rates follows from the prior's
-// Gaussian conditional p(rates | box), which the pixels do not change: with the weighted
-// particles' box mean m and covariance S, and K = P_xb P_bb⁻¹,
-// mean = x̂ + K (m − b̂), cov = P − K P_bx + K S Kᵀ. (Refitting all eight dimensions to the
-// particles directly would read the rates off the one or two particles a sharp likelihood
-// keeps, which is noise.)
-
-/// First half of the particle update: draws the box hypotheses into `scratch` (`particles`,
-/// their snapped `boxes`, and in `gains` log prior − log proposal) and returns the Cholesky
-/// factor of the predicted box covariance.
-fn draw_particles(
-    config: &OccupancyConfig,
-    track: &Track,
-    guide: Option<[f64; 4]>,
-    zig: &Ziggurat,
-    rng: &mut Rng,
-    scratch: &mut Scratch,
-) -> [[f64; 4]; 4] {
-    let n = config.particles;
-    let mut p_bb = [[0.0; 4]; 4];
-    for (i, row) in p_bb.iter_mut().enumerate() {
-        row.copy_from_slice(&track.cov[i][..4]);
-    }
-    let l = cholesky4(&p_bb);
-    let log_det_l: f64 = (0..4).map(|i| l[i][i].ln()).sum();
-    // The proposal: the prediction, and — when a cluster was associated — half the particles
-    // around the cluster's box too, so that an object that moved further than the prediction
-    // expects is still found. Importance weights (likelihood × prior / proposal) keep the
-    // estimate of the posterior and of the likelihood ratio unbiased.
-    // Relative to the box's size in every dimension (the centre's spread follows the box's
-    // extent along its axis, not its distance from the image origin).
-    let guide_sd = guide.map(|g| {
-        let (sw, sh) = (
-            GUIDE_SPREAD * g[2].abs() + 1.0,
-            GUIDE_SPREAD * g[3].abs() + 1.0,
-        );
-        [sw, sh, sw, sh]
-    });
-    // Per-update constants of the two proposal densities (log N up to the shared constant).
-    let l_inv_diag = [1.0 / l[0][0], 1.0 / l[1][1], 1.0 / l[2][2], 1.0 / l[3][3]];
-    let guide_inv_sd = guide_sd.map(|sd| sd.map(|v| 1.0 / v));
-    let log_det_guide: f64 = guide_sd.map_or(0.0, |sd| sd.iter().map(|v| v.ln()).sum());
-    let prior_mean = [track.mean[0], track.mean[1], track.mean[2], track.mean[3]];
-    scratch.particles.clear();
-    scratch.gains.clear();
-    scratch.deltas.clear();
-    scratch.boxes.clear();
-    // The jump component of the prior: centred on the prediction, each edge free to move by
-    // about JUMP_SPREAD of the box's size.
-    let jump_sd = {
-        let (w, h) = (track.mean[2].abs(), track.mean[3].abs());
-        let sizes = [w, h, w, h];
-        let mut sd = [0.0; 4];
-        for i in 0..4 {
-            sd[i] = (p_bb[i][i] + (JUMP_SPREAD * sizes[i]).powi(2)).sqrt();
-        }
-        sd
-    };
-    let jump_inv_sd = jump_sd.map(|v| 1.0 / v);
-    let log_det_jump: f64 = jump_sd.iter().map(|v| v.ln()).sum();
-    for k in 0..n {
-        let z = [
-            zig.sample(rng),
-            zig.sample(rng),
-            zig.sample(rng),
-            zig.sample(rng),
-        ];
-        let z2 = z[0] * z[0] + z[1] * z[1] + z[2] * z[2] + z[3] * z[3];
-        let mut b4 = [0.0; 4];
-        // log prior − log proposal, with the proposal the even mixture of prior and guide.
-        // The density of the component a particle was drawn from is −|z|²/2 − log det; the
-        // other is a triangular (prior) or diagonal (guide) solve.
-        // Unguided: every particle is near the prediction, where the jump's density is
-        // negligible, and the prior is (1 − ε) times the proposal.
-        let mut log_ratio = JUMP_LN_STAY;
-        match (guide, guide_sd, guide_inv_sd) {
-            (Some(g), Some(sd), Some(inv)) => {
-                let (log_prior, log_guide);
-                if k % 2 == 1 {
-                    for i in 0..4 {
-                        b4[i] = g[i] + sd[i] * z[i];
-                    }
-                    log_guide = -0.5 * z2 - log_det_guide;
-                    log_prior = log_gauss4(&b4, &prior_mean, &l, &l_inv_diag, log_det_l);
-                } else {
-                    lower_times(&mut b4, &prior_mean, &l, &z);
-                    log_prior = -0.5 * z2 - log_det_l;
-                    let mut q = 0.0;
-                    for i in 0..4 {
-                        let y = (b4[i] - g[i]) * inv[i];
-                        q += y * y;
-                    }
-                    log_guide = -0.5 * q - log_det_guide;
-                }
-                // The prior is the mixture (1 − ε) N(prediction) + ε N(jump): with
-                // d = ln ε + log_jump − ln(1 − ε) − log_prior,
-                // log prior = ln(1 − ε) + log_prior + ln(1 + e^d); and the proposal
-                // log(½ e^log_prior + ½ e^log_guide) = log_prior − ln 2 + ln(1 + e^δ), with
-                // δ = log_guide − log_prior. The log ratio is then ln(1 − ε) + ln 2 +
-                // softplus(d) − softplus(δ), computed for all particles at once below.
-                let mut q = 0.0;
-                for i in 0..4 {
-                    let y = (b4[i] - prior_mean[i]) * jump_inv_sd[i];
-                    q += y * y;
-                }
-                log_ratio = JUMP_LOG_ODDS + (-0.5 * q - log_det_jump) - log_prior;
-                scratch.deltas.push(log_guide - log_prior);
-            }
-            _ => lower_times(&mut b4, &prior_mean, &l, &z),
-        }
-        scratch
-            .boxes
-            .push(PixelBox::snap(b4[0], b4[1], b4[2].max(1.0), b4[3].max(1.0)));
-        scratch.gains.push(log_ratio);
-        scratch.particles.push(b4);
-    }
-    if guide.is_some() {
-        softplus_difference_in_place(
-            JUMP_LN_STAY + std::f64::consts::LN_2,
-            &mut scratch.gains,
-            &scratch.deltas,
-        );
-    }
-    l
-}
-
-/// Second half: scores the hypotheses drawn by [`draw_particles`] on the measurement (the
-/// hypotheses are known before the pixels are looked at, so the tables keep only what scoring
-/// them reads), updates the likelihood ratio and, if `refit`, the track's Gaussian.
-#[allow(clippy::too_many_arguments)]
-fn score_and_refit(
-    config: &OccupancyConfig,
-    tables: &LogTables,
-    track: &mut Track,
-    measurement: &mut Measurement,
-    region: Region,
-    codes: &[u16],
-    refit: bool,
-    l: &[[f64; 4]; 4],
-    scratch: &mut Scratch,
-) {
-    let n = config.particles;
-    measurement.build_for(
-        tables,
-        region.x0,
-        region.y0,
-        region.width,
-        region.height,
-        codes,
-        &scratch.boxes,
-    );
-    for (g, b) in scratch.gains.iter_mut().zip(&scratch.boxes) {
-        *g += measurement.gain(b);
-    }
-    let max_gain = scratch
-        .gains
-        .iter()
-        .copied()
-        .fold(f64::NEG_INFINITY, f64::max);
-    // Turn the log-weights into weights in place (the gains are not needed after this).
-    for g in &mut scratch.gains {
-        *g -= max_gain;
-    }
-    exp_nonpositive_in_place(&mut scratch.gains);
-    let weights = &scratch.gains;
-    let weight_sum: f64 = weights.iter().sum();
-    // Log of the mean weight over the no-object likelihood: the likelihood-ratio factor.
-    let log_factor = max_gain + (weight_sum / n as f64).ln();
-    if log_factor.is_finite() {
-        track.log_odds =
-            (track.log_odds + log_factor).clamp(-config.max_log_odds, config.max_log_odds);
-    }
-    if !refit || weight_sum.is_nan() || weight_sum <= 0.0 {
-        return;
-    }
-    let mut m = [0.0; 4];
-    for (x, w) in scratch.particles.iter().zip(weights) {
-        for i in 0..4 {
-            m[i] += w * x[i];
-        }
-    }
-    for v in &mut m {
-        *v /= weight_sum;
-    }
-    let mut s = [[0.0; 4]; 4];
-    for (x, w) in scratch.particles.iter().zip(weights) {
-        for i in 0..4 {
-            for j in 0..=i {
-                s[i][j] += w * (x[i] - m[i]) * (x[j] - m[j]);
-            }
-        }
-    }
-    for i in 0..4 {
-        for j in 0..=i {
-            s[i][j] /= weight_sum;
-            s[j][i] = s[i][j];
-        }
-        s[i][i] = s[i][i].max(config.position_floor_px.powi(2));
-    }
-    // K = P_xb P_bb⁻¹, one column of P_bx at a time through the Cholesky factor.
-    let mut k = [[0.0; 4]; STATE];
-    for (r, row) in k.iter_mut().enumerate() {
-        let p_rb = [
-            track.cov[r][0],
-            track.cov[r][1],
-            track.cov[r][2],
-            track.cov[r][3],
-        ];
-        *row = solve4(l, &p_rb);
-    }
-    let innovation = [
-        m[0] - track.mean[0],
-        m[1] - track.mean[1],
-        m[2] - track.mean[2],
-        m[3] - track.mean[3],
-    ];
-    let mut mean = track.mean;
-    for r in 0..STATE {
-        mean[r] += (0..4).map(|j| k[r][j] * innovation[j]).sum::<f64>();
-    }
-    // cov = P − K P_bx + K S Kᵀ.
-    let mut cov = track.cov;
-    for r in 0..STATE {
-        for c in 0..STATE {
-            let kp: f64 = (0..4).map(|j| k[r][j] * track.cov[j][c]).sum();
-            let ksk: f64 = (0..4)
-                .map(|a| k[r][a] * (0..4).map(|b| s[a][b] * k[c][b]).sum::<f64>())
-                .sum();
-            cov[r][c] = track.cov[r][c] - kp + ksk;
-        }
-    }
-    for r in 0..STATE {
-        for c in 0..r {
-            let v = 0.5 * (cov[r][c] + cov[c][r]);
-            cov[r][c] = v;
-            cov[c][r] = v;
-        }
-    }
-    for i in 4..STATE {
-        cov[i][i] = cov[i][i].max(config.rate_floor_px_s.powi(2));
-    }
-    mean[2] = mean[2].max(1.0);
-    mean[3] = mean[3].max(1.0);
-    track.mean = mean;
-    track.cov = cov;
-}
-
-/// Cholesky factor of a 4 × 4 covariance (with jitter if rounding made it indefinite).
-fn cholesky4(a: &[[f64; 4]; 4]) -> [[f64; 4]; 4] {
-    let mut full = [[0.0; STATE]; STATE];
-    for i in 0..STATE {
-        full[i][i] = 1.0;
-    }
-    for i in 0..4 {
-        full[i][..4].copy_from_slice(&a[i]);
-    }
-    let l = cholesky(&full);
-    let mut out = [[0.0; 4]; 4];
-    for i in 0..4 {
-        out[i].copy_from_slice(&l[i][..4]);
-    }
-    out
-}
-
-/// Solves (L Lᵀ) x = b.
-fn solve4(l: &[[f64; 4]; 4], b: &[f64; 4]) -> [f64; 4] {
-    let mut y = [0.0; 4];
-    for i in 0..4 {
-        y[i] = (b[i] - (0..i).map(|j| l[i][j] * y[j]).sum::<f64>()) / l[i][i];
-    }
-    let mut x = [0.0; 4];
-    for i in (0..4).rev() {
-        x[i] = (y[i] - (i + 1..4).map(|j| l[j][i] * x[j]).sum::<f64>()) / l[i][i];
-    }
-    x
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::core::geometry::BoxXyxy;
 
     /// A 200 × 120 map: background p = 0.05, the given boxes at p = 0.95, and optional patches
     /// of p in [0.45, 0.55] (uncertain).
@@ -1346,15 +534,15 @@ mod tests {
             let track_b = out.tracks.iter().find(|x| x.id != a_id).unwrap();
             assert!(inside(track_a, a), "frame {k}: A {track_a:?}");
             assert!(inside(track_b, b), "frame {k}: B {track_b:?}");
-            let (bx1, by1, bx2, by2) = b;
-            let b_iou = box_iou(
-                (
-                    track_b.cx - track_b.w / 2.0,
-                    track_b.cy - track_b.h / 2.0,
-                    track_b.cx + track_b.w / 2.0,
-                    track_b.cy + track_b.h / 2.0,
-                ),
-                (bx1, by1, bx2, by2),
+            let (x1, y1, x2, y2) = b;
+            let b_iou = crate::core::geometry::iou(
+                &BoxXyxy {
+                    x1: track_b.cx - track_b.w / 2.0,
+                    y1: track_b.cy - track_b.h / 2.0,
+                    x2: track_b.cx + track_b.w / 2.0,
+                    y2: track_b.cy + track_b.h / 2.0,
+                },
+                &BoxXyxy { x1, y1, x2, y2 },
             );
             assert!(b_iou > 0.4, "frame {k}: B IoU {b_iou}");
         }
@@ -1436,12 +624,106 @@ mod tests {
         assert!(missed < seen);
     }
 
+    /// Every number of a step's reports, as bits.
+    fn bits(out: &OccupancyOutput) -> Vec<(u64, u32, Vec<u64>)> {
+        out.tracks
+            .iter()
+            .map(|t| {
+                let mut v = vec![t.cx, t.cy, t.w, t.h, t.vx, t.vy, t.existence];
+                v.extend(t.box_covariance.iter().flatten());
+                (t.id, t.age, v.iter().map(|x| x.to_bits()).collect())
+            })
+            .collect()
+    }
+
     #[test]
-    fn a_non_finite_covariance_cannot_hang_the_factorisation() {
-        let mut a = [[0.0; STATE]; STATE];
-        a[3][3] = f64::NAN;
-        let l = cholesky(&a);
-        assert!(l.iter().flatten().all(|v| v.is_finite()));
+    fn a_state_written_and_read_back_continues_exactly() {
+        use crate::formats::state::{decode, encode};
+        use crate::synth::occupancy::{generate_sequence, SynthConfig};
+        let scene = generate_sequence(
+            &SynthConfig {
+                frames: 40,
+                width: 240,
+                height: 120,
+                noise: 0.3,
+                seed: 5,
+                objects: 3,
+            },
+            0,
+        );
+        let config = OccupancyConfig {
+            particles: 100,
+            min_birth_pixels: 30,
+            ..OccupancyConfig::default()
+        };
+        let mut first = OccupancyTracker::new(config.clone()).unwrap();
+        let mut rng = Rng::seed_from_u64(9);
+        let split = 15;
+        for map in &scene.maps[..split] {
+            first.step(map, 0.1, &mut rng);
+        }
+        assert!(first.state().tracks().len() >= 2, "{:?}", first.existence());
+        // The state and the caller's generator, written and read back.
+        let bytes = encode(&(first.state(), &rng)).unwrap();
+        let (state, mut rng_read): (OccupancyState, Rng) = decode(&bytes).unwrap();
+        assert_eq!(encode(&(&state, &rng_read)).unwrap(), bytes);
+        let mut second = OccupancyTracker::from_state(config, state).unwrap();
+        let mut reported = 0;
+        for map in &scene.maps[split..] {
+            let a = first.step(map, 0.1, &mut rng);
+            let b = second.step(map, 0.1, &mut rng_read);
+            assert_eq!(bits(&a), bits(&b));
+            reported += a.tracks.len();
+        }
+        assert!(reported > 0);
+        assert_eq!(
+            encode(&(first.state(), &rng)).unwrap(),
+            encode(&(second.state(), &rng_read)).unwrap()
+        );
+    }
+
+    #[test]
+    fn states_a_tracker_could_not_have_are_refused() {
+        let mut t = tracker();
+        let mut rng = Rng::seed_from_u64(3);
+        t.step(&scene(&[(40.0, 40.0, 80.0, 80.0)], &[]), 0.1, &mut rng);
+        let good = t.state().clone();
+        assert_eq!(good.tracks().len(), 1);
+        let config = t.config().clone();
+        let refused = |edit: &dyn Fn(&mut OccupancyState)| {
+            let mut state = good.clone();
+            edit(&mut state);
+            OccupancyTracker::from_state(config.clone(), state).unwrap_err()
+        };
+        assert_eq!(
+            refused(&|s| s.next_id = 1),
+            InvalidState::IdNotIssued { id: 1, next_id: 1 }
+        );
+        assert_eq!(refused(&|s| s.next_id = 0), InvalidState::NextId(0));
+        assert_eq!(
+            refused(&|s| {
+                let copy = s.tracks[0].clone();
+                s.tracks.push(copy);
+            }),
+            InvalidState::DuplicateId(1)
+        );
+        assert_eq!(
+            refused(&|s| s.tracks[0].cov[(2, 3)] = f64::NAN),
+            InvalidState::NonFinite(1)
+        );
+        assert_eq!(
+            refused(&|s| s.tracks[0].cov[(5, 5)] = -1.0),
+            InvalidState::NegativeVariance(1)
+        );
+        let bad_config = OccupancyConfig {
+            particles: 0,
+            ..config.clone()
+        };
+        assert!(matches!(
+            OccupancyTracker::from_state(bad_config, good.clone()),
+            Err(InvalidState::Config(_))
+        ));
+        assert!(OccupancyTracker::from_state(config, good).is_ok());
     }
 
     #[test]
@@ -1465,6 +747,22 @@ mod tests {
             ..Default::default()
         })
         .is_err());
+        // Log odds beyond what the shared logit resolves, and a birth outside the bound.
+        assert!(OccupancyTracker::new(OccupancyConfig {
+            max_log_odds: 25.0,
+            ..Default::default()
+        })
+        .is_err());
+        assert!(OccupancyTracker::new(OccupancyConfig {
+            birth_existence: 1e-12,
+            ..Default::default()
+        })
+        .is_err());
+        assert!(OccupancyTracker::new(OccupancyConfig {
+            max_log_odds: MAX_LOG_ODDS,
+            ..Default::default()
+        })
+        .is_ok());
     }
 }
 
