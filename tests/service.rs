@@ -243,6 +243,27 @@ async fn http_sessions_frames_and_a_table_of_bad_inputs() {
     assert_eq!(bytes.tracks.len(), 2);
     assert_eq!(bytes.tracks[0].object_id.len(), 16);
 
+    // A JSON frame without a Content-Type is read as JSON (HTTP's unset type; Zenoh's is
+    // protobuf); `zenoh/bytes`, Zenoh's name for unset, means nothing over HTTP.
+    let unset = t(c
+        .post(url(&s, "/v1/sessions/cam/frames?wait=true"))
+        .body(boxes_frame(12, 148.0).to_string())
+        .send())
+    .await
+    .unwrap();
+    assert_eq!(unset.status().as_u16(), 200);
+    let (status, body) = post_raw(
+        &c,
+        &url(&s, "/v1/sessions/cam/frames"),
+        "zenoh/bytes",
+        pb::Frame::from(&frame).encode_to_vec(),
+    )
+    .await;
+    assert_eq!(
+        (status, body["error"]["code"].as_str()),
+        (415, Some("unsupported_media_type"))
+    );
+
     // Sessions list, info, delete.
     let list: Value = t(t(c.get(url(&s, "/v1/sessions")).send())
         .await
@@ -257,8 +278,8 @@ async fn http_sessions_frames_and_a_table_of_bad_inputs() {
         .json())
     .await
     .unwrap();
-    assert_eq!(info["frames_processed"], 5);
-    assert_eq!(info["last_sequence"], 11);
+    assert_eq!(info["frames_processed"], 6);
+    assert_eq!(info["last_sequence"], 12);
     let r = t(c.delete(url(&s, "/v1/sessions/cam")).send())
         .await
         .unwrap();
@@ -272,7 +293,20 @@ async fn http_sessions_frames_and_a_table_of_bad_inputs() {
     let dropped = metric(&c, &s, "tracker_frames_dropped_total").await;
     let queued = metric(&c, &s, "tracker_queued_frames").await;
     assert_eq!(received, processed + dropped + queued);
-    assert_eq!(processed, 9);
+    assert_eq!(processed, 10);
+    // OpenMetrics text, as its content type says.
+    let r = t(c.get(url(&s, "/metrics")).send()).await.unwrap();
+    assert!(
+        r.headers()["content-type"]
+            .to_str()
+            .unwrap()
+            .starts_with("application/openmetrics-text; version=1.0.0"),
+        "{:?}",
+        r.headers()
+    );
+    let text = t(r.text()).await.unwrap();
+    assert!(text.ends_with("# EOF\n"), "{text}");
+    assert!(text.contains("# TYPE tracker_frames_dropped counter\n"), "{text}");
 
     // Health, readiness, the OpenAPI document.
     assert_eq!(

@@ -1,8 +1,9 @@
 //! The HTTP API (axum): sessions, frames, tracks, streams, health, metrics and the OpenAPI
 //! document generated from these handlers (`/openapi.json`).
 //!
-//! Every error is `{"error": {"code", "message"}}` with a stable code; the status follows the
-//! code (see [`status_of`]). Bodies are read with explicit limits, so an oversized body is a 413
+//! Every error is `{"error": {"code", "message"}}` with a stable [`ErrorCode`]; the status
+//! follows the code (see [`status_of`]). Bodies are decoded by [`crate::wire::decode`]: this
+//! shell passes the bytes and their `Content-Type`. Bodies are read with explicit limits, so an oversized body is a 413
 //! with that body, not a dropped connection.
 
 use std::convert::Infallible;
@@ -23,10 +24,12 @@ use serde::Deserialize;
 use tokio::sync::{broadcast, watch};
 use utoipa::OpenApi;
 
-use super::metrics::Transport;
+use super::metrics::{self as service_metrics, Transport};
 use super::registry::{Published, Registry, ServiceError};
 use crate::formats::mot::{self, MotTrackBox};
-use crate::wire::convert::{self, FrameEncoding, FrameError};
+use crate::wire::convert::FrameError;
+use crate::wire::decode::{self, FrameEncoding, SpecError};
+use crate::wire::error::ErrorCode;
 use crate::wire::message::{
     BoundingBox2D, CompressedImage, Detection, ErrorBody, ErrorDetail, Frame, FrameAccepted, Mode,
     OccupancyMap, Payload, RawImage, SessionInfo, SessionSpec, Track, TrackUpdate,
@@ -45,50 +48,70 @@ pub struct AppState {
     pub shutdown: watch::Receiver<bool>,
 }
 
-/// An error answer.
+/// An error answer; its status is its code's ([`status_of`]).
 #[derive(Debug)]
 pub struct ApiError {
-    pub status: StatusCode,
-    pub code: &'static str,
+    pub code: ErrorCode,
     pub message: String,
 }
 
 impl ApiError {
-    fn new(status: StatusCode, code: &'static str, message: impl Into<String>) -> Self {
+    fn new(code: ErrorCode, message: impl Into<String>) -> Self {
         ApiError {
-            status,
             code,
             message: message.into(),
         }
     }
 }
 
-/// The HTTP status of an error code.
-pub fn status_of(code: &str) -> StatusCode {
+/// The HTTP status of an error code (`docs/SERVICE.md`'s error table; a test keeps them equal).
+pub fn status_of(code: ErrorCode) -> StatusCode {
+    use ErrorCode as C;
     match code {
-        "unknown_session" | "not_found" => StatusCode::NOT_FOUND,
-        "session_exists" | "sequence_conflict" => StatusCode::CONFLICT,
-        "bad_header" => StatusCode::BAD_REQUEST,
-        "upgrade_required" => StatusCode::UPGRADE_REQUIRED,
-        "payload_too_large" | "image_too_large" => StatusCode::PAYLOAD_TOO_LARGE,
-        "unsupported_media_type" | "unsupported_image" => StatusCode::UNSUPPORTED_MEDIA_TYPE,
-        "queue_full" | "queue_overflow" | "session_limit" => StatusCode::TOO_MANY_REQUESTS,
-        "draining" | "session_closed" | "timeout" => StatusCode::SERVICE_UNAVAILABLE,
-        "malformed_body" | "malformed_frame" | "missing_payload" | "invalid_session_id"
-        | "bad_query" => StatusCode::BAD_REQUEST,
-        "internal" => StatusCode::INTERNAL_SERVER_ERROR,
-        _ => StatusCode::UNPROCESSABLE_ENTITY,
+        C::MalformedFrame
+        | C::MalformedBody
+        | C::MissingPayload
+        | C::InvalidSessionId
+        | C::BadQuery
+        | C::BadHeader => StatusCode::BAD_REQUEST,
+        C::UnknownSession | C::NotFound => StatusCode::NOT_FOUND,
+        C::MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
+        C::SequenceConflict | C::SessionExists => StatusCode::CONFLICT,
+        C::PayloadTooLarge | C::ImageTooLarge => StatusCode::PAYLOAD_TOO_LARGE,
+        C::UnsupportedMediaType | C::UnsupportedImage => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+        C::InvalidDetection
+        | C::InvalidMap
+        | C::InvalidImage
+        | C::WrongPayload
+        | C::SessionMismatch
+        | C::NoDetector
+        | C::TooManyDetections
+        | C::TooManySamples
+        | C::TooManyClasses
+        | C::TimestampNotIncreasing
+        | C::MapSizeChanged
+        | C::InvalidConfig => StatusCode::UNPROCESSABLE_ENTITY,
+        C::UpgradeRequired => StatusCode::UPGRADE_REQUIRED,
+        C::QueueFull | C::QueueOverflow | C::SessionLimit => StatusCode::TOO_MANY_REQUESTS,
+        C::Internal => StatusCode::INTERNAL_SERVER_ERROR,
+        C::Draining | C::Timeout | C::SessionClosed => StatusCode::SERVICE_UNAVAILABLE,
     }
 }
 
 /// A blocking task that panicked: a bug, answered as 500 `internal`.
 fn internal(e: tokio::task::JoinError) -> ApiError {
-    ApiError::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", e.to_string())
+    ApiError::new(ErrorCode::Internal, e.to_string())
 }
 
 impl From<ServiceError> for ApiError {
     fn from(e: ServiceError) -> Self {
-        ApiError::new(status_of(e.code()), e.code(), e.to_string())
+        ApiError::new(e.code(), e.to_string())
+    }
+}
+
+impl From<SpecError> for ApiError {
+    fn from(e: SpecError) -> Self {
+        ApiError::new(e.code(), e.to_string())
     }
 }
 
@@ -102,11 +125,11 @@ impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         let body = ErrorBody {
             error: ErrorDetail {
-                code: self.code.to_string(),
+                code: self.code,
                 message: self.message,
             },
         };
-        (self.status, Json(body)).into_response()
+        (status_of(self.code), Json(body)).into_response()
     }
 }
 
@@ -125,11 +148,10 @@ pub fn router(state: AppState) -> Router {
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
         .route("/openapi.json", get(openapi))
-        .fallback(|| async { ApiError::new(StatusCode::NOT_FOUND, "not_found", "no such route") })
+        .fallback(|| async { ApiError::new(ErrorCode::NotFound, "no such route") })
         .method_not_allowed_fallback(|| async {
             ApiError::new(
-                StatusCode::METHOD_NOT_ALLOWED,
-                "method_not_allowed",
+                ErrorCode::MethodNotAllowed,
                 "this route does not take that method",
             )
         })
@@ -173,6 +195,7 @@ pub fn router(state: AppState) -> Router {
         Mode,
         ErrorBody,
         ErrorDetail,
+        ErrorCode,
         FrameAccepted,
         ExportFormat
     ))
@@ -192,32 +215,20 @@ async fn read_body(body: Body, limit: usize) -> Result<Bytes, ApiError> {
         let too_large = format!("{e:?}").contains("LengthLimitError");
         if too_large {
             ApiError::new(
-                StatusCode::PAYLOAD_TOO_LARGE,
-                "payload_too_large",
+                ErrorCode::PayloadTooLarge,
                 format!("the body is larger than the limit of {limit} bytes"),
             )
         } else {
-            ApiError::new(
-                StatusCode::BAD_REQUEST,
-                "malformed_body",
-                format!("reading the body: {e}"),
-            )
+            ApiError::new(ErrorCode::MalformedBody, format!("reading the body: {e}"))
         }
     })
 }
 
-fn content_type(headers: &HeaderMap) -> String {
+/// The request's `Content-Type` as sent (`None`: unset), for [`decode`] to read.
+fn content_type(headers: &HeaderMap) -> Option<String> {
     headers
         .get(header::CONTENT_TYPE)
-        .and_then(|v| v.to_str().ok())
-        .map(|v| {
-            v.split(';')
-                .next()
-                .unwrap_or("")
-                .trim()
-                .to_ascii_lowercase()
-        })
-        .unwrap_or_default()
+        .map(|v| String::from_utf8_lossy(v.as_bytes()).into_owned())
 }
 
 fn session(registry: &Registry, id: &str) -> Result<Arc<super::registry::Session>, ApiError> {
@@ -250,44 +261,7 @@ async fn create_session(
 ) -> Result<Response, ApiError> {
     let (parts, body) = request.into_parts();
     let bytes = read_body(body, CONTROL_BODY_BYTES).await?;
-    let spec: SessionSpec = if bytes.iter().all(u8::is_ascii_whitespace) {
-        SessionSpec::default()
-    } else {
-        let malformed = |e: String| {
-            ApiError::new(
-                StatusCode::BAD_REQUEST,
-                "malformed_body",
-                format!("session spec: {e}"),
-            )
-        };
-        match content_type(&parts.headers).as_str() {
-            "" | encoding::JSON => {
-                // An object or null, as the schema says (serde would also take an array of the
-                // fields); null, like an empty body, means every default.
-                match serde_json::from_slice(&bytes).map_err(|e| malformed(e.to_string()))? {
-                    serde_json::Value::Null => SessionSpec::default(),
-                    value @ serde_json::Value::Object(_) => {
-                        serde_json::from_value(value).map_err(|e| malformed(e.to_string()))?
-                    }
-                    _ => return Err(malformed("a session spec is a JSON object".into())),
-                }
-            }
-            encoding::PROTOBUF | "application/x-protobuf" => {
-                let config = pb::SessionConfig::decode(bytes.as_ref())
-                    .map_err(|e| malformed(e.to_string()))?;
-                SessionSpec::try_from(config).map_err(malformed)?
-            }
-            kind => {
-                return Err(ApiError::new(
-                    StatusCode::UNSUPPORTED_MEDIA_TYPE,
-                    "unsupported_media_type",
-                    format!(
-                        "sessions are created from application/json or a protobuf SessionConfig, got {kind}"
-                    ),
-                ))
-            }
-        }
-    };
+    let spec = decode::decode_session_spec(&bytes, content_type(&parts.headers).as_deref())?;
     let registry = app.registry.clone();
     // Reading a calibration file is I/O: off the async runtime.
     let session = tokio::task::spawn_blocking(move || registry.create(spec))
@@ -354,9 +328,9 @@ struct FrameQuery {
     timestamp_ns: Option<u64>,
 }
 
-/// Send a frame: JSON (`application/json`, a Frame), protobuf (`application/protobuf` or
-/// `application/x-protobuf`, a `tracker.v1.Frame`), or a bare `image/png` / `image/jpeg`
-/// (optionally `?sequence=&timestamp_ns=`). A frame without a sequence number is numbered in
+/// Send a frame: JSON (`application/json`, or no `Content-Type`; a Frame), protobuf
+/// (`application/protobuf` or `application/x-protobuf`, a `tracker.v1.Frame`), or a bare
+/// `image/png` / `image/jpeg` (optionally `?sequence=&timestamp_ns=`). A frame without a sequence number is numbered in
 /// arrival order (one after the session's last accepted frame); one without a timestamp gets
 /// its arrival time (ns since the Unix epoch, kept increasing).
 #[utoipa::path(post, path = "/v1/sessions/{id}/frames", tag = "frames",
@@ -407,8 +381,7 @@ async fn post_frame(
         .await
         .map_err(|_| {
             ApiError::new(
-                StatusCode::SERVICE_UNAVAILABLE,
-                "timeout",
+                ErrorCode::Timeout,
                 "the frame was not processed within 10 s (it stays queued)",
             )
         })?
@@ -423,8 +396,7 @@ async fn take_frame(
     request: Request,
     received_at: Instant,
 ) -> Result<super::registry::Submitted, ApiError> {
-    let Query(query) =
-        query.map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, "bad_query", e.body_text()))?;
+    let Query(query) = query.map_err(|e| ApiError::new(ErrorCode::BadQuery, e.body_text()))?;
     if registry.draining() {
         return Err(ServiceError::Draining.into());
     }
@@ -443,15 +415,14 @@ async fn take_frame(
                 let _ = axum::body::to_bytes(body, 4 * limit).await;
             }
             return Err(ApiError::new(
-                StatusCode::PAYLOAD_TOO_LARGE,
-                "payload_too_large",
+                ErrorCode::PayloadTooLarge,
                 format!("the body of {length} bytes is larger than the limit of {limit} bytes"),
             ));
         }
     }
-    let encoding = FrameEncoding::of_media_type(&content_type(&parts.headers))?;
+    let encoding = FrameEncoding::of(Transport::Http, content_type(&parts.headers).as_deref())?;
     let bytes = read_body(body, limit).await?;
-    let mut frame = convert::decode_frame(&bytes, encoding)?;
+    let mut frame = decode::decode_frame(&bytes, encoding)?;
     if let FrameEncoding::Image(_) = encoding {
         // A bare image's numbers, when the client gives them, come with the query.
         frame.sequence = query.sequence;
@@ -544,8 +515,7 @@ async fn events(
                 .filter(|&n| n <= crate::wire::message::MAX_WHOLE)
                 .ok_or_else(|| {
                     ApiError::new(
-                        StatusCode::BAD_REQUEST,
-                        "bad_header",
+                        ErrorCode::BadHeader,
                         "Last-Event-ID must be a sequence number (a whole number from 0 to 2^63 - 1)",
                     )
                 })?,
@@ -618,8 +588,7 @@ async fn stream_ws(
     let s = session(&app.registry, &id)?;
     let upgrade = upgrade.map_err(|e| {
         ApiError::new(
-            StatusCode::UPGRADE_REQUIRED,
-            "upgrade_required",
+            ErrorCode::UpgradeRequired,
             format!("GET .../stream is a WebSocket: {}", e.body_text()),
         )
     })?;
@@ -718,7 +687,7 @@ async fn export(
 ) -> Result<Response, ApiError> {
     let Query(ExportQuery {
         format: ExportFormat::Mot,
-    }) = query.map_err(|e| ApiError::new(StatusCode::BAD_REQUEST, "bad_query", e.body_text()))?;
+    }) = query.map_err(|e| ApiError::new(ErrorCode::BadQuery, e.body_text()))?;
     let s = session(&app.registry, &id)?;
     let history = s.rows();
     let text = tokio::task::spawn_blocking(move || {
@@ -766,15 +735,15 @@ async fn readyz(State(app): State<AppState>) -> Result<&'static str, ApiError> {
     Ok("ready\n")
 }
 
-/// Prometheus text.
+/// The metrics, OpenMetrics text (what Prometheus scrapes).
 #[utoipa::path(get, path = "/metrics", tag = "health",
-    responses((status = 200, content_type = "text/plain", description = "Prometheus text exposition")))]
+    responses((status = 200, content_type = "application/openmetrics-text", description = "OpenMetrics text exposition")))]
 async fn metrics(State(app): State<AppState>) -> Response {
     let text = app.registry.metrics.render(app.registry.gauges());
     (
         [(
             header::CONTENT_TYPE,
-            HeaderValue::from_static("text/plain; version=0.0.4"),
+            HeaderValue::from_static(service_metrics::CONTENT_TYPE),
         )],
         text,
     )
@@ -815,20 +784,85 @@ mod tests {
         );
     }
 
-    #[test]
-    fn every_error_code_has_its_status() {
-        for (code, status) in [
-            ("unknown_session", 404),
-            ("sequence_conflict", 409),
-            ("session_exists", 409),
-            ("payload_too_large", 413),
-            ("unsupported_media_type", 415),
-            ("invalid_detection", 422),
-            ("queue_full", 429),
-            ("draining", 503),
-            ("malformed_frame", 400),
-        ] {
-            assert_eq!(status_of(code).as_u16(), status, "{code}");
+    /// `docs/SERVICE.md`'s error table, `status → codes`: the backticked names of each row,
+    /// remarks in parentheses left out.
+    fn documented_statuses() -> Vec<(u16, Vec<String>)> {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/SERVICE.md");
+        let text = std::fs::read_to_string(path).unwrap();
+        let table = text
+            .split_once("| status | codes |")
+            .expect("docs/SERVICE.md has the error table")
+            .1;
+        let mut rows = Vec::new();
+        for line in table.lines().skip(2) {
+            let Some(row) = line.strip_prefix("| ") else {
+                break;
+            };
+            let (status, codes) = row.split_once(" | ").unwrap();
+            let mut bare = String::new();
+            let mut depth = 0;
+            for c in codes.chars() {
+                match c {
+                    '(' => depth += 1,
+                    ')' => depth -= 1,
+                    _ if depth == 0 => bare.push(c),
+                    _ => {}
+                }
+            }
+            let names = bare
+                .split('`')
+                .skip(1)
+                .step_by(2)
+                .map(str::to_string)
+                .collect();
+            rows.push((status.trim().parse().unwrap(), names));
         }
+        rows
+    }
+
+    #[test]
+    fn every_error_code_has_its_documented_status() {
+        let rows = documented_statuses();
+        for (_, names) in &rows {
+            for name in names {
+                assert!(
+                    serde_json::from_value::<ErrorCode>(name.as_str().into()).is_ok(),
+                    "docs/SERVICE.md lists `{name}`, which is no error code"
+                );
+            }
+        }
+        for &code in ErrorCode::ALL {
+            let status = status_of(code);
+            assert!(
+                status.is_client_error() || status.is_server_error(),
+                "{code}: {status}"
+            );
+            let documented: Vec<u16> = rows
+                .iter()
+                .filter(|(_, names)| names.iter().any(|n| code == n.as_str()))
+                .map(|(status, _)| *status)
+                .collect();
+            assert_eq!(
+                documented,
+                [status.as_u16()],
+                "{code}: status {status}, docs/SERVICE.md's error table says {documented:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn error_bodies_carry_the_code_and_its_status() {
+        let response = ApiError::new(ErrorCode::SequenceConflict, "late").into_response();
+        assert_eq!(response.status(), StatusCode::CONFLICT);
+        let body = ErrorBody {
+            error: ErrorDetail {
+                code: ErrorCode::SequenceConflict,
+                message: "late".into(),
+            },
+        };
+        assert_eq!(
+            serde_json::to_value(&body).unwrap(),
+            serde_json::json!({"error": {"code": "sequence_conflict", "message": "late"}})
+        );
     }
 }

@@ -1,31 +1,28 @@
-//! The service's counters, rendered as Prometheus text on `/metrics`.
+//! The service's counters, in a `prometheus-client` registry of its own (no global recorder, so
+//! several services in one process, as in the tests, keep separate books), encoded on
+//! `/metrics` as OpenMetrics text.
 //!
 //! Accounting invariant: every frame that reaches the service (HTTP request to a frames route,
 //! Zenoh sample on a frames key) is counted once in `tracker_frames_received_total` and ends in
 //! exactly one of `tracker_frames_processed_total` or `tracker_frames_dropped_total{reason}`;
 //! until then it is in `tracker_queued_frames`. So received = processed + dropped + queued.
 
-use std::collections::BTreeMap;
-use std::fmt::Write;
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Mutex;
 use std::time::Duration;
 
-/// Where a frame came in.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
-pub enum Transport {
-    Http,
-    Zenoh,
-}
+use prometheus_client::encoding::{EncodeLabelSet, EncodeLabelValue, LabelValueEncoder};
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::Gauge;
+use prometheus_client::metrics::histogram::Histogram;
+use prometheus_client::registry::Registry;
 
-impl Transport {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Transport::Http => "http",
-            Transport::Zenoh => "zenoh",
-        }
-    }
-}
+use crate::wire::error::ErrorCode;
+
+pub use crate::wire::decode::Transport;
+
+/// The `Content-Type` of [`Metrics::render`]'s text.
+pub const CONTENT_TYPE: &str = "application/openmetrics-text; version=1.0.0; charset=utf-8";
 
 /// Upper bounds of the processing-time histogram, seconds.
 const STEP_BUCKETS_S: [f64; 12] = [
@@ -37,74 +34,62 @@ const AGE_BUCKETS_S: [f64; 12] = [
     1e-4, 2.5e-4, 5e-4, 1e-3, 2.5e-3, 5e-3, 1e-2, 2.5e-2, 5e-2, 1e-1, 2.5e-1, 1.0,
 ];
 
-/// The `# HELP` and `# TYPE` lines of a metric.
-fn block(text: &mut String, name: &str, kind: &str, help: &str) {
-    let _ = writeln!(text, "# HELP {name} {help}\n# TYPE {name} {kind}");
+impl EncodeLabelValue for Transport {
+    fn encode(&self, encoder: &mut LabelValueEncoder) -> std::fmt::Result {
+        std::fmt::Write::write_str(encoder, self.as_str())
+    }
 }
 
-/// A Prometheus histogram of durations with fixed bounds.
+impl EncodeLabelValue for ErrorCode {
+    fn encode(&self, encoder: &mut LabelValueEncoder) -> std::fmt::Result {
+        std::fmt::Write::write_str(encoder, self.as_str())
+    }
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct TransportLabel {
+    transport: Transport,
+}
+
+/// A dropped frame's labels: its transport and the error code that dropped it.
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct DropLabels {
+    transport: Transport,
+    reason: ErrorCode,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct ReasonLabel {
+    reason: &'static str,
+}
+
+#[derive(Clone, Debug, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct ChannelLabel {
+    channel: &'static str,
+}
+
+/// The service's metrics. Counters and histograms are the registry's (clones share their
+/// values); the gauges are figures of the moment, set from [`Gauges`] when the text is encoded.
 #[derive(Debug)]
-struct Histogram<const N: usize> {
-    buckets: [AtomicU64; N],
-    count: AtomicU64,
-    sum_ns: AtomicU64,
-}
-
-impl<const N: usize> Default for Histogram<N> {
-    fn default() -> Self {
-        Histogram {
-            buckets: std::array::from_fn(|_| AtomicU64::new(0)),
-            count: AtomicU64::new(0),
-            sum_ns: AtomicU64::new(0),
-        }
-    }
-}
-
-impl<const N: usize> Histogram<N> {
-    fn observe(&self, bounds: &[f64; N], took: Duration) {
-        let s = took.as_secs_f64();
-        for (bound, count) in bounds.iter().zip(&self.buckets) {
-            if s <= *bound {
-                count.fetch_add(1, Ordering::Relaxed);
-            }
-        }
-        self.count.fetch_add(1, Ordering::Relaxed);
-        self.sum_ns.fetch_add(
-            u64::try_from(took.as_nanos()).unwrap_or(u64::MAX),
-            Ordering::Relaxed,
-        );
-    }
-
-    fn render(&self, text: &mut String, bounds: &[f64; N], name: &str, help: &str) {
-        block(text, name, "histogram", help);
-        for (bound, count) in bounds.iter().zip(&self.buckets) {
-            let _ = writeln!(
-                text,
-                "{name}_bucket{{le=\"{bound}\"}} {}",
-                count.load(Ordering::Relaxed)
-            );
-        }
-        let count = self.count.load(Ordering::Relaxed);
-        let _ = writeln!(
-            text,
-            "{name}_bucket{{le=\"+Inf\"}} {count}\n{name}_sum {}\n{name}_count {count}",
-            self.sum_ns.load(Ordering::Relaxed) as f64 / 1e9
-        );
-    }
-}
-
-#[derive(Debug, Default)]
 pub struct Metrics {
-    received: [AtomicU64; 2],
-    processed: AtomicU64,
-    dropped: Mutex<BTreeMap<(Transport, &'static str), u64>>,
-    skipped_boxes: AtomicU64,
-    published: Mutex<BTreeMap<&'static str, u64>>,
-    publish_errors: AtomicU64,
-    sessions_created: AtomicU64,
-    sessions_closed: Mutex<BTreeMap<&'static str, u64>>,
-    steps: Histogram<{ STEP_BUCKETS_S.len() }>,
-    ages: Histogram<{ AGE_BUCKETS_S.len() }>,
+    registry: Registry,
+    /// `received` by transport, indexed by `Transport as usize` (both always shown).
+    received: [Counter; 2],
+    processed: Counter,
+    dropped: Family<DropLabels, Counter>,
+    skipped_zero_area: Counter,
+    published: Family<ChannelLabel, Counter>,
+    publish_errors: Counter,
+    sessions_created: Counter,
+    sessions_closed: Family<ReasonLabel, Counter>,
+    steps: Histogram,
+    ages: Histogram,
+    queued_frames: Gauge,
+    sessions: Gauge,
+    ready: Gauge,
+    /// Held while the gauges are set and the text encoded, so concurrent scrapes each show
+    /// their own figures.
+    render: Mutex<()>,
 }
 
 /// Figures of the moment that the counters do not hold.
@@ -115,214 +100,179 @@ pub struct Gauges {
     pub ready: bool,
 }
 
+impl Default for Metrics {
+    /// Every metric at zero, registered in the order `/metrics` lists them. Counters are
+    /// registered without their `_total`, which the encoder appends.
+    fn default() -> Self {
+        let mut registry = Registry::default();
+        let received = Family::<TransportLabel, Counter>::default();
+        registry.register(
+            "tracker_frames_received",
+            "Frames that reached the service",
+            received.clone(),
+        );
+        let processed = Counter::default();
+        registry.register(
+            "tracker_frames_processed",
+            "Frames the trackers processed",
+            processed.clone(),
+        );
+        let dropped = Family::<DropLabels, Counter>::default();
+        registry.register(
+            "tracker_frames_dropped",
+            "Frames dropped, by transport and reason (the error code)",
+            dropped.clone(),
+        );
+        let queued_frames = Gauge::default();
+        registry.register(
+            "tracker_queued_frames",
+            "Frames waiting in session queues",
+            queued_frames.clone(),
+        );
+        let skipped = Family::<ReasonLabel, Counter>::default();
+        registry.register(
+            "tracker_boxes_skipped",
+            "Detections left out for having zero width or height",
+            skipped.clone(),
+        );
+        let published = Family::<ChannelLabel, Counter>::default();
+        registry.register(
+            "tracker_published",
+            "Messages published, by channel",
+            published.clone(),
+        );
+        let publish_errors = Counter::default();
+        registry.register(
+            "tracker_publish_errors",
+            "Zenoh puts that failed",
+            publish_errors.clone(),
+        );
+        let sessions = Gauge::default();
+        registry.register("tracker_sessions", "Open sessions", sessions.clone());
+        let sessions_created = Counter::default();
+        registry.register(
+            "tracker_sessions_created",
+            "Sessions created",
+            sessions_created.clone(),
+        );
+        let sessions_closed = Family::<ReasonLabel, Counter>::default();
+        registry.register(
+            "tracker_sessions_closed",
+            "Sessions closed, by reason",
+            sessions_closed.clone(),
+        );
+        let steps = Histogram::new(STEP_BUCKETS_S);
+        registry.register(
+            "tracker_frame_processing_seconds",
+            "Tracker time per frame",
+            steps.clone(),
+        );
+        let ages = Histogram::new(AGE_BUCKETS_S);
+        registry.register(
+            "tracker_frame_age_seconds",
+            "Time from a processed frame's arrival to the publication of its update (queue wait, decoding, detector, tracker, publication)",
+            ages.clone(),
+        );
+        let ready = Gauge::default();
+        registry.register(
+            "tracker_ready",
+            "1 when the service takes frames",
+            ready.clone(),
+        );
+        let transport = |transport| received.get_or_create_owned(&TransportLabel { transport });
+        Metrics {
+            received: [transport(Transport::Http), transport(Transport::Zenoh)],
+            processed,
+            dropped,
+            skipped_zero_area: skipped.get_or_create_owned(&ReasonLabel {
+                reason: "zero_area",
+            }),
+            published,
+            publish_errors,
+            sessions_created,
+            sessions_closed,
+            steps,
+            ages,
+            queued_frames,
+            sessions,
+            ready,
+            registry,
+            render: Mutex::new(()),
+        }
+    }
+}
+
 impl Metrics {
     pub fn received(&self, transport: Transport) {
-        self.received[transport as usize].fetch_add(1, Ordering::Relaxed);
+        self.received[transport as usize].inc();
     }
 
-    pub fn dropped(&self, transport: Transport, reason: &'static str) {
-        let mut d = self.dropped.lock().unwrap_or_else(|e| e.into_inner());
-        *d.entry((transport, reason)).or_default() += 1;
+    /// A frame dropped for `reason`: every drop has an error code.
+    pub fn dropped(&self, transport: Transport, reason: ErrorCode) {
+        self.dropped
+            .get_or_create(&DropLabels { transport, reason })
+            .inc();
     }
 
     pub fn processed(&self, took: Duration, skipped_boxes: usize) {
-        self.processed.fetch_add(1, Ordering::Relaxed);
-        self.skipped_boxes
-            .fetch_add(skipped_boxes as u64, Ordering::Relaxed);
-        self.steps.observe(&STEP_BUCKETS_S, took);
+        self.processed.inc();
+        self.skipped_zero_area.inc_by(skipped_boxes as u64);
+        self.steps.observe(took.as_secs_f64());
     }
 
     /// A processed frame's age when its update was published.
     pub fn published_age(&self, age: Duration) {
-        self.ages.observe(&AGE_BUCKETS_S, age);
+        self.ages.observe(age.as_secs_f64());
     }
 
     pub fn published(&self, channel: &'static str) {
-        let mut p = self.published.lock().unwrap_or_else(|e| e.into_inner());
-        *p.entry(channel).or_default() += 1;
+        self.published
+            .get_or_create(&ChannelLabel { channel })
+            .inc();
     }
 
     pub fn publish_error(&self) {
-        self.publish_errors.fetch_add(1, Ordering::Relaxed);
+        self.publish_errors.inc();
     }
 
     pub fn session_created(&self) {
-        self.sessions_created.fetch_add(1, Ordering::Relaxed);
+        self.sessions_created.inc();
     }
 
     pub fn session_closed(&self, reason: &'static str) {
-        let mut c = self
-            .sessions_closed
-            .lock()
-            .unwrap_or_else(|e| e.into_inner());
-        *c.entry(reason).or_default() += 1;
+        self.sessions_closed
+            .get_or_create(&ReasonLabel { reason })
+            .inc();
     }
 
     /// Total frames received, processed and dropped (all transports).
     pub fn totals(&self) -> (u64, u64, u64) {
-        let received = self
-            .received
-            .iter()
-            .map(|c| c.load(Ordering::Relaxed))
+        let received = self.received.iter().map(Counter::get).sum();
+        let dropped = [Transport::Http, Transport::Zenoh]
+            .into_iter()
+            .flat_map(|transport| {
+                ErrorCode::ALL
+                    .iter()
+                    .map(move |&reason| DropLabels { transport, reason })
+            })
+            .filter_map(|labels| self.dropped.get(&labels).map(|c| c.get()))
             .sum();
-        let dropped = self
-            .dropped
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .values()
-            .sum();
-        (received, self.processed.load(Ordering::Relaxed), dropped)
+        (received, self.processed.get(), dropped)
     }
 
-    /// Drops of one reason, all transports.
-    pub fn dropped_for(&self, reason: &str) -> u64 {
-        self.dropped
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .iter()
-            .filter(|((_, r), _)| *r == reason)
-            .map(|(_, n)| n)
-            .sum()
-    }
-
-    /// The Prometheus text exposition.
+    /// The OpenMetrics text exposition ([`CONTENT_TYPE`]), with `gauges` as the figures of the
+    /// moment.
     pub fn render(&self, gauges: Gauges) -> String {
+        let _rendering = self.render.lock().unwrap_or_else(|e| e.into_inner());
+        let whole = |n: u64| i64::try_from(n).unwrap_or(i64::MAX);
+        self.sessions.set(whole(gauges.sessions));
+        self.queued_frames.set(whole(gauges.queued_frames));
+        self.ready.set(i64::from(gauges.ready));
         let mut text = String::new();
-        block(
-            &mut text,
-            "tracker_frames_received_total",
-            "counter",
-            "Frames that reached the service.",
-        );
-        for t in [Transport::Http, Transport::Zenoh] {
-            let _ = writeln!(
-                text,
-                "tracker_frames_received_total{{transport=\"{}\"}} {}",
-                t.as_str(),
-                self.received[t as usize].load(Ordering::Relaxed)
-            );
+        if let Err(e) = prometheus_client::encoding::text::encode(&mut text, &self.registry) {
+            // Only a label encoder can fail, and ours write plain strings.
+            tracing::error!("encoding the metrics: {e}");
         }
-        block(
-            &mut text,
-            "tracker_frames_processed_total",
-            "counter",
-            "Frames the trackers processed.",
-        );
-        let _ = writeln!(
-            text,
-            "tracker_frames_processed_total {}",
-            self.processed.load(Ordering::Relaxed)
-        );
-        block(
-            &mut text,
-            "tracker_frames_dropped_total",
-            "counter",
-            "Frames dropped, by transport and reason (the error code).",
-        );
-        for ((t, reason), n) in self
-            .dropped
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .iter()
-        {
-            let _ = writeln!(
-                text,
-                "tracker_frames_dropped_total{{transport=\"{}\",reason=\"{reason}\"}} {n}",
-                t.as_str()
-            );
-        }
-        block(
-            &mut text,
-            "tracker_queued_frames",
-            "gauge",
-            "Frames waiting in session queues.",
-        );
-        let _ = writeln!(text, "tracker_queued_frames {}", gauges.queued_frames);
-        block(
-            &mut text,
-            "tracker_boxes_skipped_total",
-            "counter",
-            "Detections left out for having zero width or height.",
-        );
-        let _ = writeln!(
-            text,
-            "tracker_boxes_skipped_total{{reason=\"zero_area\"}} {}",
-            self.skipped_boxes.load(Ordering::Relaxed)
-        );
-        block(
-            &mut text,
-            "tracker_published_total",
-            "counter",
-            "Messages published, by channel.",
-        );
-        for (channel, n) in self
-            .published
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .iter()
-        {
-            let _ = writeln!(text, "tracker_published_total{{channel=\"{channel}\"}} {n}");
-        }
-        block(
-            &mut text,
-            "tracker_publish_errors_total",
-            "counter",
-            "Zenoh puts that failed.",
-        );
-        let _ = writeln!(
-            text,
-            "tracker_publish_errors_total {}",
-            self.publish_errors.load(Ordering::Relaxed)
-        );
-        block(&mut text, "tracker_sessions", "gauge", "Open sessions.");
-        let _ = writeln!(text, "tracker_sessions {}", gauges.sessions);
-        block(
-            &mut text,
-            "tracker_sessions_created_total",
-            "counter",
-            "Sessions created.",
-        );
-        let _ = writeln!(
-            text,
-            "tracker_sessions_created_total {}",
-            self.sessions_created.load(Ordering::Relaxed)
-        );
-        block(
-            &mut text,
-            "tracker_sessions_closed_total",
-            "counter",
-            "Sessions closed, by reason.",
-        );
-        for (reason, n) in self
-            .sessions_closed
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .iter()
-        {
-            let _ = writeln!(
-                text,
-                "tracker_sessions_closed_total{{reason=\"{reason}\"}} {n}"
-            );
-        }
-        self.steps.render(
-            &mut text,
-            &STEP_BUCKETS_S,
-            "tracker_frame_processing_seconds",
-            "Tracker time per frame.",
-        );
-        self.ages.render(
-            &mut text,
-            &AGE_BUCKETS_S,
-            "tracker_frame_age_seconds",
-            "Time from a processed frame's arrival to the publication of its update (queue wait, decoding, detector, tracker, publication).",
-        );
-        block(
-            &mut text,
-            "tracker_ready",
-            "gauge",
-            "1 when the service takes frames.",
-        );
-        let _ = writeln!(text, "tracker_ready {}", u8::from(gauges.ready));
         text
     }
 }
@@ -332,29 +282,37 @@ mod tests {
     use super::*;
 
     #[test]
-    fn counters_render_as_prometheus_text() {
+    fn counters_render_as_openmetrics_text() {
         let m = Metrics::default();
         m.received(Transport::Zenoh);
         m.received(Transport::Zenoh);
         m.received(Transport::Http);
-        m.dropped(Transport::Zenoh, "malformed_frame");
+        m.dropped(Transport::Zenoh, ErrorCode::MalformedFrame);
         m.processed(Duration::from_micros(30), 2);
+        m.published_age(Duration::from_millis(2));
         let text = m.render(Gauges {
             sessions: 1,
             queued_frames: 1,
             ready: true,
         });
+        eprintln!("{text}");
         for line in [
             "tracker_frames_received_total{transport=\"zenoh\"} 2",
+            "tracker_frames_received_total{transport=\"http\"} 1",
             "tracker_frames_dropped_total{transport=\"zenoh\",reason=\"malformed_frame\"} 1",
             "tracker_frames_processed_total 1",
             "tracker_boxes_skipped_total{reason=\"zero_area\"} 2",
             "tracker_frame_processing_seconds_bucket{le=\"0.00005\"} 1",
             "tracker_frame_processing_seconds_bucket{le=\"0.000025\"} 0",
+            "tracker_frame_processing_seconds_count 1",
+            "tracker_frame_age_seconds_bucket{le=\"0.0025\"} 1",
             "tracker_queued_frames 1",
+            "tracker_sessions 1",
+            "tracker_ready 1",
         ] {
             assert!(text.contains(line), "{line} missing from\n{text}");
         }
+        assert!(text.ends_with("# EOF\n"));
         assert_eq!(m.totals(), (3, 1, 1));
     }
 }

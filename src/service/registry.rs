@@ -28,9 +28,9 @@ use super::session::{settings_from_json, SessionTrackers, SettingsError, Tracker
 use crate::core::particle::tracker::SetMode;
 use crate::inference::boxes::{self, BoxDetector, BoxHead, DetectOptions};
 use crate::inference::occupancy::OccupancyNet;
-use crate::wire::convert::{
-    self, CheckedFrame, FrameContent, FrameEncoding, FrameError, FrameLimits,
-};
+use crate::wire::convert::{self, CheckedFrame, FrameContent, FrameError, FrameLimits};
+use crate::wire::decode::{self, FrameEncoding};
+use crate::wire::error::ErrorCode;
 use crate::wire::message::{Frame, Mode, SessionInfo, SessionSpec, TrackUpdate, UncertaintyMap};
 
 /// Why a session cannot be created or a frame cannot be taken. Each has a stable code.
@@ -59,7 +59,7 @@ pub enum ServiceError {
     #[error("a newer frame pushed this one out of the session's queue (latest wins)")]
     Overflowed,
     #[error("the tracker refused the frame: {0}")]
-    Step(String, &'static str),
+    Step(String, ErrorCode),
     #[error("the session was closed before the frame was processed")]
     SessionClosed,
     #[error("the service is shutting down")]
@@ -67,21 +67,21 @@ pub enum ServiceError {
 }
 
 impl ServiceError {
-    pub fn code(&self) -> &'static str {
+    pub fn code(&self) -> ErrorCode {
         match self {
-            ServiceError::UnknownSession(_) => "unknown_session",
-            ServiceError::SessionExists(_) => "session_exists",
-            ServiceError::InvalidSessionId(_) => "invalid_session_id",
-            ServiceError::SessionLimit(_) => "session_limit",
-            ServiceError::Settings(_) => "invalid_config",
+            ServiceError::UnknownSession(_) => ErrorCode::UnknownSession,
+            ServiceError::SessionExists(_) => ErrorCode::SessionExists,
+            ServiceError::InvalidSessionId(_) => ErrorCode::InvalidSessionId,
+            ServiceError::SessionLimit(_) => ErrorCode::SessionLimit,
+            ServiceError::Settings(_) => ErrorCode::InvalidConfig,
             ServiceError::Frame(e) => e.code(),
-            ServiceError::SequenceConflict { .. } => "sequence_conflict",
-            ServiceError::Timestamp { .. } => "timestamp_not_increasing",
-            ServiceError::QueueFull(_) => "queue_full",
-            ServiceError::Overflowed => "queue_overflow",
-            ServiceError::Step(_, code) => code,
-            ServiceError::SessionClosed => "session_closed",
-            ServiceError::Draining => "draining",
+            ServiceError::SequenceConflict { .. } => ErrorCode::SequenceConflict,
+            ServiceError::Timestamp { .. } => ErrorCode::TimestampNotIncreasing,
+            ServiceError::QueueFull(_) => ErrorCode::QueueFull,
+            ServiceError::Overflowed => ErrorCode::QueueOverflow,
+            ServiceError::Step(_, code) => *code,
+            ServiceError::SessionClosed => ErrorCode::SessionClosed,
+            ServiceError::Draining => ErrorCode::Draining,
         }
     }
 }
@@ -490,7 +490,8 @@ impl Registry {
         session.closed.store(true, Ordering::SeqCst);
         let pending: Vec<Pending> = lock(&session.queue).pending.drain(..).collect();
         for p in pending {
-            self.metrics.dropped(p.arrival.transport, "session_closed");
+            self.metrics
+                .dropped(p.arrival.transport, ErrorCode::SessionClosed);
             session.dropped.fetch_add(1, Ordering::Relaxed);
             if let Some(reply) = p.arrival.reply {
                 let _ = reply.send(Err(ServiceError::SessionClosed));
@@ -614,7 +615,7 @@ impl Registry {
             return Err(ServiceError::Draining);
         }
         let Some(session) = self.get(id) else {
-            let frame = convert::decode_frame(&bytes, encoding)?;
+            let frame = decode::decode_frame(&bytes, encoding)?;
             return self
                 .submit(id, frame, Transport::Zenoh, received_at, false)
                 .map(|_| ());
@@ -659,7 +660,7 @@ impl Registry {
         if q.pending.len() >= self.settings.sessions.queue_frames {
             if let Some(old) = q.pending.pop_front() {
                 self.metrics
-                    .dropped(old.arrival.transport, "queue_overflow");
+                    .dropped(old.arrival.transport, ErrorCode::QueueOverflow);
                 session.dropped.fetch_add(1, Ordering::Relaxed);
                 if let Some(reply) = old.arrival.reply {
                     let _ = reply.send(Err(ServiceError::Overflowed));
@@ -933,7 +934,7 @@ fn take_sample(
     limits: &FrameLimits,
     arrived_ns: u64,
 ) -> Result<convert::FrameInput, ServiceError> {
-    let frame = convert::decode_frame(bytes, encoding)?;
+    let frame = decode::decode_frame(bytes, encoding)?;
     check_session_name(&frame, &session.id)?;
     let checked = convert::frame_input(
         frame,
@@ -960,7 +961,7 @@ fn step_and_publish(
     } = arrival;
     let started = Instant::now();
     let result = prepare(&mut input, session, detectors)
-        .map_err(|message| (message, "no_detector"))
+        .map_err(|message| (message, ErrorCode::NoDetector))
         .and_then(|()| {
             lock(&session.trackers)
                 .step(&input)

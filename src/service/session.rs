@@ -170,12 +170,13 @@ pub enum StepError {
 }
 
 impl StepError {
-    pub fn code(&self) -> &'static str {
+    pub fn code(&self) -> crate::wire::error::ErrorCode {
+        use crate::wire::error::ErrorCode;
         match self {
-            StepError::TooManyClasses { .. } => "too_many_classes",
-            StepError::MapSize { .. } => "map_size_changed",
-            StepError::Input(_) => "invalid_detection",
-            StepError::Unprepared => "no_detector",
+            StepError::TooManyClasses { .. } => ErrorCode::TooManyClasses,
+            StepError::MapSize { .. } => ErrorCode::MapSizeChanged,
+            StepError::Input(_) => ErrorCode::InvalidDetection,
+            StepError::Unprepared => ErrorCode::NoDetector,
         }
     }
 }

@@ -4,7 +4,8 @@
 //! Key expressions (`<platform>` from the config):
 //! - `tracker/@v1/<platform>/sessions/<session>/in/frames`: frames in, `application/protobuf`
 //!   (`tracker.v1.Frame`; an unset encoding is read as protobuf too), `application/json`, or a
-//!   bare `image/png` / `image/jpeg` (numbered by the service in arrival order).
+//!   bare `image/png` / `image/jpeg` (numbered by the service in arrival order); the sample's
+//!   encoding and bytes go to [`crate::wire::decode`] as they came.
 //! - `tracker/@v1/<platform>/sessions/<session>/out/tracks`: every processed frame's
 //!   `tracker.v1.TrackUpdate` (protobuf), whatever transport the frame came in by. A query on
 //!   this key answers with the session's latest update.
@@ -30,7 +31,8 @@ use zenoh::{Session, Wait};
 use super::config::{ServiceSettings, ZenohMode};
 use super::metrics::{Metrics, Transport};
 use super::registry::{Published, Registry, ServiceError, SessionSink, Sink};
-use crate::wire::convert::{FrameEncoding, FrameError};
+use crate::wire::convert::FrameError;
+use crate::wire::decode::FrameEncoding;
 use crate::wire::{encoding, pb};
 
 #[derive(Debug, Error)]
@@ -321,7 +323,8 @@ fn take(registry: &Registry, sample: &Sample) {
     let result = session_of(key)
         .ok_or_else(|| ServiceError::UnknownSession(key.to_string()))
         .and_then(|id| {
-            let encoding = FrameEncoding::of_media_type(&sample.encoding().to_string())?;
+            let encoding =
+                FrameEncoding::of(Transport::Zenoh, Some(&sample.encoding().to_string()))?;
             if sample.payload().len() > registry.settings().max_frame_bytes {
                 return Err(ServiceError::Frame(FrameError::TooLarge {
                     got: sample.payload().len(),

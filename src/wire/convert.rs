@@ -9,11 +9,13 @@ use std::collections::BTreeMap;
 
 use thiserror::Error;
 
+use super::error::ErrorCode;
 use super::message::{
     BoundingBox2D, CompressedImage, Detection, Frame, Mode, OccupancyMap as MapMsg, Payload,
     RawImage, SessionSpec, Track, TrackUpdate, UncertaintyMap,
 };
 use super::pb;
+use crate::core::calibration::logit;
 use crate::core::geometry::{BoxCxcywh, BoxXywh};
 use crate::core::occupancy::map::{MapError, OccupancyMap};
 use crate::core::occupancy::tracker::TrackReport as OccupancyTrack;
@@ -37,7 +39,7 @@ pub enum FrameError {
     Malformed(String),
     #[error("a frame of {got} bytes is larger than the limit of {limit} bytes")]
     TooLarge { got: usize, limit: usize },
-    #[error("frames are application/json, application/protobuf (application/x-protobuf; on Zenoh also an unset encoding), image/png or image/jpeg; got \"{0}\"")]
+    #[error("frames are application/json, application/protobuf (or application/x-protobuf), image/png or image/jpeg (unset: JSON over HTTP, protobuf over Zenoh); got \"{0}\"")]
     UnsupportedMedia(String),
     #[error("the frame has no payload (one of image, raw_image, detections, samples, occupancy)")]
     MissingPayload,
@@ -81,137 +83,26 @@ pub enum FrameError {
 
 impl FrameError {
     /// Stable, machine-readable name of the error (HTTP bodies, drop reasons on Zenoh).
-    pub fn code(&self) -> &'static str {
+    pub fn code(&self) -> ErrorCode {
         match self {
-            FrameError::Malformed(_) => "malformed_frame",
-            FrameError::UnsupportedMedia(_) => "unsupported_media_type",
-            FrameError::TooLarge { .. } => "payload_too_large",
-            FrameError::MissingPayload => "missing_payload",
-            FrameError::SessionMismatch { .. } => "session_mismatch",
-            FrameError::InvalidDetection { .. } => "invalid_detection",
-            FrameError::TooManyDetections { .. } => "too_many_detections",
-            FrameError::TooManySamples { .. } => "too_many_samples",
-            FrameError::TooManyClasses { .. } => "too_many_classes",
-            FrameError::WrongPayload { .. } => "wrong_payload",
-            FrameError::ImageTooLarge { .. } => "image_too_large",
-            FrameError::UnsupportedImage(_) => "unsupported_image",
-            FrameError::InvalidRawImage(_) => "invalid_image",
-            FrameError::InvalidImage(_) | FrameError::InvalidCamera(_) => "invalid_image",
-            FrameError::InvalidMap(_) => "invalid_map",
+            FrameError::Malformed(_) => ErrorCode::MalformedFrame,
+            FrameError::UnsupportedMedia(_) => ErrorCode::UnsupportedMediaType,
+            FrameError::TooLarge { .. } => ErrorCode::PayloadTooLarge,
+            FrameError::MissingPayload => ErrorCode::MissingPayload,
+            FrameError::SessionMismatch { .. } => ErrorCode::SessionMismatch,
+            FrameError::InvalidDetection { .. } => ErrorCode::InvalidDetection,
+            FrameError::TooManyDetections { .. } => ErrorCode::TooManyDetections,
+            FrameError::TooManySamples { .. } => ErrorCode::TooManySamples,
+            FrameError::TooManyClasses { .. } => ErrorCode::TooManyClasses,
+            FrameError::WrongPayload { .. } => ErrorCode::WrongPayload,
+            FrameError::ImageTooLarge { .. } => ErrorCode::ImageTooLarge,
+            FrameError::UnsupportedImage(_) => ErrorCode::UnsupportedImage,
+            FrameError::InvalidRawImage(_)
+            | FrameError::InvalidImage(_)
+            | FrameError::InvalidCamera(_) => ErrorCode::InvalidImage,
+            FrameError::InvalidMap(_) => ErrorCode::InvalidMap,
         }
     }
-}
-
-/// How a frame's bytes are encoded: the media type of an HTTP body or a Zenoh sample.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum FrameEncoding {
-    Json,
-    Protobuf,
-    /// A bare camera image or PNG map: the frame's numbers come from elsewhere or the service.
-    Image(ImageFormat),
-}
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum ImageFormat {
-    Png,
-    Jpeg,
-}
-
-impl FrameEncoding {
-    /// The encoding a media type names: its type/subtype, case-insensitive, parameters (and a
-    /// Zenoh schema after `;`) ignored. `zenoh/bytes`, and the empty type of a sample that set
-    /// none, read as protobuf.
-    pub fn of_media_type(media: &str) -> Result<Self, FrameError> {
-        let kind = media
-            .split(';')
-            .next()
-            .unwrap_or("")
-            .trim()
-            .to_ascii_lowercase();
-        Ok(match kind.as_str() {
-            super::encoding::JSON => FrameEncoding::Json,
-            super::encoding::PROTOBUF | "application/x-protobuf" | "zenoh/bytes" | "" => {
-                FrameEncoding::Protobuf
-            }
-            super::encoding::PNG => FrameEncoding::Image(ImageFormat::Png),
-            super::encoding::JPEG => FrameEncoding::Image(ImageFormat::Jpeg),
-            _ => return Err(FrameError::UnsupportedMedia(media.to_string())),
-        })
-    }
-}
-
-/// A frame from its bytes: the one decoder of HTTP bodies and Zenoh samples. A bare image
-/// becomes a frame without numbers (the caller may set them).
-pub fn decode_frame(bytes: &[u8], encoding: FrameEncoding) -> Result<Frame, FrameError> {
-    use prost::Message as _;
-    match encoding {
-        FrameEncoding::Json => {
-            let malformed = |e: serde_json::Error| FrameError::Malformed(format!("JSON: {e}"));
-            let value: serde_json::Value = serde_json::from_slice(bytes).map_err(malformed)?;
-            check_json_shape(&value)?;
-            serde_json::from_value(value).map_err(malformed)
-        }
-        FrameEncoding::Protobuf => Frame::try_from(
-            pb::Frame::decode(bytes)
-                .map_err(|e| FrameError::Malformed(format!("protobuf: {e}")))?,
-        ),
-        FrameEncoding::Image(format) => Ok(Frame {
-            session: String::new(),
-            sequence: None,
-            timestamp_ns: None,
-            payload: Payload::Image(CompressedImage {
-                format: match format {
-                    ImageFormat::Png => "png",
-                    ImageFormat::Jpeg => "jpeg",
-                }
-                .into(),
-                data: bytes.to_vec(),
-            }),
-        }),
-    }
-}
-
-/// Objects where the schema has objects: serde would also read a struct from an array of its
-/// fields (`"bbox": [1, 2, 3, 4]`), which the OpenAPI document does not allow. The frame, each
-/// box and each of `bbox`, `image`, `raw_image` and `occupancy` must be JSON objects;
-/// `detections` holds boxes, `samples` arrays of boxes. Other keys are left to serde (unknown
-/// top-level keys are ignored, as the schema allows; the inner structs refuse theirs).
-fn check_json_shape(value: &serde_json::Value) -> Result<(), FrameError> {
-    json_shape(value)
-        .map_err(|(at, what)| FrameError::Malformed(format!("JSON: frame{at} must be {what}")))
-}
-
-/// [`check_json_shape`]'s walk. The error's path below `value` is built on the way out, so a
-/// well-formed frame costs no allocation.
-fn json_shape(value: &serde_json::Value) -> Result<(), (String, &'static str)> {
-    use serde_json::Value;
-    let Value::Object(fields) = value else {
-        return Err((String::new(), "an object"));
-    };
-    for (key, v) in fields {
-        let below = |(at, what): (String, &'static str)| (format!(".{key}{at}"), what);
-        match (key.as_str(), v) {
-            ("detections", Value::Array(boxes)) => {
-                for (i, b) in boxes.iter().enumerate() {
-                    json_shape(b).map_err(|(at, what)| below((format!("[{i}]{at}"), what)))?;
-                }
-            }
-            ("samples", Value::Array(passes)) => {
-                for (p, pass) in passes.iter().enumerate() {
-                    let Value::Array(boxes) = pass else {
-                        return Err(below((format!("[{p}]"), "an array of boxes")));
-                    };
-                    for (i, b) in boxes.iter().enumerate() {
-                        json_shape(b)
-                            .map_err(|(at, what)| below((format!("[{p}][{i}]{at}"), what)))?;
-                    }
-                }
-            }
-            ("bbox" | "image" | "raw_image" | "occupancy", v) => json_shape(v).map_err(below)?,
-            _ => {}
-        }
-    }
-    Ok(())
 }
 
 /// A frame's validated content, ready for the trackers.
@@ -372,6 +263,9 @@ pub fn frame_input(
     })
 }
 
+/// How close to 0 or 1 a camera detector's peak may come before its logit is taken.
+const CAMERA_PEAK_CLAMP: f64 = 1e-6;
+
 /// A box detector's output as the particle trackers' frame content, by detector class name
 /// (only `tracked` classes, when given): K sample passes when `monte_carlo` and the detector
 /// drew samples, else the mean boxes with their centre-form variance. Scores become
@@ -387,10 +281,10 @@ pub fn camera_boxes(
         let name = &classes[class];
         tracked.is_none_or(|t| t.contains(name))
     };
-    let logit = |p: f32| {
-        let p = f64::from(p).clamp(1e-6, 1.0 - 1e-6);
-        (p / (1.0 - p)).ln()
-    };
+    // Peaks are clamped to [1e-6, 1 − 1e-6] first, tighter than `logit`'s own 1e-9: an f32
+    // heatmap saturates at 1.0 (and steps by 6e-8 below it) for confident peaks, and their
+    // scores have always been logit(1 − 1e-6) ≈ 13.8; logit's clamp alone would give 20.7.
+    let peak_score = |p: f32| logit(f64::from(p).clamp(CAMERA_PEAK_CLAMP, 1.0 - CAMERA_PEAK_CLAMP));
     let mut skipped = 0;
     let mut core = |b: &[f64; 4], score: f32, variance_px2: Option<[f64; 4]>| {
         let bbox = BoxCxcywh {
@@ -402,7 +296,7 @@ pub fn camera_boxes(
         if bbox.w > 0.0 && bbox.h > 0.0 {
             Some(CoreDetection {
                 bbox,
-                score: logit(score),
+                score: peak_score(score),
                 variance_px2,
             })
         } else {
@@ -1032,6 +926,7 @@ impl UncertaintyMap {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::wire::decode::{decode_frame, FrameEncoding};
     use prost::Message;
 
     const LIMITS: FrameLimits = FrameLimits {

@@ -9,6 +9,8 @@
 use serde::{Deserialize, Deserializer, Serialize};
 use utoipa::ToSchema;
 
+use super::error::ErrorCode;
+
 /// An axis-aligned box, centre and size in pixels (vision_msgs/BoundingBox2D).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
@@ -254,8 +256,8 @@ pub struct ErrorBody {
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct ErrorDetail {
-    /// Stable, machine-readable (`unknown_session`, `sequence_conflict`, ...).
-    pub code: String,
+    /// Stable, machine-readable: one of the codes of `docs/SERVICE.md`'s error table.
+    pub code: ErrorCode,
     pub message: String,
 }
 

@@ -1,14 +1,21 @@
 //! Messages on the wire: `Frame`, `TrackUpdate`, `UncertaintyMap` and session configuration,
 //! as protobuf (from `proto/tracker/v1/tracker.proto`) and as JSON.
 //!
-//! Boundary: the only module that knows protobuf and JSON encodings.
+//! Boundary: the only module that knows protobuf and JSON encodings. The transports (HTTP,
+//! Zenoh) hand it bytes and a media type and get typed messages back.
 //! - [`pb`]: the prost types generated from `proto/`.
 //! - [`message`]: the same messages as serde types (the JSON bodies of HTTP and of JSON samples
 //!   on Zenoh), with OpenAPI schemas.
+//! - [`decode`]: media types → encodings, the one decoder of frames (HTTP bodies and Zenoh
+//!   samples) and of session specs.
 //! - [`convert`]: protobuf ↔ JSON types, and JSON types ↔ validated core inputs and outputs.
 //!   The core never sees either encoding.
+//! - [`error`]: [`ErrorCode`](error::ErrorCode), the stable codes of error bodies and drop
+//!   reasons.
 
 pub mod convert;
+pub mod decode;
+pub mod error;
 pub mod message;
 
 /// Generated from `proto/tracker/v1/tracker.proto` by `build.rs`.
