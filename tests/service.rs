@@ -306,7 +306,10 @@ async fn http_sessions_frames_and_a_table_of_bad_inputs() {
     );
     let text = t(r.text()).await.unwrap();
     assert!(text.ends_with("# EOF\n"), "{text}");
-    assert!(text.contains("# TYPE tracker_frames_dropped counter\n"), "{text}");
+    assert!(
+        text.contains("# TYPE tracker_frames_dropped counter\n"),
+        "{text}"
+    );
 
     // Health, readiness, the OpenAPI document.
     assert_eq!(
