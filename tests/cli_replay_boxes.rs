@@ -6,43 +6,8 @@ mod common;
 use std::fs;
 use std::path::Path;
 
-use common::{eval_json, run, shared_data, stderr, stdout};
-use tracker::synth::boxes::{generate, BoxSceneConfig};
-
-/// A generated MOTChallenge sequence `dir/scene`: det, gt and seqinfo.ini (10 Hz, 1242 × 375).
-fn write_scene(dir: &Path, config: &BoxSceneConfig, seed: u64) {
-    let scene = generate(config, seed);
-    let seq = dir.join("scene");
-    fs::create_dir_all(seq.join("det")).unwrap();
-    fs::create_dir_all(seq.join("gt")).unwrap();
-    let mut det = String::new();
-    for (k, frame) in scene.frames.iter().enumerate() {
-        for d in frame {
-            let b = d.bbox.to_xywh();
-            det.push_str(&format!(
-                "{},-1,{},{},{},{},{},-1,-1,-1\n",
-                k + 1,
-                b.x,
-                b.y,
-                b.w,
-                b.h,
-                d.score
-            ));
-        }
-    }
-    fs::write(seq.join("det/det.txt"), det).unwrap();
-    let mut gt = Vec::new();
-    tracker::formats::mot::write_ground_truth(&mut gt, &scene.ground_truth).unwrap();
-    fs::write(seq.join("gt/gt.txt"), gt).unwrap();
-    fs::write(
-        seq.join("seqinfo.ini"),
-        format!(
-            "[Sequence]\nname=scene\nframeRate=10\nseqLength={}\nimWidth=1242\nimHeight=375\n",
-            config.frames
-        ),
-    )
-    .unwrap();
-}
+use common::{eval_json, run, shared_data, stderr, stdout, write_box_scene as write_scene};
+use tracker::synth::boxes::BoxSceneConfig;
 
 fn replay(
     input: &Path,

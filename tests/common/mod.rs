@@ -42,6 +42,42 @@ pub fn shared_data(test: &str) -> Option<PathBuf> {
     }
 }
 
+/// A generated MOTChallenge sequence `dir/scene`: det, gt and seqinfo.ini (10 Hz, 1242 × 375).
+pub fn write_box_scene(dir: &Path, config: &tracker::synth::boxes::BoxSceneConfig, seed: u64) {
+    use std::fs;
+    let scene = tracker::synth::boxes::generate(config, seed);
+    let seq = dir.join("scene");
+    fs::create_dir_all(seq.join("det")).unwrap();
+    fs::create_dir_all(seq.join("gt")).unwrap();
+    let mut det = String::new();
+    for (k, frame) in scene.frames.iter().enumerate() {
+        for d in frame {
+            let b = d.bbox.to_xywh();
+            det.push_str(&format!(
+                "{},-1,{},{},{},{},{},-1,-1,-1\n",
+                k + 1,
+                b.x,
+                b.y,
+                b.w,
+                b.h,
+                d.score
+            ));
+        }
+    }
+    fs::write(seq.join("det/det.txt"), det).unwrap();
+    let mut gt = Vec::new();
+    tracker::formats::mot::write_ground_truth(&mut gt, &scene.ground_truth).unwrap();
+    fs::write(seq.join("gt/gt.txt"), gt).unwrap();
+    fs::write(
+        seq.join("seqinfo.ini"),
+        format!(
+            "[Sequence]\nname=scene\nframeRate=10\nseqLength={}\nimWidth=1242\nimHeight=375\n",
+            config.frames
+        ),
+    )
+    .unwrap();
+}
+
 /// Parses `tracker eval --json` output.
 pub fn eval_json(args: &[&str]) -> serde_json::Value {
     let mut full = vec!["eval"];
