@@ -9,6 +9,8 @@
 //! - [`eval`] — CLEAR MOT, identity and HOTA metrics with the benchmarks' preprocessing, in
 //!   agreement with TrackEval and py-motmetrics. Pure.
 //! - [`inference`] — ONNX Runtime detectors (Monte-Carlo dropout, variance propagation).
+//! - [`pipeline`] — the one path from a frame to tracks (detector, trackers, update) that
+//!   replay and sessions share. Deterministic; no I/O.
 //! - [`wire`] — the messages exchanged over Zenoh and HTTP (protobuf and JSON).
 //! - [`service`] — sessions, Zenoh and HTTP.
 //! - [`synth`] — seeded generators of test scenes (occupancy sequences with ground truth).
@@ -36,6 +38,7 @@ pub mod core;
 pub mod eval;
 pub mod formats;
 pub mod inference;
+pub mod pipeline;
 pub mod service;
 pub mod synth;
 pub mod wire;

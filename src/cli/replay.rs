@@ -8,21 +8,21 @@
 //! (colour or gray), run through the same network and probit as the service's camera frames.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 use thiserror::Error;
 
-use crate::core::geometry::BoxXywh;
-use crate::core::occupancy::map::OccupancyMap;
-use crate::core::occupancy::tracker::{ConfigError, OccupancyTracker};
-use crate::core::rng::{sequence_seed, Rng};
 use crate::formats::config::{self, ConfigFileError, OccupancySettings};
 use crate::formats::mot::{self, MotTrackBox};
 use crate::formats::occupancy::{self, OccupancyFileError};
 use crate::inference::image;
 use crate::inference::occupancy::OccupancyNet;
+use crate::pipeline::camera::Camera;
+use crate::pipeline::{self as pipe, Pipeline, StepError, TrackerSettings};
+use crate::wire::convert::{FrameContent, FrameInput};
 
 /// A validated `tracker replay` invocation (occupancy mode).
 #[derive(Clone, Debug, PartialEq)]
@@ -42,7 +42,7 @@ pub enum ReplayError {
     #[error(transparent)]
     Config(#[from] ConfigFileError),
     #[error(transparent)]
-    Tracker(#[from] ConfigError),
+    Tracker(#[from] pipe::ConfigError),
     #[error(transparent)]
     Map(#[from] OccupancyFileError),
     #[error(transparent)]
@@ -75,6 +75,12 @@ pub enum ReplayError {
         height: usize,
         first_width: usize,
         first_height: usize,
+    },
+    #[error("{}: {source}", path.display())]
+    Step {
+        path: PathBuf,
+        #[source]
+        source: StepError,
     },
     #[error("cannot write {}: {source}", path.display())]
     Write {
@@ -231,24 +237,13 @@ pub fn run(config: &ReplayConfig) -> Result<ReplayReport, ReplayError> {
     };
     std::fs::create_dir_all(&config.output).map_err(write_error(&config.output))?;
     let net = if config.images {
-        Some(OccupancyNet::shipped(OccupancyNet::stream_threads())?)
+        Some(Arc::new(OccupancyNet::shipped(
+            OccupancyNet::stream_threads(),
+        )?))
     } else {
         None
     };
-    let read_map = |path: &Path| -> Result<OccupancyMap, ReplayError> {
-        match &net {
-            None => Ok(occupancy::read_png(path)?),
-            Some(net) => {
-                let rgb = read_camera_frame(path)?;
-                Ok(net.camera_map(
-                    rgb.width() as usize,
-                    rgb.height() as usize,
-                    rgb.as_raw(),
-                    settings.network_downscale,
-                )?)
-            }
-        }
-    };
+    let tracker_settings = TrackerSettings::Occupancy(settings.clone());
     let mut report = Vec::new();
     let (mut all_frames, mut all_total, mut all_tracker, mut all_boxes) =
         (0, Duration::ZERO, Duration::ZERO, 0);
@@ -260,52 +255,47 @@ pub fn run(config: &ReplayConfig) -> Result<ReplayReport, ReplayError> {
         if let Some(d) = &uncertainty_dir {
             std::fs::create_dir_all(d).map_err(write_error(d))?;
         }
-        let mut tracker = OccupancyTracker::new(settings.tracker.clone())?;
-        let mut rng = Rng::seed_from_u64(sequence_seed(config.seed, &name));
+        let mut pipeline = Pipeline::new(&name, config.seed, &tracker_settings, 1)?;
+        if let Some(net) = &net {
+            pipeline.attach_camera(Camera::occupancy(net.clone(), &settings));
+        }
         let mut boxes = Vec::new();
         let mut tracking = Duration::ZERO;
         let first_index = frames.first().map_or(0, |f| f.0);
-        let mut previous_index = first_index;
-        let mut size = None;
         for (index, path) in &frames {
-            let map = read_map(path)?;
-            let (w, h) = (map.width(), map.height());
-            let (first_width, first_height) = *size.get_or_insert((w, h));
-            if (w, h) != (first_width, first_height) {
-                return Err(ReplayError::SizeChange {
-                    sequence: name,
-                    path: path.clone(),
-                    width: w,
-                    height: h,
-                    first_width,
-                    first_height,
-                });
-            }
-            let dt_s = f64::from(index - previous_index) * settings.frame_interval_s;
-            previous_index = *index;
-            let t = Instant::now();
-            let out = tracker.step(&map, dt_s, &mut rng);
-            tracking += t.elapsed();
+            let content = if config.images {
+                let rgb = read_camera_frame(path)?;
+                FrameContent::Camera {
+                    width: rgb.width() as usize,
+                    height: rgb.height() as usize,
+                    rgb: rgb.into_raw(),
+                }
+            } else {
+                FrameContent::Occupancy(occupancy::read_png(path)?)
+            };
             let frame = index - first_index + 1;
-            for track in &out.tracks {
-                boxes.push(MotTrackBox {
-                    frame,
-                    id: track.id,
-                    bbox: BoxXywh {
-                        x: track.cx - track.w / 2.0,
-                        y: track.cy - track.h / 2.0,
-                        w: track.w,
-                        h: track.h,
-                    },
-                    score: track.existence,
-                });
-            }
-            if let Some(d) = &uncertainty_dir {
+            let mut input = FrameInput {
+                sequence: u64::from(frame),
+                timestamp_ns: pipe::recorded_timestamp_ns(
+                    *index,
+                    first_index,
+                    settings.frame_interval_s,
+                ),
+                content,
+                skipped_boxes: 0,
+            };
+            let step_error = |e| step_error(e, &name, path);
+            pipeline.detect(&mut input).map_err(step_error)?;
+            let t = Instant::now();
+            let out = pipeline.track(&input).map_err(step_error)?;
+            tracking += t.elapsed();
+            boxes.extend(pipe::mot_rows(&out.update, frame));
+            if let (Some(d), Some(u)) = (&uncertainty_dir, &out.uncertainty) {
                 occupancy::write_uncertainty_png(
                     &d.join(format!("{index:06}.png")),
-                    w,
-                    h,
-                    &map.uncertainty_u8(),
+                    u.width as usize,
+                    u.height as usize,
+                    &u.u8,
                 )?;
             }
             progress.inc(1);
@@ -330,6 +320,29 @@ pub fn run(config: &ReplayConfig) -> Result<ReplayReport, ReplayError> {
             all_boxes,
         ),
     })
+}
+
+/// A frame the pipeline refused, as this command says it.
+fn step_error(e: StepError, sequence: &str, path: &Path) -> ReplayError {
+    match e {
+        StepError::MapSize {
+            width,
+            height,
+            first_width,
+            first_height,
+        } => ReplayError::SizeChange {
+            sequence: sequence.to_string(),
+            path: path.to_path_buf(),
+            width,
+            height,
+            first_width,
+            first_height,
+        },
+        other => ReplayError::Step {
+            path: path.to_path_buf(),
+            source: other,
+        },
+    }
 }
 
 impl ReplayReport {

@@ -16,14 +16,14 @@ use thiserror::Error;
 
 use super::replay::{figures, progress_bar, write_tracks, ReplayReport};
 use crate::core::geometry::BoxCxcywh;
-use crate::core::particle::tracker::{Detection, Frame, IdSource, InputError, ParticleTracker};
-use crate::core::rng::{sequence_seed, Rng};
-use crate::core::score_fit::{ScoreFitCheck, ScoreMisfit, StartGate};
+use crate::core::particle::tracker::Detection;
+use crate::core::score_fit::{ScoreMisfit, StartGate};
 use crate::formats::kitti::{self, KittiClass};
 use crate::formats::layout::{self, DataFormat, LayoutError, Side};
-use crate::formats::mot::{self, MotTrackBox};
+use crate::formats::mot;
 use crate::formats::particle::{self, ParticleFileError, ParticleSettings, Variant};
 use crate::formats::FormatError;
+use crate::pipeline::{self as pipe, Pipeline, StepError, TrackerSettings};
 
 /// A validated box replay.
 #[derive(Clone, Debug, PartialEq)]
@@ -44,7 +44,7 @@ pub enum BoxReplayError {
     #[error(transparent)]
     Config(#[from] ParticleFileError),
     #[error(transparent)]
-    Tracker(#[from] crate::core::particle::tracker::ConfigError),
+    Tracker(#[from] pipe::ConfigError),
     #[error(transparent)]
     Layout(#[from] LayoutError),
     #[error(transparent)]
@@ -56,7 +56,7 @@ pub enum BoxReplayError {
         path: PathBuf,
         frame: u32,
         #[source]
-        source: InputError,
+        source: StepError,
     },
     #[error("cannot write {}: {source}", path.display())]
     Write {
@@ -196,18 +196,13 @@ fn seqinfo(det: &Path) -> Option<(f64, f64, f64)> {
     Some((1.0 / rate, get("imWidth")?, get("imHeight")?))
 }
 
-/// Frames of one sequence: (output frame number, detections), frame numbers ascending with no
-/// gaps from the first output frame (1) to the last detection; and the number of boxes skipped
-/// for having no area (the KITTI detections hold a few zero-width projections, which no tracker
-/// can use as a measurement).
-/// A sequence's frames: (output frame number, its detections).
-type Frames = Vec<(u32, Vec<Detection>)>;
-
+/// Detections of one sequence by output frame number, frames ascending with no gaps from
+/// the first output frame (1) to the last detection.
 fn read_frames(
     path: &Path,
     format: DataFormat,
     class: KittiClass,
-) -> Result<(Frames, usize), BoxReplayError> {
+) -> Result<Vec<Vec<Detection>>, BoxReplayError> {
     let mut by_frame: BTreeMap<u32, Vec<Detection>> = BTreeMap::new();
     match format {
         DataFormat::Kitti => {
@@ -232,18 +227,9 @@ fn read_frames(
         }
     }
     let last = by_frame.keys().next_back().copied().unwrap_or(0);
-    let mut skipped = 0;
-    for boxes in by_frame.values_mut() {
-        let before = boxes.len();
-        boxes.retain(|d| d.bbox.w > 0.0 && d.bbox.h > 0.0);
-        skipped += before - boxes.len();
-    }
-    Ok((
-        (1..=last)
-            .map(|f| (f, by_frame.remove(&f).unwrap_or_default()))
-            .collect(),
-        skipped,
-    ))
+    Ok((1..=last)
+        .map(|f| by_frame.remove(&f).unwrap_or_default())
+        .collect())
 }
 
 pub fn run(config: &BoxReplayConfig) -> Result<ReplayReport, BoxReplayError> {
@@ -262,7 +248,7 @@ pub fn run(config: &BoxReplayConfig) -> Result<ReplayReport, BoxReplayError> {
         (0, Duration::ZERO, Duration::ZERO, 0, 0);
     for (name, path) in seqs {
         let started = Instant::now();
-        let (frames, skipped) = read_frames(&path, config.format, config.class)?;
+        let frames = read_frames(&path, config.format, config.class)?;
         let mut settings = base.clone();
         if let (DataFormat::Mot, Some((interval, w, h))) = (config.format, seqinfo(&path)) {
             settings.frame_interval_s = interval;
@@ -270,44 +256,39 @@ pub fn run(config: &BoxReplayConfig) -> Result<ReplayReport, BoxReplayError> {
             settings.image_height_px = h;
         }
         let progress = progress_bar(config.progress, frames.len(), &name, "frames");
-        let mut tracker = ParticleTracker::new(
-            settings.tracker.clone(),
-            settings.image_width_px,
-            settings.image_height_px,
-        )?;
-        let mut rng = Rng::seed_from_u64(sequence_seed(config.seed, &name));
-        let mut ids = IdSource::new();
+        let frame_interval_s = settings.frame_interval_s;
+        // MOTChallenge sequences hold pedestrians (the class names no output column).
+        let class = match config.format {
+            DataFormat::Kitti => config.class.label(),
+            DataFormat::Mot => "Pedestrian",
+        };
+        let tracker_settings = TrackerSettings::Particle {
+            settings: Box::new(settings.clone()),
+            variant: config.variant,
+            default_class: class.into(),
+        };
+        let mut pipeline = Pipeline::new(&name, config.seed, &tracker_settings, 1)?;
         let mut boxes = Vec::new();
+        let mut skipped = 0;
         let mut tracking = Duration::ZERO;
-        // The checker service sessions can run per frame; a replay judges the whole sequence.
-        let mut fit = ScoreFitCheck::new(&settings.tracker);
-        for (frame, detections) in &frames {
-            fit.observe_scores(
-                &settings.tracker.calibration,
-                detections.iter().map(|d| d.score),
+        for (frame, detections) in (1..).zip(frames.iter().cloned()) {
+            let input = pipe::boxes_frame(
+                u64::from(frame),
+                pipe::recorded_timestamp_ns(frame, 1, frame_interval_s),
+                class,
+                detections,
             );
+            skipped += input.skipped_boxes;
             let t = Instant::now();
-            let out = tracker
-                .step(
-                    settings.frame_interval_s,
-                    Frame::Boxes(detections),
-                    &mut rng,
-                    &mut ids,
-                )
+            let out = pipeline
+                .track(&input)
                 .map_err(|source| BoxReplayError::Input {
                     path: path.clone(),
-                    frame: *frame,
+                    frame,
                     source,
                 })?;
             tracking += t.elapsed();
-            for track in out {
-                boxes.push(MotTrackBox {
-                    frame: *frame,
-                    id: track.id,
-                    bbox: track.bbox.to_xywh(),
-                    score: track.existence,
-                });
-            }
+            boxes.extend(pipe::mot_rows(&out.update, frame));
             progress.inc(1);
         }
         progress.finish_and_clear();
@@ -321,7 +302,7 @@ pub fn run(config: &BoxReplayConfig) -> Result<ReplayReport, BoxReplayError> {
         let mut f = figures(name, frames.len(), total, tracking, boxes.len());
         f.skipped_boxes = skipped;
         all_skipped += skipped;
-        if let Some(misfit) = fit.verdict() {
+        if let Some(misfit) = pipeline.score_fit_verdict() {
             let r = misfit_report(
                 &f.name,
                 &misfit,

@@ -1,7 +1,6 @@
 //! `tracker replay --format images --tracker particle|baseline`: camera image sequences through
-//! a box detector into the particle trackers: the path the service runs for a particle
-//! session's camera frames, with the same session code, so a session named like a sequence
-//! gives the same tracks as this replay.
+//! a box detector into the particle trackers: the [`Pipeline`] a particle session's camera
+//! frames run through, so a session named like a sequence gives the same tracks as this replay.
 //!
 //! The config's `[particle.detector]` (or `[baseline.detector]`) names the detector and its
 //! Monte-Carlo passes; the sequence's frames are PNG or JPEG files named by index, 1-based in
@@ -14,14 +13,13 @@ use std::time::{Duration, Instant};
 use thiserror::Error;
 
 use super::replay::{self, figures, progress_bar, write_tracks, ReplayReport};
-use crate::core::particle::tracker::SetMode;
-use crate::formats::mot::MotTrackBox;
 use crate::formats::occupancy::{self as frames_on_disk, OccupancyFileError};
 use crate::formats::particle::{self, ParticleFileError, Variant};
-use crate::inference::boxes::{self, BoxDetector, DetectOptions};
+use crate::inference::boxes::{self, BoxDetector};
 use crate::inference::model::ModelError;
-use crate::service::session::{SessionTrackers, StepError, TrackerSettings};
-use crate::wire::convert::{self, FrameInput};
+use crate::pipeline::camera::Camera;
+use crate::pipeline::{self as pipe, Pipeline, StepError, TrackerSettings};
+use crate::wire::convert::{FrameContent, FrameInput};
 
 /// A validated image replay into the particle trackers.
 #[derive(Clone, Debug, PartialEq)]
@@ -82,11 +80,9 @@ pub fn run(config: &ImageReplayConfig) -> Result<ImageReplayReport, ImageReplayE
         &dir,
         crate::inference::occupancy::OccupancyNet::stream_threads(),
     )?;
-    let options = DetectOptions::from(&camera);
-    let monte_carlo = settings.tracker.detection_sets == SetMode::MonteCarlo;
-    let interval_ns = (settings.frame_interval_s * 1e9).round() as u64;
+    let settings = Box::new(settings);
     let tracker_settings = TrackerSettings::Particle {
-        settings: Box::new(settings),
+        settings: settings.clone(),
         variant: config.variant,
         default_class: "object".into(),
     };
@@ -104,9 +100,9 @@ pub fn run(config: &ImageReplayConfig) -> Result<ImageReplayReport, ImageReplayE
         let frames = frames_on_disk::list_sequence_frames(&seq_dir)?;
         let progress = progress_bar(config.progress, frames.len(), &name, "frames");
         // A fresh head per sequence: its seeded dropout masks repeat run to run.
-        let mut head = detector.head()?;
-        let mut trackers = SessionTrackers::new(&name, config.seed, &tracker_settings, MAX_CLASSES)
+        let mut pipeline = Pipeline::new(&name, config.seed, &tracker_settings, MAX_CLASSES)
             .expect("particle settings were validated when read");
+        pipeline.attach_camera(Camera::boxes(detector.head()?, &settings));
         let first_index = frames.first().map_or(0, |f| f.0);
         let (mut tracking, mut detecting) = (Duration::ZERO, Duration::ZERO);
         let mut rows = Vec::new();
@@ -123,43 +119,32 @@ pub fn run(config: &ImageReplayConfig) -> Result<ImageReplayReport, ImageReplayE
             });
             for ((index, path), rgb) in frames.iter().zip(decoded) {
                 let rgb = rgb?;
-                let t = Instant::now();
-                let found = head.detect_rgb(
-                    rgb.width() as usize,
-                    rgb.height() as usize,
-                    rgb.as_raw(),
-                    &options,
-                )?;
-                detecting += t.elapsed();
-                let (content, skipped_boxes) = convert::camera_boxes(
-                    &found,
-                    &head.meta().classes,
-                    camera.classes.as_deref(),
-                    monte_carlo,
-                );
                 let frame = index - first_index + 1;
-                let input = FrameInput {
+                let mut input = FrameInput {
                     sequence: u64::from(frame),
-                    timestamp_ns: u64::from(index - first_index) * interval_ns,
-                    content,
-                    skipped_boxes,
+                    timestamp_ns: pipe::recorded_timestamp_ns(
+                        *index,
+                        first_index,
+                        settings.frame_interval_s,
+                    ),
+                    content: FrameContent::Camera {
+                        width: rgb.width() as usize,
+                        height: rgb.height() as usize,
+                        rgb: rgb.into_raw(),
+                    },
+                    skipped_boxes: 0,
+                };
+                let step_error = |source| ImageReplayError::Step {
+                    path: path.clone(),
+                    source,
                 };
                 let t = Instant::now();
-                let out = trackers
-                    .step(&input)
-                    .map_err(|source| ImageReplayError::Step {
-                        path: path.clone(),
-                        source,
-                    })?;
+                pipeline.detect(&mut input).map_err(step_error)?;
+                detecting += t.elapsed();
+                let t = Instant::now();
+                let out = pipeline.track(&input).map_err(step_error)?;
                 tracking += t.elapsed();
-                for track in &out.update.tracks {
-                    rows.push(MotTrackBox {
-                        frame,
-                        id: track.id,
-                        bbox: convert::track_box(track),
-                        score: track.existence_probability,
-                    });
-                }
+                rows.extend(pipe::mot_rows(&out.update, frame));
                 progress.inc(1);
             }
             Ok(())

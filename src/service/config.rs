@@ -7,9 +7,10 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 use thiserror::Error;
 
-use super::session::{settings_from_json, SettingsError, TrackerSettings};
+use super::session::{settings_from_json, SettingsError};
 use crate::formats::config::{self as occupancy_config, ConfigFileError};
 use crate::formats::particle::{self, ParticleFileError, Variant};
+use crate::pipeline::TrackerSettings;
 use crate::wire::convert::FrameLimits;
 use crate::wire::message::Mode;
 

@@ -24,10 +24,11 @@ use tokio::sync::{broadcast, oneshot};
 
 use super::config::{valid_name, QueuePolicy, ServiceSettings};
 use super::metrics::{Gauges, Metrics, Transport};
-use super::session::{settings_from_json, SessionTrackers, SettingsError, TrackerSettings};
-use crate::core::particle::tracker::SetMode;
-use crate::inference::boxes::{self, BoxDetector, BoxHead, DetectOptions};
+use super::session::{settings_from_json, SettingsError};
+use crate::inference::boxes::{self, BoxDetector, BoxHead};
 use crate::inference::occupancy::OccupancyNet;
+use crate::pipeline::camera::Camera;
+use crate::pipeline::{Pipeline, TrackerSettings};
 use crate::wire::convert::{
     self, CheckedFrame, FrameContent, FrameEncoding, FrameError, FrameLimits,
 };
@@ -202,7 +203,8 @@ pub struct Session {
     pub config: serde_json::Map<String, serde_json::Value>,
     settings: TrackerSettings,
     queue: Mutex<Queue>,
-    trackers: Mutex<SessionTrackers>,
+    /// Detector (camera frames) and trackers: the path `tracker replay` runs.
+    pipeline: Mutex<Pipeline>,
     updates: broadcast::Sender<Arc<Published>>,
     latest: Mutex<Option<Arc<Published>>>,
     /// The last [`RESUME_FRAMES`] updates, for SSE clients resuming with `Last-Event-ID`.
@@ -216,8 +218,6 @@ pub struct Session {
     last_activity: Mutex<Instant>,
     closed: AtomicBool,
     sink: Box<dyn SessionSink>,
-    /// This session's box-detector head, made on its first camera frame (particle sessions).
-    box_head: Mutex<Option<BoxHead>>,
     /// Why no track can start, once the session's boxes show it (particle sessions).
     score_misfit: Mutex<Option<String>>,
 }
@@ -450,7 +450,7 @@ impl Registry {
         if sessions.len() >= defaults.max_sessions {
             return Err(ServiceError::SessionLimit(defaults.max_sessions));
         }
-        let trackers = SessionTrackers::new(&id, seed, &settings, self.settings.limits.max_classes)
+        let pipeline = Pipeline::new(&id, seed, &settings, self.settings.limits.max_classes)
             .expect("tracker settings are validated when they are read");
         let session = Arc::new(Session {
             sink: self.sink.open(&id),
@@ -460,7 +460,7 @@ impl Registry {
             config,
             settings,
             queue: Mutex::new(Queue::default()),
-            trackers: Mutex::new(trackers),
+            pipeline: Mutex::new(pipeline),
             updates: broadcast::channel(64).0,
             latest: Mutex::new(None),
             recent: Mutex::new(VecDeque::new()),
@@ -471,7 +471,6 @@ impl Registry {
             dropped: AtomicU64::new(0),
             last_activity: Mutex::new(Instant::now()),
             closed: AtomicBool::new(false),
-            box_head: Mutex::new(None),
             score_misfit: Mutex::new(None),
         });
         sessions.insert(id, session.clone());
@@ -802,24 +801,16 @@ pub struct Detectors {
 }
 
 impl Detectors {
-    /// A camera frame → the occupancy network's probability map.
-    fn occupancy_map(
-        &self,
-        width: usize,
-        height: usize,
-        rgb: &[u8],
-        downscale: usize,
-    ) -> Result<crate::core::occupancy::map::OccupancyMap, String> {
-        let net = self
-            .occupancy
+    /// The occupancy network (loaded on first use; a failed load is kept: the network is
+    /// compiled into the binary, so a failure is ONNX Runtime's and will not go away).
+    fn occupancy_net(&self) -> Result<Arc<OccupancyNet>, String> {
+        self.occupancy
             .get_or_init(|| {
                 OccupancyNet::shipped(1)
                     .map(Arc::new)
                     .map_err(|e| e.to_string())
             })
-            .clone()?;
-        net.camera_map(width, height, rgb, downscale)
-            .map_err(|e| e.to_string())
+            .clone()
     }
 
     /// A fresh head of the named box detector (loading the detector on first use). A failed
@@ -841,47 +832,21 @@ impl Detectors {
     }
 }
 
-/// Camera frames go through the session's detector, in place: afterwards the frame is what the
-/// trackers take.
-fn prepare(
-    input: &mut convert::FrameInput,
-    session: &Session,
+/// The detector a session's camera frames go through, attached to its pipeline on the first
+/// one. A detector that fails to load is not attached: the frame is dropped (`no_detector`),
+/// and the next camera frame tries again.
+fn attach_camera(
+    pipeline: &mut Pipeline,
+    settings: &TrackerSettings,
     detectors: &Detectors,
 ) -> Result<(), String> {
-    let FrameContent::Camera { width, height, rgb } = &input.content else {
-        return Ok(());
-    };
-    match &session.settings {
-        TrackerSettings::Occupancy(o) => {
-            input.content = FrameContent::Occupancy(detectors.occupancy_map(
-                *width,
-                *height,
-                rgb,
-                o.network_downscale,
-            )?);
-        }
+    let camera = match settings {
+        TrackerSettings::Occupancy(o) => Camera::occupancy(detectors.occupancy_net()?, o),
         TrackerSettings::Particle { settings, .. } => {
-            let camera = &settings.camera;
-            let mut head = lock(&session.box_head);
-            if head.is_none() {
-                *head = Some(detectors.box_head(&camera.name)?);
-            }
-            let head = head.as_mut().expect("set above");
-            let options = DetectOptions::from(camera);
-            let found = head
-                .detect_rgb(*width, *height, rgb, &options)
-                .map_err(|e| e.to_string())?;
-            let monte_carlo = settings.tracker.detection_sets == SetMode::MonteCarlo;
-            let (content, skipped) = convert::camera_boxes(
-                &found,
-                &head.meta().classes,
-                camera.classes.as_deref(),
-                monte_carlo,
-            );
-            input.content = content;
-            input.skipped_boxes += skipped;
+            Camera::boxes(detectors.box_head(&settings.camera.name)?, settings)
         }
-    }
+    };
+    pipeline.attach_camera(camera);
     Ok(())
 }
 
@@ -949,7 +914,7 @@ fn take_sample(
 fn step_and_publish(
     session: &Session,
     workers: &Workers,
-    mut input: convert::FrameInput,
+    input: convert::FrameInput,
     arrival: Arrival,
 ) {
     let (metrics, detectors) = (workers.metrics.as_ref(), &workers.detectors);
@@ -959,16 +924,21 @@ fn step_and_publish(
         reply,
     } = arrival;
     let started = Instant::now();
-    let result = prepare(&mut input, session, detectors)
-        .map_err(|message| (message, "no_detector"))
-        .and_then(|()| {
-            lock(&session.trackers)
-                .step(&input)
-                .map_err(|e| (e.to_string(), e.code()))
-        });
+    let sequence = input.sequence;
+    let result = {
+        let mut pipeline = lock(&session.pipeline);
+        let camera_frame = matches!(input.content, FrameContent::Camera { .. });
+        if camera_frame && !pipeline.has_camera() {
+            attach_camera(&mut pipeline, &session.settings, detectors)
+                .map_err(|message| (message, "no_detector"))
+        } else {
+            Ok(())
+        }
+        .and_then(|()| pipeline.step(input).map_err(|e| (e.to_string(), e.code())))
+    };
     let outcome = match result {
         Ok(out) => {
-            metrics.processed(started.elapsed(), input.skipped_boxes);
+            metrics.processed(started.elapsed(), out.skipped_boxes);
             if let Some(misfit) = out.score_misfit {
                 session.misfit(&misfit);
             }
@@ -988,7 +958,7 @@ fn step_and_publish(
             Ok(published)
         }
         Err((message, code)) => {
-            tracing::warn!(session = %session.id, sequence = input.sequence, "frame dropped: {message}");
+            tracing::warn!(session = %session.id, sequence, "frame dropped: {message}");
             metrics.dropped(transport, code);
             session.dropped.fetch_add(1, Ordering::Relaxed);
             Err(ServiceError::Step(message, code))

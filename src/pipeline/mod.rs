@@ -1,0 +1,573 @@
+//! The one path from a frame to tracks: frame input → detector (camera frames) → trackers →
+//! track update. `tracker replay` (every format) and the service's sessions both run a
+//! [`Pipeline`], so "a session is a replay" holds by construction: the same frames, settings,
+//! name and seed give the same updates, bit for bit, from files or over the network.
+//!
+//! Synchronous and deterministic: no clock, no I/O, no threads. Time is the frames'
+//! timestamps; randomness is the seeded generators the pipeline makes from its seed and name
+//! ([`crate::core::rng::sequence_seed`]). Detectors are loaded by the shells (files, ONNX
+//! Runtime) and handed in as a [`camera::Camera`]; running one is deterministic compute.
+
+pub mod camera;
+
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::core::geometry::BoxCxcywh;
+use crate::core::occupancy::tracker::{self as occupancy, OccupancyTracker};
+use crate::core::particle::tracker::{
+    self as particle, Detection, Frame, IdSource, InputError, ParticleTracker,
+};
+use crate::core::rng::{sequence_seed, Rng};
+use crate::core::score_fit::{ScoreFitCheck, ScoreMisfit};
+use crate::formats::config::OccupancySettings;
+use crate::formats::mot::MotTrackBox;
+use crate::formats::particle::{ParticleSettings, Variant};
+use crate::wire::convert::{self, FrameContent, FrameInput};
+use crate::wire::message::{Mode, TrackUpdate, UncertaintyMap};
+
+use camera::Camera;
+
+/// A pipeline's tracker settings, validated.
+#[derive(Clone, Debug, PartialEq)]
+pub enum TrackerSettings {
+    Particle {
+        settings: Box<ParticleSettings>,
+        variant: Variant,
+        /// Class of boxes that name none.
+        default_class: String,
+    },
+    Occupancy(OccupancySettings),
+}
+
+impl TrackerSettings {
+    pub fn mode(&self) -> Mode {
+        match self {
+            TrackerSettings::Particle { .. } => Mode::Particle,
+            TrackerSettings::Occupancy(_) => Mode::Occupancy,
+        }
+    }
+
+    pub fn default_class(&self) -> &str {
+        match self {
+            TrackerSettings::Particle { default_class, .. } => default_class,
+            TrackerSettings::Occupancy(_) => "object",
+        }
+    }
+
+    /// The calibration a particle pipeline maps scores with, as its config names it
+    /// ([`ParticleSettings::calibration_name`]); empty for occupancy.
+    pub fn calibration_name(&self) -> String {
+        match self {
+            TrackerSettings::Particle { settings, .. } => settings.calibration_name(),
+            TrackerSettings::Occupancy(_) => String::new(),
+        }
+    }
+}
+
+/// Settings no tracker can run with (an image size below a pixel, say).
+#[derive(Debug, Error)]
+pub enum ConfigError {
+    #[error(transparent)]
+    Particle(#[from] particle::ConfigError),
+    #[error(transparent)]
+    Occupancy(#[from] occupancy::ConfigError),
+}
+
+/// Why a validated frame still cannot be taken. A refused frame changes nothing.
+#[derive(Debug, Error)]
+pub enum StepError {
+    #[error("this frame brings class \"{class}\", but a session holds at most {limit} classes")]
+    TooManyClasses { class: String, limit: usize },
+    #[error(
+        "map is {width} × {height}, but this session's maps are {first_width} × {first_height}"
+    )]
+    MapSize {
+        width: usize,
+        height: usize,
+        first_width: usize,
+        first_height: usize,
+    },
+    #[error("tracker refused the frame: {0}")]
+    Input(#[from] InputError),
+    #[error("a camera frame, but no detector is attached")]
+    NoDetector,
+    #[error("detector: {0}")]
+    Detector(String),
+    #[error("frame of a {got} payload in a {mode:?} pipeline")]
+    WrongMode { got: &'static str, mode: Mode },
+}
+
+impl StepError {
+    pub fn code(&self) -> &'static str {
+        match self {
+            StepError::TooManyClasses { .. } => "too_many_classes",
+            StepError::MapSize { .. } => "map_size_changed",
+            StepError::Input(_) => "invalid_detection",
+            StepError::NoDetector | StepError::Detector(_) | StepError::WrongMode { .. } => {
+                "no_detector"
+            }
+        }
+    }
+}
+
+/// What a frame produces.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StepOutput {
+    pub update: TrackUpdate,
+    pub uncertainty: Option<UncertaintyMap>,
+    /// Set once, on the frame after which (almost) no box the pipeline has seen could start a
+    /// track: the calibration or threshold does not fit the detector's scores.
+    pub score_misfit: Option<ScoreMisfit>,
+    /// Boxes of this frame left out for having no area.
+    pub skipped_boxes: usize,
+}
+
+/// One class's particle filter and its generator.
+struct ClassFilter {
+    class: String,
+    tracker: ParticleTracker,
+    rng: Rng,
+}
+
+enum Trackers {
+    Particle {
+        settings: Box<ParticleSettings>,
+        filters: Vec<ClassFilter>,
+        ids: IdSource,
+        max_classes: usize,
+        /// Every class's boxes against the config's start level ([`ScoreFitCheck`]).
+        score_fit: ScoreFitCheck,
+    },
+    Occupancy {
+        tracker: Box<OccupancyTracker>,
+        rng: Rng,
+        size: Option<(usize, usize)>,
+    },
+}
+
+/// The pipeline's own counters.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Counters {
+    /// Frames that went through the trackers.
+    pub frames: u64,
+    /// Boxes left out for having no area, over those frames.
+    pub skipped_boxes: u64,
+}
+
+/// One sequence's (or session's) path from frames to tracks.
+pub struct Pipeline {
+    name: String,
+    seed: u64,
+    trackers: Trackers,
+    last_timestamp_ns: Option<u64>,
+    counters: Counters,
+    camera: Option<Camera>,
+}
+
+impl Pipeline {
+    /// The pipeline of sequence or session `name`. A particle pipeline holds one filter per
+    /// class (at most `max_classes`), made when the class first appears; the first class's
+    /// filter draws from `sequence_seed(seed, name)`, later ones mix in their class name.
+    pub fn new(
+        name: &str,
+        seed: u64,
+        settings: &TrackerSettings,
+        max_classes: usize,
+    ) -> Result<Self, ConfigError> {
+        let trackers = match settings {
+            TrackerSettings::Particle { settings, .. } => {
+                // Each class's filter is made when the class first appears: check now.
+                new_filter(settings)?;
+                Trackers::Particle {
+                    score_fit: ScoreFitCheck::new(&settings.tracker),
+                    settings: settings.clone(),
+                    filters: Vec::new(),
+                    ids: IdSource::new(),
+                    max_classes,
+                }
+            }
+            TrackerSettings::Occupancy(o) => Trackers::Occupancy {
+                tracker: Box::new(OccupancyTracker::new(o.tracker.clone())?),
+                rng: Rng::seed_from_u64(sequence_seed(seed, name)),
+                size: None,
+            },
+        };
+        Ok(Pipeline {
+            name: name.to_string(),
+            seed,
+            trackers,
+            last_timestamp_ns: None,
+            counters: Counters::default(),
+            camera: None,
+        })
+    }
+
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    pub fn counters(&self) -> Counters {
+        self.counters
+    }
+
+    /// Attaches the detector camera frames go through (loaded by the shell).
+    pub fn attach_camera(&mut self, camera: Camera) {
+        self.camera = Some(camera);
+    }
+
+    pub fn has_camera(&self) -> bool {
+        self.camera.is_some()
+    }
+
+    /// Whether, over every frame so far, the config leaves (almost) every box unable to start
+    /// a track (particle pipelines; `None` otherwise).
+    pub fn score_fit_verdict(&self) -> Option<ScoreMisfit> {
+        match &self.trackers {
+            Trackers::Particle { score_fit, .. } => score_fit.verdict(),
+            Trackers::Occupancy { .. } => None,
+        }
+    }
+
+    /// The detector stage: a camera frame becomes what the trackers take (boxes or a map);
+    /// any other frame passes as it is. On error the frame is unchanged.
+    pub fn detect(&mut self, frame: &mut FrameInput) -> Result<(), StepError> {
+        let FrameContent::Camera { width, height, rgb } = &frame.content else {
+            return Ok(());
+        };
+        let camera = self.camera.as_mut().ok_or(StepError::NoDetector)?;
+        let (content, skipped) = camera.run(*width, *height, rgb)?;
+        frame.content = content;
+        frame.skipped_boxes += skipped;
+        Ok(())
+    }
+
+    /// Both stages: [`Pipeline::detect`], then [`Pipeline::track`].
+    pub fn step(&mut self, mut frame: FrameInput) -> Result<StepOutput, StepError> {
+        self.detect(&mut frame)?;
+        self.track(&frame)
+    }
+
+    /// The tracker stage: steps every tracker with one frame (after [`Pipeline::detect`]).
+    /// The frame's timestamp must not be before the previous one's (the shells check it); the
+    /// time step is the timestamps' difference (the first frame: the config's frame interval
+    /// for particle trackers, 0 for occupancy). On error nothing has changed.
+    pub fn track(&mut self, frame: &FrameInput) -> Result<StepOutput, StepError> {
+        let dt_s = self
+            .last_timestamp_ns
+            .map(|t| frame.timestamp_ns.saturating_sub(t) as f64 / 1e9);
+        let mut update = TrackUpdate {
+            session: self.name.clone(),
+            sequence: frame.sequence,
+            timestamp_ns: frame.timestamp_ns,
+            mode: self.mode(),
+            tracks: Vec::new(),
+        };
+        let mut uncertainty = None;
+        let mut score_misfit = None;
+        match (&mut self.trackers, &frame.content) {
+            (
+                Trackers::Particle {
+                    settings,
+                    filters,
+                    ids,
+                    max_classes,
+                    score_fit,
+                },
+                FrameContent::Boxes(_) | FrameContent::Samples(_),
+            ) => {
+                let classes: Vec<&String> = match &frame.content {
+                    FrameContent::Boxes(b) => b.keys().collect(),
+                    FrameContent::Samples(s) => s.keys().collect(),
+                    FrameContent::Occupancy(_) | FrameContent::Camera { .. } => Vec::new(),
+                };
+                let new: Vec<&String> = classes
+                    .into_iter()
+                    .filter(|c| !filters.iter().any(|f| &f.class == *c))
+                    .collect();
+                if let Some(class) = new.get(max_classes.saturating_sub(filters.len())) {
+                    return Err(StepError::TooManyClasses {
+                        class: class.to_string(),
+                        limit: *max_classes,
+                    });
+                }
+                // New classes' filters join only once the frame is taken. The filters' inputs
+                // were checked whole at the door, and what a filter can still refuse (the
+                // time step, a frame without passes) the first one refuses before any changes.
+                let mut joining: Vec<ClassFilter> = Vec::new();
+                for class in new {
+                    let base = sequence_seed(self.seed, &self.name);
+                    let seed = if filters.is_empty() && joining.is_empty() {
+                        base
+                    } else {
+                        sequence_seed(base, class)
+                    };
+                    joining.push(ClassFilter {
+                        class: class.clone(),
+                        tracker: new_filter(settings)
+                            .expect("settings were checked when the pipeline was made"),
+                        rng: Rng::seed_from_u64(seed),
+                    });
+                }
+                let dt_s = dt_s.unwrap_or(settings.frame_interval_s);
+                let passes = match &frame.content {
+                    FrameContent::Samples(s) => s.values().next().map_or(0, Vec::len),
+                    _ => 0,
+                };
+                let no_passes: Vec<Vec<Detection>> = vec![Vec::new(); passes];
+                for f in filters.iter_mut().chain(joining.iter_mut()) {
+                    let input = match &frame.content {
+                        FrameContent::Boxes(b) => {
+                            Frame::Boxes(b.get(&f.class).map_or(&[][..], Vec::as_slice))
+                        }
+                        FrameContent::Samples(s) => {
+                            Frame::Samples(s.get(&f.class).unwrap_or(&no_passes))
+                        }
+                        FrameContent::Occupancy(_) | FrameContent::Camera { .. } => {
+                            unreachable!("matched above")
+                        }
+                    };
+                    for t in f.tracker.step(dt_s, input, &mut f.rng, ids)? {
+                        update
+                            .tracks
+                            .push(convert::particle_track(&self.name, &f.class, t));
+                    }
+                }
+                filters.append(&mut joining);
+                let calibration = &settings.tracker.calibration;
+                let score = |d: &Detection| d.score;
+                score_misfit = match &frame.content {
+                    FrameContent::Boxes(b) => {
+                        score_fit.observe_scores(calibration, b.values().flatten().map(score))
+                    }
+                    FrameContent::Samples(s) => score_fit
+                        .observe_scores(calibration, s.values().flatten().flatten().map(score)),
+                    FrameContent::Occupancy(_) | FrameContent::Camera { .. } => None,
+                };
+            }
+            (Trackers::Occupancy { tracker, rng, size }, FrameContent::Occupancy(map)) => {
+                let (w, h) = (map.width(), map.height());
+                let (first_width, first_height) = size.unwrap_or((w, h));
+                if (w, h) != (first_width, first_height) {
+                    return Err(StepError::MapSize {
+                        width: w,
+                        height: h,
+                        first_width,
+                        first_height,
+                    });
+                }
+                *size = Some((w, h));
+                let out = tracker.step(map, dt_s.unwrap_or(0.0), rng);
+                update.tracks = out
+                    .tracks
+                    .iter()
+                    .map(|t| convert::occupancy_track(&self.name, t))
+                    .collect();
+                uncertainty = Some(UncertaintyMap {
+                    session: self.name.clone(),
+                    sequence: frame.sequence,
+                    timestamp_ns: frame.timestamp_ns,
+                    width: w as u32,
+                    height: h as u32,
+                    u8: map.uncertainty_u8(),
+                });
+            }
+            (_, FrameContent::Camera { .. }) => return Err(StepError::NoDetector),
+            (_, content) => {
+                return Err(StepError::WrongMode {
+                    got: content_name(content),
+                    mode: self.mode(),
+                })
+            }
+        }
+        self.last_timestamp_ns = Some(frame.timestamp_ns);
+        self.counters.frames += 1;
+        self.counters.skipped_boxes += frame.skipped_boxes as u64;
+        Ok(StepOutput {
+            update,
+            uncertainty,
+            score_misfit,
+            skipped_boxes: frame.skipped_boxes,
+        })
+    }
+
+    fn mode(&self) -> Mode {
+        match self.trackers {
+            Trackers::Particle { .. } => Mode::Particle,
+            Trackers::Occupancy { .. } => Mode::Occupancy,
+        }
+    }
+}
+
+fn new_filter(settings: &ParticleSettings) -> Result<ParticleTracker, particle::ConfigError> {
+    ParticleTracker::new(
+        settings.tracker.clone(),
+        settings.image_width_px,
+        settings.image_height_px,
+    )
+}
+
+fn content_name(content: &FrameContent) -> &'static str {
+    match content {
+        FrameContent::Boxes(_) => "detections",
+        FrameContent::Samples(_) => "samples",
+        FrameContent::Occupancy(_) => "occupancy map",
+        FrameContent::Camera { .. } => "camera image",
+    }
+}
+
+/// One frame of recorded detections of one class as the pipeline's input: boxes without area
+/// are left out and counted (detectors emit a few; no tracker can use them as a measurement).
+/// The class is named even when the frame has no box of it, so its filter exists (and steps)
+/// from the first frame on.
+pub fn boxes_frame(
+    sequence: u64,
+    timestamp_ns: u64,
+    class: &str,
+    detections: Vec<Detection>,
+) -> FrameInput {
+    let before = detections.len();
+    let kept: Vec<Detection> = detections
+        .into_iter()
+        .filter(|d| has_area(&d.bbox))
+        .collect();
+    FrameInput {
+        sequence,
+        timestamp_ns,
+        skipped_boxes: before - kept.len(),
+        content: FrameContent::Boxes([(class.to_string(), kept)].into()),
+    }
+}
+
+/// Whether a box can be a measurement: positive width and height.
+pub fn has_area(b: &BoxCxcywh) -> bool {
+    b.w > 0.0 && b.h > 0.0
+}
+
+/// The timestamp of frame `index` of a recorded sequence whose first frame is `first` and
+/// whose frames are `frame_interval_s` apart: `(index − first) × round(interval × 10⁹)` ns,
+/// as a client streaming the sequence would stamp it.
+pub fn recorded_timestamp_ns(index: u32, first: u32, frame_interval_s: f64) -> u64 {
+    u64::from(index.saturating_sub(first)) * (frame_interval_s * 1e9).round() as u64
+}
+
+/// An update's tracks as MOT rows of output frame `frame` (boxes converted by the one
+/// centre → corner expression, [`convert::track_box`]).
+pub fn mot_rows(update: &TrackUpdate, frame: u32) -> impl Iterator<Item = MotTrackBox> + '_ {
+    update.tracks.iter().map(move |t| MotTrackBox {
+        frame,
+        id: t.id,
+        bbox: convert::track_box(t),
+        score: t.existence_probability,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::collections::BTreeMap;
+
+    fn particle_settings() -> TrackerSettings {
+        TrackerSettings::Particle {
+            settings: Box::new(crate::formats::particle::defaults(Variant::Particle)),
+            variant: Variant::Particle,
+            default_class: "car".into(),
+        }
+    }
+
+    fn boxes(sequence: u64, by_class: &[(&str, f64)]) -> FrameInput {
+        let mut map: BTreeMap<String, Vec<Detection>> = BTreeMap::new();
+        for (class, x) in by_class {
+            map.entry(class.to_string()).or_default().push(Detection {
+                bbox: BoxCxcywh {
+                    cx: *x,
+                    cy: 100.0,
+                    w: 60.0,
+                    h: 40.0,
+                },
+                score: 5.0,
+                variance_px2: None,
+            });
+        }
+        FrameInput {
+            sequence,
+            timestamp_ns: sequence * 100_000_000,
+            content: FrameContent::Boxes(map),
+            skipped_boxes: 0,
+        }
+    }
+
+    #[test]
+    fn classes_get_their_own_filters_and_share_ids() {
+        let mut p = Pipeline::new("s", 0, &particle_settings(), 4).unwrap();
+        let mut last = None;
+        for k in 1..=6 {
+            let out = p
+                .step(boxes(
+                    k,
+                    &[("car", 100.0 + 5.0 * k as f64), ("pedestrian", 600.0)],
+                ))
+                .unwrap();
+            last = Some(out.update);
+        }
+        let update = last.unwrap();
+        let mut classes: Vec<_> = update.tracks.iter().map(|t| t.class_id.as_str()).collect();
+        classes.sort();
+        assert_eq!(classes, ["car", "pedestrian"]);
+        assert_ne!(update.tracks[0].id, update.tracks[1].id);
+        assert_eq!(p.counters().frames, 6);
+    }
+
+    #[test]
+    fn a_refused_frame_changes_nothing() {
+        let settings = particle_settings();
+        let mut p = Pipeline::new("s", 0, &settings, 1).unwrap();
+        let mut twin = Pipeline::new("s", 0, &settings, 1).unwrap();
+        for k in 1..=3 {
+            p.step(boxes(k, &[("car", 100.0)])).unwrap();
+            twin.step(boxes(k, &[("car", 100.0)])).unwrap();
+        }
+        let err = p
+            .step(boxes(4, &[("car", 100.0), ("bus", 300.0)]))
+            .unwrap_err();
+        assert_eq!(err.code(), "too_many_classes");
+        let camera = FrameInput {
+            sequence: 4,
+            timestamp_ns: 400_000_000,
+            content: FrameContent::Camera {
+                width: 2,
+                height: 2,
+                rgb: vec![0; 12],
+            },
+            skipped_boxes: 0,
+        };
+        assert!(matches!(p.step(camera), Err(StepError::NoDetector)));
+        assert_eq!(
+            p.step(boxes(5, &[("car", 100.0)])).unwrap(),
+            twin.step(boxes(5, &[("car", 100.0)])).unwrap()
+        );
+        assert_eq!(p.counters(), twin.counters());
+    }
+
+    #[test]
+    fn recorded_frames_drop_boxes_without_area_and_keep_their_class() {
+        let d = |w: f64| Detection {
+            bbox: BoxCxcywh {
+                cx: 10.0,
+                cy: 10.0,
+                w,
+                h: 5.0,
+            },
+            score: 1.0,
+            variance_px2: None,
+        };
+        let f = boxes_frame(1, 0, "car", vec![d(4.0), d(0.0)]);
+        assert_eq!(f.skipped_boxes, 1);
+        let empty = boxes_frame(2, 100, "car", Vec::new());
+        let FrameContent::Boxes(by_class) = empty.content else {
+            panic!()
+        };
+        assert_eq!(by_class.keys().collect::<Vec<_>>(), ["car"]);
+        assert_eq!(recorded_timestamp_ns(3, 1, 0.1), 200_000_000);
+    }
+}
