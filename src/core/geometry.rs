@@ -40,6 +40,12 @@ impl BoxCxcywh {
         }
     }
 
+    /// Whether the box can be a measurement: positive width and height (detectors emit a
+    /// few boxes without area; no tracker can use them).
+    pub fn has_area(&self) -> bool {
+        self.w > 0.0 && self.h > 0.0
+    }
+
     pub fn to_xywh(self) -> BoxXywh {
         BoxXywh {
             x: self.cx - self.w / 2.0,

@@ -19,7 +19,7 @@ pub const MISFIT_MIN_BOXES: usize = 20;
 pub const MISFIT_SHARE: f64 = 0.99;
 
 /// The setting that keeps a box from starting a track.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub enum StartGate {
     /// `threshold` of threshold detection sets (the baseline): a box below it is dropped before
     /// the filter sees it.
@@ -41,7 +41,7 @@ impl StartGate {
 
 /// The lowest calibrated probability P(real) at which a box can start a reported track, and
 /// the setting that puts it there.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct StartLevel {
     pub probability: f64,
     pub gate: StartGate,
@@ -90,7 +90,7 @@ pub fn is_misfit(boxes: usize, below: usize) -> bool {
 
 /// What a check has seen: box counts and the ranges of raw scores and calibrated
 /// probabilities (infinite bounds while empty).
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ScoreTally {
     /// Frames observed.
     pub frames: u64,
@@ -118,7 +118,7 @@ impl Default for ScoreTally {
 }
 
 /// A config that does not fit the scores: the level, and what was seen.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ScoreMisfit {
     pub level: StartLevel,
     pub tally: ScoreTally,
@@ -154,7 +154,7 @@ impl fmt::Display for ScoreMisfit {
 /// calibration; it returns the misfit once, on the first frame after which the rule holds for
 /// everything seen so far, and `None` on every other frame. [`verdict`](Self::verdict) applies
 /// the rule to everything seen (a replay asks at the end of a sequence).
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ScoreFitCheck {
     /// `None`: the config bars no box for certain; the check never fires.
     level: Option<StartLevel>,

@@ -13,7 +13,6 @@ pub mod camera;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::core::geometry::BoxCxcywh;
 use crate::core::occupancy::tracker::{self as occupancy, OccupancyTracker};
 use crate::core::particle::tracker::{
     self as particle, Detection, Frame, IdSource, InputError, ParticleTracker,
@@ -429,7 +428,7 @@ pub fn boxes_frame(
     let before = detections.len();
     let kept: Vec<Detection> = detections
         .into_iter()
-        .filter(|d| has_area(&d.bbox))
+        .filter(|d| d.bbox.has_area())
         .collect();
     FrameInput {
         sequence,
@@ -437,11 +436,6 @@ pub fn boxes_frame(
         skipped_boxes: before - kept.len(),
         content: FrameContent::Boxes([(class.to_string(), kept)].into()),
     }
-}
-
-/// Whether a box can be a measurement: positive width and height.
-pub fn has_area(b: &BoxCxcywh) -> bool {
-    b.w > 0.0 && b.h > 0.0
 }
 
 /// The timestamp of frame `index` of a recorded sequence whose first frame is `first` and
@@ -466,6 +460,8 @@ pub fn mot_rows(update: &TrackUpdate, frame: u32) -> impl Iterator<Item = MotTra
 mod tests {
     use super::*;
     use std::collections::BTreeMap;
+
+    use crate::core::geometry::BoxCxcywh;
 
     fn particle_settings() -> TrackerSettings {
         TrackerSettings::Particle {
