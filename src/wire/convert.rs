@@ -293,7 +293,7 @@ pub fn camera_boxes(
             w: b[2] - b[0],
             h: b[3] - b[1],
         };
-        if bbox.w > 0.0 && bbox.h > 0.0 {
+        if bbox.has_area() {
             Some(CoreDetection {
                 bbox,
                 score: peak_score(score),
