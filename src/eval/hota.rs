@@ -134,7 +134,8 @@ pub fn evaluate(seq: &EvalSequence) -> HotaCounts {
             continue;
         }
         let score = DMatrix::from_fn(rows, cols, |r, c| {
-            alignment(&pairs_table, frame.gt_ids[r], frame.tracker_ids[c]) * frame.similarity[(r, c)]
+            alignment(&pairs_table, frame.gt_ids[r], frame.tracker_ids[c])
+                * frame.similarity[(r, c)]
         });
         solve_max(&mut solver, &score, &mut pairs);
         for (a, &alpha) in alphas.iter().enumerate() {

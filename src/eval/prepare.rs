@@ -193,9 +193,11 @@ pub fn prepare(
             .collect();
         kept_gt_raw.push(gt_rows.iter().map(|&g| frame.gt[g].id).collect());
         kept_tracker_raw.push(tracker_cols.iter().map(|&t| frame.tracker[t].id).collect());
-        out.push(DMatrix::from_fn(gt_rows.len(), tracker_cols.len(), |r, c| {
-            similarity[(gt_rows[r], tracker_cols[c])]
-        }));
+        out.push(DMatrix::from_fn(
+            gt_rows.len(),
+            tracker_cols.len(),
+            |r, c| similarity[(gt_rows[r], tracker_cols[c])],
+        ));
     }
 
     let gt_map = dense_ids(&kept_gt_raw);

@@ -103,8 +103,7 @@ pub(super) fn prune(
         }
         for &b in &order[i + 1..] {
             if keep[b]
-                && iou(&corners(&tracks[a].mean), &corners(&tracks[b].mean))
-                    > config.duplicate_iou
+                && iou(&corners(&tracks[a].mean), &corners(&tracks[b].mean)) > config.duplicate_iou
             {
                 keep[b] = false;
             }

@@ -195,15 +195,16 @@ impl Particles {
     ) {
         let config = frame.config;
         let n = config.particles;
-        tables.build_for(frame.tables, pixels.region, &pixels.codes, &self.pixel_boxes);
+        tables.build_for(
+            frame.tables,
+            pixels.region,
+            &pixels.codes,
+            &self.pixel_boxes,
+        );
         for (g, b) in self.gains.iter_mut().zip(&self.pixel_boxes) {
             *g += tables.gain(b);
         }
-        let max_gain = self
-            .gains
-            .iter()
-            .copied()
-            .fold(f64::NEG_INFINITY, f64::max);
+        let max_gain = self.gains.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         // Turn the log-weights into weights in place (the gains are not needed after this).
         for g in &mut self.gains {
             *g -= max_gain;

@@ -129,7 +129,12 @@ impl PixelSet {
             width: (x1 - x0) as usize,
             height: (y1 - y0) as usize,
         };
-        unoccupied_codes(frame.map.probabilities(), width, self.region, &mut self.codes);
+        unoccupied_codes(
+            frame.map.probabilities(),
+            width,
+            self.region,
+            &mut self.codes,
+        );
     }
 }
 

@@ -35,11 +35,11 @@ use super::cluster::{cluster_runs, find_runs, Run};
 use super::lifecycle::{births, prune};
 use super::likelihood::{LogTables, Measurement, ModelError, PixelBox, PixelModel};
 use super::map::OccupancyMap;
+pub use super::motion::STATE;
 use super::motion::{corners, pixel_box, predict};
 use super::normal::Ziggurat;
 use super::particles::Particles;
 use super::region::{extent, guide_box, ClusterEvidence, PixelSet};
-pub use super::motion::STATE;
 pub use super::state::{InvalidState, OccupancyState, TrackState};
 use crate::core::calibration::{logit, sigmoid};
 use crate::core::rng::Rng;
@@ -239,7 +239,6 @@ pub struct OccupancyOutput {
     pub tracks: Vec<TrackReport>,
 }
 
-
 /// What every stage of one step reads: the settings, the tables derived from them, and the map.
 pub(super) struct StepContext<'a> {
     pub config: &'a OccupancyConfig,
@@ -281,7 +280,10 @@ impl OccupancyTracker {
     }
 
     /// A tracker that continues from `state` (see [`OccupancyTracker::state`]).
-    pub fn from_state(config: OccupancyConfig, state: OccupancyState) -> Result<Self, InvalidState> {
+    pub fn from_state(
+        config: OccupancyConfig,
+        state: OccupancyState,
+    ) -> Result<Self, InvalidState> {
         config.validate()?;
         state.validate()?;
         Ok(Self::with_state(config, state))
@@ -400,7 +402,10 @@ impl OccupancyTracker {
                 }
                 let b = corners(&t.mean);
                 let (x1, x2) = (b.x1.clamp(0.0, width as f64), b.x2.clamp(0.0, width as f64));
-                let (y1, y2) = (b.y1.clamp(0.0, height as f64), b.y2.clamp(0.0, height as f64));
+                let (y1, y2) = (
+                    b.y1.clamp(0.0, height as f64),
+                    b.y2.clamp(0.0, height as f64),
+                );
                 TrackReport {
                     id: t.id,
                     cx: (x1 + x2) / 2.0,
@@ -786,7 +791,7 @@ mod properties {
             let mut rng = Rng::seed_from_u64(seed ^ 1);
             let mut seen_ids = std::collections::BTreeSet::new();
             let mut last_max_id = 0;
-            for k in 0..frames {
+            for &dt in &dts[..frames] {
                 // Random blobs of high, low and uncertain probability over a noisy background.
                 let mut p: Vec<f32> = (0..w * h).map(|_| scene.uniform() as f32 * 0.3).collect();
                 for _ in 0..scene.below(4) {
@@ -800,7 +805,7 @@ mod properties {
                     }
                 }
                 let map = OccupancyMap::new(w, h, p).unwrap();
-                let out = tracker.step(&map, dts[k], &mut rng);
+                let out = tracker.step(&map, dt, &mut rng);
                 let mut ids = std::collections::BTreeSet::new();
                 for t in &out.tracks {
                     prop_assert!(ids.insert(t.id), "id {} twice in one frame", t.id);
