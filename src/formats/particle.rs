@@ -55,6 +55,13 @@ impl Variant {
             Variant::Baseline => "baseline",
         }
     }
+
+    fn other(self) -> Variant {
+        match self {
+            Variant::Particle => Variant::Baseline,
+            Variant::Baseline => Variant::Particle,
+        }
+    }
 }
 
 #[derive(Debug, Error)]
@@ -74,6 +81,15 @@ pub enum ParticleFileError {
         section: &'static str,
         message: String,
     },
+    /// A key of the section that does not read (a typo, a wrong type, a value not among the
+    /// allowed ones: the message lists them).
+    #[error("{}: [{section}] {source}", path.display())]
+    Section {
+        path: PathBuf,
+        section: &'static str,
+        #[source]
+        source: Box<toml::de::Error>,
+    },
     #[error("{}: [{section}] calibration: {source}", path.display())]
     Calibration {
         path: PathBuf,
@@ -83,26 +99,50 @@ pub enum ParticleFileError {
     },
 }
 
+/// The file's shape: TOML syntax and section names (each section's keys are read by
+/// [`section`], so that its errors name it).
 #[derive(Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
+#[allow(dead_code)] // read for the check only
 struct File {
-    particle: Option<Section>,
-    baseline: Option<Section>,
+    particle: Option<toml::Table>,
+    baseline: Option<toml::Table>,
     /// Other trackers' sections are theirs to check.
-    #[allow(dead_code)]
     occupancy: Option<toml::Value>,
+}
+
+/// The `[particle]` section of a file (other keys are [`File`]'s to check).
+#[derive(Debug, Deserialize)]
+struct ParticleSection {
+    particle: Option<Section>,
+}
+
+/// The `[baseline]` section of a file.
+#[derive(Debug, Deserialize)]
+struct BaselineSection {
+    baseline: Option<Section>,
+}
+
+/// The values of `detection_sets`; `threshold` takes its level from the `threshold` key.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+enum SetKind {
+    Threshold,
+    Stochastic,
+    #[serde(rename = "mc")]
+    MonteCarlo,
 }
 
 #[derive(Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct Section {
     particles: Option<usize>,
-    detection_sets: Option<String>,
+    detection_sets: Option<SetKind>,
     threshold: Option<f64>,
-    weighting: Option<String>,
-    output: Option<String>,
-    motion: Option<String>,
-    cut_boxes: Option<String>,
+    weighting: Option<Weighting>,
+    output: Option<OutputFrame>,
+    motion: Option<Motion>,
+    cut_boxes: Option<CutBoxes>,
     calibration: Option<String>,
     survival: Option<f64>,
     detection: Option<f64>,
@@ -245,24 +285,22 @@ fn apply(variant: Variant, s: Section, path: &Path) -> Result<ParticleSettings, 
     let t = &mut out.tracker;
     t.particles = s.particles.unwrap_or(t.particles);
     let threshold = s.threshold.unwrap_or(BASELINE_THRESHOLD);
-    t.detection_sets = match (variant, s.detection_sets.as_deref()) {
-        (Variant::Baseline, None | Some("threshold")) | (Variant::Particle, Some("threshold")) => {
-            SetMode::Threshold {
-                probability: threshold,
-            }
-        }
+    let threshold_sets = SetMode::Threshold {
+        probability: threshold,
+    };
+    t.detection_sets = match (variant, s.detection_sets) {
+        (_, Some(SetKind::Threshold)) | (Variant::Baseline, None) => threshold_sets,
+        (Variant::Particle, None) => t.detection_sets.clone(),
+        (Variant::Particle, Some(SetKind::Stochastic)) => SetMode::Stochastic,
+        (Variant::Particle, Some(SetKind::MonteCarlo)) => SetMode::MonteCarlo,
         (Variant::Baseline, Some(other)) => {
+            let other = match other {
+                SetKind::Stochastic => SetMode::Stochastic,
+                _ => SetMode::MonteCarlo,
+            };
             return Err(value_error(format!(
                 "detection_sets: the baseline uses \"threshold\" sets, got \"{other}\""
-            )))
-        }
-        (Variant::Particle, None) => t.detection_sets.clone(),
-        (Variant::Particle, Some("stochastic")) => SetMode::Stochastic,
-        (Variant::Particle, Some("mc")) => SetMode::MonteCarlo,
-        (Variant::Particle, Some(other)) => {
-            return Err(value_error(format!(
-                "detection_sets must be \"threshold\", \"stochastic\" or \"mc\", got \"{other}\""
-            )))
+            )));
         }
     };
     if s.threshold.is_some() && !matches!(t.detection_sets, SetMode::Threshold { .. }) {
@@ -270,62 +308,6 @@ fn apply(variant: Variant, s: Section, path: &Path) -> Result<ParticleSettings, 
             "threshold applies only to detection_sets = \"threshold\"".into(),
         ));
     }
-    // A key that names one of a few choices: `None` keeps the default.
-    fn choose<T: Copy>(
-        key: &str,
-        given: Option<&str>,
-        default: T,
-        options: &[(&str, T)],
-    ) -> Result<T, String> {
-        let Some(given) = given else {
-            return Ok(default);
-        };
-        options
-            .iter()
-            .find(|(name, _)| *name == given)
-            .map(|&(_, value)| value)
-            .ok_or_else(|| {
-                let names: Vec<String> = options.iter().map(|(n, _)| format!("\"{n}\"")).collect();
-                format!("{key} must be {}, got \"{given}\"", names.join(" or "))
-            })
-    }
-    t.weighting = choose(
-        "weighting",
-        s.weighting.as_deref(),
-        t.weighting,
-        &[("joint", Weighting::Joint), ("per_set", Weighting::PerSet)],
-    )
-    .map_err(value_error)?;
-    t.output = choose(
-        "output",
-        s.output.as_deref(),
-        t.output,
-        &[
-            ("map_bin", OutputFrame::MapBin),
-            ("marginal", OutputFrame::Marginal),
-        ],
-    )
-    .map_err(value_error)?;
-    t.motion = choose(
-        "motion",
-        s.motion.as_deref(),
-        t.motion,
-        &[
-            ("constant_velocity", Motion::ConstantVelocity),
-            ("perspective", Motion::Perspective),
-        ],
-    )
-    .map_err(value_error)?;
-    t.cut_boxes = choose(
-        "cut_boxes",
-        s.cut_boxes.as_deref(),
-        t.cut_boxes,
-        &[
-            ("measured", CutBoxes::Measured),
-            ("censored", CutBoxes::Censored),
-        ],
-    )
-    .map_err(value_error)?;
     if let Some(c) = s.calibration.as_deref() {
         t.calibration = match c {
             "sigmoid" => Calibration::Sigmoid,
@@ -351,6 +333,10 @@ fn apply(variant: Variant, s: Section, path: &Path) -> Result<ParticleSettings, 
         t.report_min_score = s.report_min_score;
     }
     set!(
+        weighting,
+        output,
+        motion,
+        cut_boxes,
         survival,
         detection,
         clutter_per_frame,
@@ -458,12 +444,25 @@ pub fn parse(
     path: &Path,
     variant: Variant,
 ) -> Result<ParticleSettings, ParticleFileError> {
-    let file: File = parse_toml(text, path)?;
-    let section = match variant {
-        Variant::Particle => file.particle,
-        Variant::Baseline => file.baseline,
+    let _shape: File = parse_toml(text, path)?;
+    let own = section(text, path, variant)?;
+    // The other variant's section is checked too: a bad value anywhere in the file is an error.
+    section(text, path, variant.other())?;
+    apply(variant, own, path)
+}
+
+/// A variant's section, read from the file's text so that an error has its line.
+fn section(text: &str, path: &Path, variant: Variant) -> Result<Section, ParticleFileError> {
+    let read = match variant {
+        Variant::Particle => toml::from_str::<ParticleSection>(text).map(|f| f.particle),
+        Variant::Baseline => toml::from_str::<BaselineSection>(text).map(|f| f.baseline),
     };
-    apply(variant, section.unwrap_or_default(), path)
+    read.map(Option::unwrap_or_default)
+        .map_err(|source| ParticleFileError::Section {
+            path: path.to_path_buf(),
+            section: variant.section(),
+            source: Box::new(source),
+        })
 }
 
 pub fn read(path: &Path, variant: Variant) -> Result<ParticleSettings, ParticleFileError> {
@@ -537,47 +536,91 @@ mod tests {
 
     #[test]
     fn bad_values_and_typos_are_errors_naming_file_and_section() {
-        let cases = [
-            ("[particle]\nparticle = 5\n", "c.toml"),
+        let cases: [(&str, &[&str]); 13] = [
+            ("[particle]\nparticle = 5\n", &["[particle]", "line 2", "unknown field"]),
+            ("[particles]\n", &["line 1", "unknown field `particles`"]),
             (
                 "[particle]\ndetection = 1.5\n",
-                "[particle]: detection must be in (0, 1)",
+                &["[particle]: detection must be in (0, 1)"],
             ),
             (
                 "[baseline]\ndetection_sets = \"stochastic\"\n",
-                "[baseline] detection_sets",
+                &["[baseline] detection_sets"],
             ),
-            ("[particle]\nthreshold = 0.5\n", "threshold applies only"),
-            ("[particle]\nweighting = \"best\"\n", "weighting must be"),
+            (
+                "[particle]\ndetection_sets = \"random\"\n",
+                &["[particle]", "expected one of `threshold`, `stochastic`, `mc`"],
+            ),
+            ("[particle]\nthreshold = 0.5\n", &["threshold applies only"]),
+            (
+                "[particle]\nweighting = \"best\"\n",
+                &[
+                    "[particle]",
+                    "line 2",
+                    "unknown variant `best`, expected `joint` or `per_set`",
+                ],
+            ),
             (
                 "[particle]\noutput = \"all\"\n",
-                "output must be \"map_bin\" or \"marginal\"",
+                &["[particle]", "expected `map_bin` or `marginal`"],
             ),
-            ("[baseline]\nmotion = \"fast\"\n", "motion must be"),
+            (
+                "[baseline]\nmotion = \"fast\"\n",
+                &["[baseline]", "expected `constant_velocity` or `perspective`"],
+            ),
             (
                 "[particle]\ncut_boxes = \"clipped\"\n",
-                "cut_boxes must be \"measured\" or \"censored\"",
+                &["[particle]", "expected `measured` or `censored`"],
             ),
-            ("[particle]\nlabel_memory_iou = 0\n", "label_memory_iou"),
-            ("[particle]\nscore_decay = 1\n", "score_decay"),
+            ("[particle]\nlabel_memory_iou = 0\n", &["label_memory_iou"]),
+            ("[particle]\nscore_decay = 1\n", &["score_decay"]),
             (
                 "[particle]\nimage_width_px = 0\n",
-                "image_width_px must be positive",
-            ),
-            (
-                "[particle]\ncalibration = \"missing.toml\"\n",
-                "[particle] calibration",
+                &["image_width_px must be positive"],
             ),
         ];
-        for (text, needle) in cases {
+        let calibration = "[particle]\ncalibration = \"missing.toml\"\n";
+        for (text, needles) in cases
+            .into_iter()
+            .chain([(calibration, &["[particle] calibration"][..])])
+        {
             let err = parse(text, Path::new("c.toml"), Variant::Particle)
                 .and_then(|_| parse(text, Path::new("c.toml"), Variant::Baseline))
                 .expect_err(text)
                 .to_string();
             assert!(
-                err.contains(needle) && err.contains("c.toml"),
+                needles.iter().all(|n| err.contains(n)) && err.contains("c.toml"),
                 "{text:?} gave {err}"
             );
         }
+    }
+
+    #[test]
+    fn every_choice_reads_by_its_name() {
+        let text = "[particle]\ndetection_sets = \"mc\"\nweighting = \"per_set\"\n\
+                    output = \"marginal\"\nmotion = \"perspective\"\ncut_boxes = \"measured\"\n\
+                    [baseline]\ndetection_sets = \"threshold\"\nweighting = \"joint\"\n\
+                    output = \"map_bin\"\nmotion = \"constant_velocity\"\n";
+        let p = parse(text, Path::new("c.toml"), Variant::Particle).unwrap().tracker;
+        assert_eq!(
+            (p.detection_sets, p.weighting, p.output, p.motion, p.cut_boxes),
+            (
+                SetMode::MonteCarlo,
+                Weighting::PerSet,
+                OutputFrame::Marginal,
+                Motion::Perspective,
+                CutBoxes::Measured
+            )
+        );
+        let b = parse(text, Path::new("c.toml"), Variant::Baseline).unwrap().tracker;
+        assert_eq!(
+            (b.detection_sets, b.weighting, b.output, b.motion),
+            (
+                SetMode::Threshold { probability: 0.7 },
+                Weighting::Joint,
+                OutputFrame::MapBin,
+                Motion::ConstantVelocity
+            )
+        );
     }
 }

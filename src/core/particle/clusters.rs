@@ -825,47 +825,47 @@ mod tests {
         cols: &[usize],
         r: &dyn Fn(usize, usize) -> f64,
     ) -> Vec<(Vec<(usize, usize)>, f64)> {
-        #[allow(clippy::too_many_arguments)]
-        fn go(
-            k: usize,
-            rows: &[usize],
-            cols: &[usize],
-            used: &mut Vec<bool>,
-            pairs: &mut Vec<(usize, usize)>,
-            weight: f64,
-            r: &dyn Fn(usize, usize) -> f64,
-            out: &mut Vec<(Vec<(usize, usize)>, f64)>,
-        ) {
-            if k == rows.len() {
-                out.push((pairs.clone(), weight));
-                return;
-            }
-            go(k + 1, rows, cols, used, pairs, weight, r, out);
-            for (c, &j) in cols.iter().enumerate() {
-                if !used[c] {
-                    let v = r(rows[k], j);
-                    if v > 0.0 {
-                        used[c] = true;
-                        pairs.push((rows[k], j));
-                        go(k + 1, rows, cols, used, pairs, weight * v, r, out);
-                        pairs.pop();
-                        used[c] = false;
+        /// The enumeration's inputs, its partial matching and what it found.
+        struct Walk<'a> {
+            rows: &'a [usize],
+            cols: &'a [usize],
+            r: &'a dyn Fn(usize, usize) -> f64,
+            used: Vec<bool>,
+            pairs: Vec<(usize, usize)>,
+            out: Vec<(Vec<(usize, usize)>, f64)>,
+        }
+        impl Walk<'_> {
+            /// Every extension of the matching from row `k` on, the matching so far weighing
+            /// `weight`.
+            fn go(&mut self, k: usize, weight: f64) {
+                if k == self.rows.len() {
+                    self.out.push((self.pairs.clone(), weight));
+                    return;
+                }
+                self.go(k + 1, weight);
+                for c in 0..self.cols.len() {
+                    let (i, j) = (self.rows[k], self.cols[c]);
+                    let v = (self.r)(i, j);
+                    if !self.used[c] && v > 0.0 {
+                        self.used[c] = true;
+                        self.pairs.push((i, j));
+                        self.go(k + 1, weight * v);
+                        self.pairs.pop();
+                        self.used[c] = false;
                     }
                 }
             }
         }
-        let mut out = Vec::new();
-        go(
-            0,
+        let mut walk = Walk {
             rows,
             cols,
-            &mut vec![false; cols.len()],
-            &mut Vec::new(),
-            1.0,
             r,
-            &mut out,
-        );
-        out
+            used: vec![false; cols.len()],
+            pairs: Vec::new(),
+            out: Vec::new(),
+        };
+        walk.go(0, 1.0);
+        walk.out
     }
 
     fn random_table(

@@ -12,60 +12,101 @@
 //! enters through its diagonal (the off-diagonal terms are dropped). Four scalar Kalman filters
 //! are exact for this model and four times cheaper than one 8-state filter.
 
+use nalgebra::{Matrix2, Vector2, Vector4};
+use serde::{Deserialize, Serialize};
+
 use crate::core::association::log_add;
 
-/// One `[position, rate]` axis: mean and covariance `[[pp, pv], [pv, vv]]`.
-#[derive(Clone, Copy, Debug, PartialEq)]
+/// One `[position, rate]` axis: its mean and its 2 × 2 covariance `[[pp, pv], [pv, vv]]`
+/// (kept symmetric bit for bit: `pv` is written to both off-diagonal entries).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Axis {
-    pub position: f64,
-    pub rate: f64,
-    pub pp: f64,
-    pub pv: f64,
-    pub vv: f64,
+    /// `[position, rate]`.
+    pub mean: Vector2<f64>,
+    pub covariance: Matrix2<f64>,
 }
 
 impl Axis {
-    pub const ZERO: Axis = Axis {
-        position: 0.0,
-        rate: 0.0,
-        pp: 0.0,
-        pv: 0.0,
-        vv: 0.0,
-    };
+    pub const ZERO: Axis = Axis::new(0.0, 0.0, 0.0, 0.0, 0.0);
 
-    /// Constant-velocity prediction over `dt_s` with acceleration spectral density `q`.
+    /// An axis of mean `[position, rate]` and covariance `[[pp, pv], [pv, vv]]`.
+    pub const fn new(position: f64, rate: f64, pp: f64, pv: f64, vv: f64) -> Self {
+        Axis {
+            mean: Vector2::new(position, rate),
+            covariance: Matrix2::new(pp, pv, pv, vv),
+        }
+    }
+
+    #[inline]
+    pub fn position(&self) -> f64 {
+        self.mean.x
+    }
+
+    #[inline]
+    pub fn rate(&self) -> f64 {
+        self.mean.y
+    }
+
+    /// Variance of the position.
+    #[inline]
+    pub fn pp(&self) -> f64 {
+        self.covariance.m11
+    }
+
+    /// Covariance of position and rate.
+    #[inline]
+    pub fn pv(&self) -> f64 {
+        self.covariance.m12
+    }
+
+    /// Variance of the rate.
+    #[inline]
+    pub fn vv(&self) -> f64 {
+        self.covariance.m22
+    }
+
+    /// Constant-velocity prediction over `dt_s` with acceleration spectral density `q`:
+    /// `x ← F x`, `P ← F P Fᵀ + Q` with `F = [[1, dt], [0, 1]]`.
+    ///
+    /// Written out entry by entry rather than as nalgebra products: the products sum their
+    /// terms in another order (`(pp + dt·pv) + (pv + dt·vv)·dt` for `pp`), which changes the
+    /// output's last bits, and the replays are pinned bit for bit (`tests/golden.rs`).
     #[inline]
     pub fn predict(&mut self, dt_s: f64, q: f64) {
         let dt2 = dt_s * dt_s;
-        self.position += self.rate * dt_s;
-        self.pp += 2.0 * dt_s * self.pv + dt2 * self.vv + q * dt2 * dt_s / 3.0;
-        self.pv += dt_s * self.vv + q * dt2 / 2.0;
-        self.vv += q * dt_s;
+        let (pp, pv, vv) = (self.pp(), self.pv(), self.vv());
+        self.mean.x += self.mean.y * dt_s;
+        let pp = pp + (2.0 * dt_s * pv + dt2 * vv + q * dt2 * dt_s / 3.0);
+        let pv = pv + (dt_s * vv + q * dt2 / 2.0);
+        let vv = vv + q * dt_s;
+        self.covariance = Matrix2::new(pp, pv, pv, vv);
     }
 
     /// Innovation `z − position` and its variance for a measurement of variance `r`.
     #[inline]
     pub fn innovation(&self, z: f64, r: f64) -> (f64, f64) {
-        (z - self.position, self.pp + r)
+        (z - self.position(), self.pp() + r)
     }
 
-    /// Kalman update with a position measurement `z` of variance `r`.
+    /// Kalman update with a position measurement `z` of variance `r` (`H = [1, 0]`).
     #[inline]
     pub fn update(&mut self, z: f64, r: f64) {
         let (y, s) = self.innovation(z, r);
-        let k_p = self.pp / s;
-        let k_v = self.pv / s;
-        self.position += k_p * y;
-        self.rate += k_v * y;
-        let (pp, pv, vv) = (self.pp, self.pv, self.vv);
-        self.pp = pp - k_p * pp;
-        self.pv = pv - k_p * pv;
-        self.vv = vv - k_v * pv;
+        // K = P Hᵀ / S: the covariance's first column over S.
+        let gain: Vector2<f64> = self.covariance.column(0) / s;
+        self.mean += gain * y;
+        // P ← P − K H P, the outer product of K and P's first row: each entry one product (the
+        // same bits as the scalar form). Its (1, 0) entry, `k_v · pp`, rounds differently from
+        // the (0, 1) entry `k_p · pv`; the latter is copied over so P stays symmetric.
+        let correction = gain * self.covariance.row(0);
+        self.covariance -= correction;
+        self.covariance.m21 = self.covariance.m12;
     }
 }
 
 /// How an object's box moves between frames.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum Motion {
     /// Each of `cx, cy, w, h` at constant velocity.
     #[default]
@@ -86,7 +127,7 @@ pub const W: usize = 2;
 pub const H: usize = 3;
 
 /// An object's Gaussian: four independent axes, normalised units (see the module docs).
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct BoxState {
     pub axes: [Axis; 4],
 }
@@ -94,8 +135,10 @@ pub struct BoxState {
 /// A detection in normalised units: centre and size, and the variance of each coordinate.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Measurement {
-    pub z: [f64; 4],
-    pub variance: [f64; 4],
+    /// `[cx, cy, w, h]`.
+    pub z: Vector4<f64>,
+    /// The variance of each coordinate of `z`.
+    pub variance: Vector4<f64>,
     /// Per axis pair `[x, y]`: which edge, if any, the image border cuts off. `z` is then the
     /// visible part of the box, and the cut edge is censored (see [`Cut`]).
     pub cut: [Cut; 2],
@@ -124,10 +167,10 @@ pub const UNCUT: [Cut; 2] = [Cut::None, Cut::None];
 
 impl Measurement {
     /// A box with both edges of each pair seen.
-    pub const fn uncut(z: [f64; 4], variance: [f64; 4]) -> Self {
+    pub fn uncut(z: [f64; 4], variance: [f64; 4]) -> Self {
         Measurement {
-            z,
-            variance,
+            z: z.into(),
+            variance: variance.into(),
             cut: UNCUT,
         }
     }
@@ -171,8 +214,8 @@ impl SeenEdge {
         let (c, w) = (pair, pair + 2);
         let z = m.z[c] + sign * m.z[w];
         let r = scale * (m.variance[c] + 0.25 * m.variance[w]);
-        let y = z - (centre.position + sign * size.position);
-        let s = centre.pp + 0.25 * size.pp + r;
+        let y = z - (centre.position() + sign * size.position());
+        let s = centre.pp() + 0.25 * size.pp() + r;
         Some(SeenEdge { sign, y, s, r })
     }
 
@@ -181,11 +224,11 @@ impl SeenEdge {
     /// (uniform boxes in the unit square of `[centre, size]`: the visible size `v` while
     /// `v ≤ ½`, else `1 − v`).
     fn censoring(&self, centre: &Axis, size: &Axis, visible: f64) -> f64 {
-        let (a, e) = (centre.pp, size.pp);
+        let (a, e) = (centre.pp(), size.pp());
         // The unseen edge `centre − sign · size`, conditioned on the seen one; its detector noise
         // is the seen edge's.
         let covariance = a - 0.25 * e;
-        let mean = centre.position - self.sign * size.position + covariance * self.y / self.s;
+        let mean = centre.position() - self.sign * size.position() + covariance * self.y / self.s;
         let variance = (a + 0.25 * e - covariance * covariance / self.s).max(0.0) + self.r;
         let beyond = if self.sign > 0.0 { -mean } else { mean - 1.0 };
         let mass = visible.min(1.0 - visible).max(1e-3);
@@ -230,13 +273,7 @@ impl BoxState {
         let mut axes = [Axis::ZERO; 4];
         for (a, axis) in axes.iter_mut().enumerate() {
             let rate_std = rate_std_fraction * size[a];
-            *axis = Axis {
-                position: m.z[a],
-                rate: 0.0,
-                pp: m.variance[a],
-                pv: 0.0,
-                vv: rate_std * rate_std,
-            };
+            *axis = Axis::new(m.z[a], 0.0, m.variance[a], 0.0, rate_std * rate_std);
         }
         BoxState { axes }
     }
@@ -251,7 +288,7 @@ impl BoxState {
         motion: Motion,
     ) {
         let before = *self;
-        let (w, h) = (self.axes[W].position, self.axes[H].position);
+        let (w, h) = (self.axes[W].position(), self.axes[H].position());
         let extent = [w, h, w, h];
         for (a, axis) in self.axes.iter_mut().enumerate() {
             let sigma = acceleration_fraction[a / 2] * extent[a];
@@ -259,12 +296,12 @@ impl BoxState {
         }
         if motion == Motion::Perspective {
             for (pair, (centre, size)) in [(CX, W), (CY, H)].into_iter().enumerate() {
-                let (s, ds) = (before.axes[size].position, before.axes[size].rate);
+                let (s, ds) = (before.axes[size].position(), before.axes[size].rate());
                 // A box cut by the image border is not the object's whole projection: it shrinks
                 // as the object leaves, which the pinhole reading takes for an object moving
                 // away, and so towards the centre. Such an axis pair keeps the
                 // constant-velocity prediction (`min_size` is one pixel).
-                let (c, pixel) = (before.axes[centre].position, min_size[pair]);
+                let (c, pixel) = (before.axes[centre].position(), min_size[pair]);
                 if c - s / 2.0 <= pixel || c + s / 2.0 >= 1.0 - pixel {
                     continue;
                 }
@@ -272,24 +309,23 @@ impl BoxState {
                 // most doubling in one step.
                 let k = 1.0 / (1.0 - ds / s * dt_s).max(0.5);
                 let (new_s, new_ds) = (s * k, ds * k * k);
-                let offset = before.axes[centre].position - 0.5;
+                let offset = before.axes[centre].position() - 0.5;
                 let u = offset / s;
-                let du = (before.axes[centre].rate - offset * ds / s) / s;
+                let du = (before.axes[centre].rate() - offset * ds / s) / s;
                 let new_u = u + du * dt_s;
-                self.axes[size].position = new_s;
-                self.axes[size].rate = new_ds;
-                self.axes[centre].position = 0.5 + new_u * new_s;
-                self.axes[centre].rate = du * new_s + new_u * new_ds;
+                self.axes[size].mean = Vector2::new(new_s, new_ds);
+                self.axes[centre].mean = Vector2::new(0.5 + new_u * new_s, du * new_s + new_u * new_ds);
+                // `P ← D P D` with `D = diag(k, k²)`, entry by entry (the product would round
+                // `k · pp · k` where the pinned replays have `pp · (k · k)`).
                 for a in [centre, size] {
                     let axis = &mut self.axes[a];
-                    axis.pp *= k * k;
-                    axis.pv *= k * k * k;
-                    axis.vv *= k * k * k * k;
+                    let (pp, pv, vv) = (axis.pp() * (k * k), axis.pv() * (k * k * k), axis.vv() * (k * k * k * k));
+                    axis.covariance = Matrix2::new(pp, pv, pv, vv);
                 }
             }
         }
-        self.axes[W].position = self.axes[W].position.max(min_size[0]);
-        self.axes[H].position = self.axes[H].position.max(min_size[1]);
+        self.axes[W].mean.x = self.axes[W].position().max(min_size[0]);
+        self.axes[H].mean.x = self.axes[H].position().max(min_size[1]);
     }
 
     /// Squared Mahalanobis distance and `log g(z | x)` of a measurement under the plain model.
@@ -386,12 +422,12 @@ impl BoxState {
                 // a scalar update with the innovation and variance that give it.
                 Some(edge) => {
                     let centre = &mut self.axes[c];
-                    centre.update(centre.position + edge.y, edge.s - centre.pp);
+                    centre.update(centre.position() + edge.y, edge.s - centre.pp());
                     let size = &mut self.axes[w];
                     let sign2 = edge.sign * edge.sign;
                     size.update(
-                        size.position + edge.sign / sign2 * edge.y,
-                        edge.s / sign2 - size.pp,
+                        size.position() + edge.sign / sign2 * edge.y,
+                        edge.s / sign2 - size.pp(),
                     );
                 }
                 None => {
@@ -455,25 +491,32 @@ impl Outliers {
 }
 
 /// Weighted moments of Gaussians (a mixture's mean and covariance, per axis).
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Moments {
     pub weight: f64,
-    /// Σ w·mean, per axis `[position, rate]`.
-    sum: [[f64; 2]; 4],
-    /// Σ w·(cov + mean meanᵀ), per axis `[pp, pv, vv]`.
-    second: [[f64; 3]; 4],
+    /// Σ w·mean, per axis.
+    sum: [Vector2<f64>; 4],
+    /// Σ w·(cov + mean meanᵀ), per axis.
+    second: [Matrix2<f64>; 4],
+}
+
+impl Default for Moments {
+    fn default() -> Self {
+        Moments {
+            weight: 0.0,
+            sum: [Vector2::zeros(); 4],
+            second: [Matrix2::zeros(); 4],
+        }
+    }
 }
 
 impl Moments {
     pub fn add(&mut self, weight: f64, state: &BoxState) {
         self.weight += weight;
         for (a, axis) in state.axes.iter().enumerate() {
-            let (p, v) = (axis.position, axis.rate);
-            self.sum[a][0] += weight * p;
-            self.sum[a][1] += weight * v;
-            self.second[a][0] += weight * (axis.pp + p * p);
-            self.second[a][1] += weight * (axis.pv + p * v);
-            self.second[a][2] += weight * (axis.vv + v * v);
+            // Element-wise products and sums, each entry as the scalar form had it.
+            self.sum[a] += axis.mean * weight;
+            self.second[a] += (axis.covariance + axis.mean * axis.mean.transpose()) * weight;
         }
     }
 
@@ -485,19 +528,16 @@ impl Moments {
         let w = self.weight;
         let mut axes = [Axis::ZERO; 4];
         for (a, axis) in axes.iter_mut().enumerate() {
-            let p = self.sum[a][0] / w;
-            let v = self.sum[a][1] / w;
+            let mean = self.sum[a] / w;
+            let spread = self.second[a] / w - mean * mean.transpose();
             // Rounding can leave a tiny negative variance when every member is the same.
-            let pp = (self.second[a][0] / w - p * p).max(0.0);
-            let vv = (self.second[a][2] / w - v * v).max(0.0);
+            let pp = spread.m11.max(0.0);
+            let vv = spread.m22.max(0.0);
             let limit = (pp * vv).sqrt();
-            let pv = (self.second[a][1] / w - p * v).clamp(-limit, limit);
+            let pv = spread.m12.clamp(-limit, limit);
             *axis = Axis {
-                position: p,
-                rate: v,
-                pp,
-                pv,
-                vv,
+                mean,
+                covariance: Matrix2::new(pp, pv, pv, vv),
             };
         }
         Some(BoxState { axes })
@@ -510,24 +550,18 @@ mod tests {
     use std::f64::consts::PI;
 
     fn axis(position: f64, rate: f64) -> Axis {
-        Axis {
-            position,
-            rate,
-            pp: 0.01,
-            pv: 0.0,
-            vv: 0.04,
-        }
+        Axis::new(position, rate, 0.01, 0.0, 0.04)
     }
 
     #[test]
     fn prediction_moves_by_the_rate_and_grows_the_covariance() {
         let mut a = axis(0.5, 0.2);
         a.predict(0.1, 1.0);
-        assert!((a.position - 0.52).abs() < 1e-12);
+        assert!((a.position() - 0.52).abs() < 1e-12);
         // pp = 0.01 + 0.01·0.04 + 1·0.001/3
-        assert!((a.pp - (0.01 + 0.0004 + 0.001 / 3.0)).abs() < 1e-12);
-        assert!((a.pv - (0.004 + 0.005)).abs() < 1e-12);
-        assert!((a.vv - 0.14).abs() < 1e-12);
+        assert!((a.pp() - (0.01 + 0.0004 + 0.001 / 3.0)).abs() < 1e-12);
+        assert!((a.pv() - (0.004 + 0.005)).abs() < 1e-12);
+        assert!((a.vv() - 0.14).abs() < 1e-12);
     }
 
     /// The normalised box (and its time derivative) of a car at constant world velocity seen
@@ -567,30 +601,30 @@ mod tests {
         for a in 0..4 {
             let p = perspective.axes[a];
             assert!(
-                (p.position - truth[a]).abs() < 1e-9,
+                (p.position() - truth[a]).abs() < 1e-9,
                 "axis {a}: {} vs {}",
-                p.position,
+                p.position(),
                 truth[a]
             );
-            assert!((p.rate - rates[a]).abs() < 1e-9, "axis {a} rate");
+            assert!((p.rate() - rates[a]).abs() < 1e-9, "axis {a} rate");
         }
         // Half a second at 9 m/s from 11 m: the box grows from 0.098 to 0.166 image widths, and
         // constant velocity predicts 0.139.
-        let w_error = (cv.axes[W].position - truth[W]).abs();
+        let w_error = (cv.axes[W].position() - truth[W]).abs();
         assert!(
             w_error > 0.15 * truth[W],
             "constant velocity is {w_error} off"
         );
         // With no growth, the two are the same.
         let mut still = state;
-        still.axes[W].rate = 0.0;
-        still.axes[H].rate = 0.0;
+        still.axes[W].mean.y = 0.0;
+        still.axes[H].mean.y = 0.0;
         let (mut a, mut b) = (still, still);
         a.predict(0.1, [1.0; 2], [1e-3; 2], Motion::ConstantVelocity);
         b.predict(0.1, [1.0; 2], [1e-3; 2], Motion::Perspective);
         for i in 0..4 {
-            assert!((a.axes[i].position - b.axes[i].position).abs() < 1e-15);
-            assert!((a.axes[i].pp - b.axes[i].pp).abs() < 1e-15);
+            assert!((a.axes[i].position() - b.axes[i].position()).abs() < 1e-15);
+            assert!((a.axes[i].pp() - b.axes[i].pp()).abs() < 1e-15);
         }
     }
 
@@ -611,24 +645,18 @@ mod tests {
         perspective.predict(0.1, [1.0; 2], [1e-3; 2], Motion::Perspective);
         assert_eq!(cv.axes[CX], perspective.axes[CX]);
         assert_eq!(cv.axes[W], perspective.axes[W]);
-        assert!(perspective.axes[CX].position < 0.05);
+        assert!(perspective.axes[CX].position() < 0.05);
         // The same box away from the border: the pinhole reading applies.
         state.axes[CX] = axis(0.3, -0.2);
         let (mut cv, mut perspective) = (state, state);
         cv.predict(0.1, [1.0; 2], [1e-3; 2], Motion::ConstantVelocity);
         perspective.predict(0.1, [1.0; 2], [1e-3; 2], Motion::Perspective);
-        assert!((cv.axes[W].position - perspective.axes[W].position).abs() > 1e-3);
+        assert!((cv.axes[W].position() - perspective.axes[W].position()).abs() > 1e-3);
     }
 
     #[test]
     fn update_agrees_with_the_matrix_kalman_filter() {
-        let mut a = Axis {
-            position: 1.0,
-            rate: -0.5,
-            pp: 0.3,
-            pv: 0.1,
-            vv: 0.2,
-        };
+        let mut a = Axis::new(1.0, -0.5, 0.3, 0.1, 0.2);
         let (z, r) = (1.4, 0.1);
         // Matrix form: K = P Hᵀ / S, x += K y, P = (I − K H) P.
         let s = 0.3 + r;
@@ -640,19 +668,19 @@ mod tests {
             [-k[1] * 0.3 + 0.1, -k[1] * 0.1 + 0.2],
         ];
         a.update(z, r);
-        assert!((a.position - expected[0]).abs() < 1e-12);
-        assert!((a.rate - expected[1]).abs() < 1e-12);
-        assert!((a.pp - p[0][0]).abs() < 1e-12);
-        assert!((a.pv - p[0][1]).abs() < 1e-12);
-        assert!((a.pv - p[1][0]).abs() < 1e-12, "covariance stays symmetric");
-        assert!((a.vv - p[1][1]).abs() < 1e-12);
+        assert!((a.position() - expected[0]).abs() < 1e-12);
+        assert!((a.rate() - expected[1]).abs() < 1e-12);
+        assert!((a.pp() - p[0][0]).abs() < 1e-12);
+        assert!((a.pv() - p[0][1]).abs() < 1e-12);
+        assert!((a.pv() - p[1][0]).abs() < 1e-12, "covariance stays symmetric");
+        assert!((a.vv() - p[1][1]).abs() < 1e-12);
     }
 
     #[test]
     fn likelihood_is_the_gaussian_density_of_the_innovation() {
         let m = Measurement {
-            z: [0.5, 0.5, 0.1, 0.2],
-            variance: [1e-4; 4],
+            z: [0.5, 0.5, 0.1, 0.2].into(),
+            variance: [1e-4; 4].into(),
             cut: UNCUT,
         };
         let state = BoxState::born(&m, 1.0);
@@ -667,8 +695,8 @@ mod tests {
     fn heavy_tails_are_the_two_component_density_and_pull_less_on_an_outlying_box() {
         let prior = BoxState::born(
             &Measurement {
-                z: [0.5, 0.5, 0.1, 0.2],
-                variance: [1e-4; 4],
+                z: [0.5, 0.5, 0.1, 0.2].into(),
+                variance: [1e-4; 4].into(),
                 cut: UNCUT,
             },
             1.0,
@@ -681,8 +709,8 @@ mod tests {
         let density = |y: f64, s: f64| (-0.5 * y * y / s).exp() / (2.0 * PI * s).sqrt();
         for offset in [0.0, 0.01, 0.03] {
             let box_at = Measurement {
-                z: [0.5 + offset, 0.5, 0.1, 0.2],
-                variance: [1e-4; 4],
+                z: [0.5 + offset, 0.5, 0.1, 0.2].into(),
+                variance: [1e-4; 4].into(),
                 cut: UNCUT,
             };
             let mixture = |s: f64| density(offset, s) * density(0.0, s).powi(3);
@@ -695,8 +723,8 @@ mod tests {
         }
         // The gate is the plain model's: d² = 0.05² / 2e-4 = 12.5.
         let far = Measurement {
-            z: [0.55, 0.5, 0.1, 0.2],
-            variance: [1e-4; 4],
+            z: [0.55, 0.5, 0.1, 0.2].into(),
+            variance: [1e-4; 4].into(),
             cut: UNCUT,
         };
         assert_eq!(
@@ -717,15 +745,15 @@ mod tests {
         // it, and its variance stays larger, than under the plain model.
         let mut robust = prior;
         robust.update_with(&far, outliers);
-        let moved = |s: &BoxState| s.axes[CX].position - 0.5;
+        let moved = |s: &BoxState| s.axes[CX].position() - 0.5;
         assert!(moved(&robust) > 0.0 && moved(&robust) < 0.8 * moved(&plain));
-        assert!(robust.axes[CX].pp > plain.axes[CX].pp);
+        assert!(robust.axes[CX].pp() > plain.axes[CX].pp());
         // A box on the prediction is an inlier: almost the plain update.
         let mut near = prior;
         near.update_with(&prior_measurement(&prior), outliers);
         let mut near_plain = prior;
         near_plain.update(&prior_measurement(&prior));
-        assert!((near.axes[W].pp - near_plain.axes[W].pp).abs() < 0.05 * near_plain.axes[W].pp);
+        assert!((near.axes[W].pp() - near_plain.axes[W].pp()).abs() < 0.05 * near_plain.axes[W].pp());
     }
 
     #[test]
@@ -751,8 +779,8 @@ mod tests {
         // A car reaching 0.05 past the left border: x edges −0.05 … 0.15.
         let car = BoxState::born(&Measurement::uncut([0.05, 0.5, 0.2, 0.2], [1e-4; 4]), 1.0);
         let cut_left = |x2: f64| Measurement {
-            z: [x2 / 2.0, 0.5, x2, 0.2],
-            variance: [1e-4; 4],
+            z: [x2 / 2.0, 0.5, x2, 0.2].into(),
+            variance: [1e-4; 4].into(),
             cut: [Cut::Low, Cut::None],
         };
         let visible = cut_left(0.15);
@@ -799,10 +827,10 @@ mod tests {
         let mut updated = car;
         updated.update(&cut_left(0.17));
         let y = 0.02;
-        assert!((updated.axes[CX].position - (0.05 + pp / s * y)).abs() < 1e-12);
-        assert!((updated.axes[W].position - (0.2 + 0.5 * pp / s * y)).abs() < 1e-12);
-        assert!((updated.axes[CX].pp - (pp - pp * pp / s)).abs() < 1e-15);
-        assert!((updated.axes[W].pp - (pp - 0.25 * pp * pp / s)).abs() < 1e-15);
+        assert!((updated.axes[CX].position() - (0.05 + pp / s * y)).abs() < 1e-12);
+        assert!((updated.axes[W].position() - (0.2 + 0.5 * pp / s * y)).abs() < 1e-12);
+        assert!((updated.axes[CX].pp() - (pp - pp * pp / s)).abs() < 1e-15);
+        assert!((updated.axes[W].pp() - (pp - 0.25 * pp * pp / s)).abs() < 1e-15);
         assert_eq!(updated.axes[CY], {
             let mut a = car.axes[CY];
             a.update(0.5, 1e-4);
@@ -810,13 +838,13 @@ mod tests {
         });
         let mut measured = car;
         measured.update(&Measurement::uncut(cut_left(0.17).z, [1e-4; 4]));
-        assert!(measured.axes[W].position < 0.19 && updated.axes[W].position > 0.2);
+        assert!(measured.axes[W].position() < 0.19 && updated.axes[W].position() > 0.2);
     }
 
     fn prior_measurement(state: &BoxState) -> Measurement {
         Measurement {
-            z: state.axes.map(|a| a.position),
-            variance: [1e-4; 4],
+            z: state.axes.map(|a| a.position()).into(),
+            variance: [1e-4; 4].into(),
             cut: UNCUT,
         }
     }
@@ -824,8 +852,8 @@ mod tests {
     #[test]
     fn moments_of_one_gaussian_give_it_back_and_of_two_add_the_spread() {
         let m = Measurement {
-            z: [0.5, 0.4, 0.1, 0.2],
-            variance: [1e-4, 2e-4, 3e-4, 4e-4],
+            z: [0.5, 0.4, 0.1, 0.2].into(),
+            variance: [1e-4, 2e-4, 3e-4, 4e-4].into(),
             cut: UNCUT,
         };
         let a = BoxState::born(&m, 1.0);
@@ -833,20 +861,101 @@ mod tests {
         one.add(2.0, &a);
         let back = one.gaussian().unwrap();
         for k in 0..4 {
-            assert!((back.axes[k].position - a.axes[k].position).abs() < 1e-12);
-            assert!((back.axes[k].pp - a.axes[k].pp).abs() < 1e-12);
+            assert!((back.axes[k].position() - a.axes[k].position()).abs() < 1e-12);
+            assert!((back.axes[k].pp() - a.axes[k].pp()).abs() < 1e-12);
         }
         let mut b = a;
-        b.axes[CX].position += 0.02;
+        b.axes[CX].mean.x += 0.02;
         let mut two = Moments::default();
         two.add(1.0, &a);
         two.add(1.0, &b);
         let g = two.gaussian().unwrap();
-        assert!((g.axes[CX].position - 0.51).abs() < 1e-12);
+        assert!((g.axes[CX].position() - 0.51).abs() < 1e-12);
         assert!(
-            (g.axes[CX].pp - (1e-4 + 1e-4)).abs() < 1e-12,
+            (g.axes[CX].pp() - (1e-4 + 1e-4)).abs() < 1e-12,
             "variance + spread 0.01²"
         );
         assert!(Moments::default().gaussian().is_none());
+    }
+
+    fn parts(a: &Axis) -> [f64; 5] {
+        assert_eq!(a.covariance.m21.to_bits(), a.covariance.m12.to_bits());
+        [a.position(), a.rate(), a.pp(), a.pv(), a.vv()]
+    }
+
+    fn bits(v: [f64; 5]) -> [u64; 5] {
+        v.map(f64::to_bits)
+    }
+
+    /// The scalar forms the nalgebra kernels replaced, which the pinned replays were made with.
+    fn scalar_update([position, rate, pp, pv, vv]: [f64; 5], z: f64, r: f64) -> [f64; 5] {
+        let (y, s) = (z - position, pp + r);
+        let (k_p, k_v) = (pp / s, pv / s);
+        [
+            position + k_p * y,
+            rate + k_v * y,
+            pp - k_p * pp,
+            pv - k_p * pv,
+            vv - k_v * pv,
+        ]
+    }
+
+    fn scalar_predict([position, rate, pp, pv, vv]: [f64; 5], dt: f64, q: f64) -> [f64; 5] {
+        let dt2 = dt * dt;
+        [
+            position + rate * dt,
+            rate,
+            pp + (2.0 * dt * pv + dt2 * vv + q * dt2 * dt / 3.0),
+            pv + (dt * vv + q * dt2 / 2.0),
+            vv + q * dt,
+        ]
+    }
+
+    /// The moment-matched axis of `(weight, axis)` members, in the scalar form.
+    fn scalar_moments(members: &[(f64, [f64; 5])]) -> [f64; 5] {
+        let (mut w, mut sum, mut second) = (0.0, [0.0; 2], [0.0; 3]);
+        for &(weight, [p, v, pp, pv, vv]) in members {
+            w += weight;
+            sum[0] += weight * p;
+            sum[1] += weight * v;
+            second[0] += weight * (pp + p * p);
+            second[1] += weight * (pv + p * v);
+            second[2] += weight * (vv + v * v);
+        }
+        let (p, v) = (sum[0] / w, sum[1] / w);
+        let pp = (second[0] / w - p * p).max(0.0);
+        let vv = (second[2] / w - v * v).max(0.0);
+        let limit = (pp * vv).sqrt();
+        [p, v, pp, (second[1] / w - p * v).clamp(-limit, limit), vv]
+    }
+
+    #[test]
+    fn the_nalgebra_kernels_give_the_scalar_forms_bit_for_bit() {
+        let mut rng = crate::core::rng::Rng::seed_from_u64(11);
+        let mut random_axis = |rng: &mut crate::core::rng::Rng| {
+            let pp = rng.uniform_in(1e-8, 0.1);
+            let vv = rng.uniform_in(1e-8, 1.0);
+            let pv = rng.uniform_in(-0.99, 0.99) * (pp * vv).sqrt();
+            Axis::new(rng.uniform_in(-0.5, 1.5), rng.uniform_in(-2.0, 2.0), pp, pv, vv)
+        };
+        for _ in 0..20_000 {
+            let a = random_axis(&mut rng);
+            let (z, r) = (rng.uniform_in(-0.5, 1.5), rng.uniform_in(1e-8, 0.01));
+            let mut updated = a;
+            updated.update(z, r);
+            assert_eq!(bits(parts(&updated)), bits(scalar_update(parts(&a), z, r)));
+            let (dt, q) = (rng.uniform_in(0.01, 0.5), rng.uniform_in(0.0, 2.0));
+            let mut predicted = a;
+            predicted.predict(dt, q);
+            assert_eq!(bits(parts(&predicted)), bits(scalar_predict(parts(&a), dt, q)));
+            let b = random_axis(&mut rng);
+            let (wa, wb) = (rng.uniform(), rng.uniform());
+            let mut moments = Moments::default();
+            moments.add(wa, &BoxState { axes: [a; 4] });
+            moments.add(wb, &BoxState { axes: [b; 4] });
+            let matched = moments.gaussian().unwrap().axes[0];
+            let scalar = scalar_moments(&[(wa, parts(&a)), (wb, parts(&b))]);
+            assert_eq!(bits(parts(&matched)), bits(scalar));
+        }
     }
 }
