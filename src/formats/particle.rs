@@ -537,7 +537,10 @@ mod tests {
     #[test]
     fn bad_values_and_typos_are_errors_naming_file_and_section() {
         let cases: [(&str, &[&str]); 13] = [
-            ("[particle]\nparticle = 5\n", &["[particle]", "line 2", "unknown field"]),
+            (
+                "[particle]\nparticle = 5\n",
+                &["[particle]", "line 2", "unknown field"],
+            ),
             ("[particles]\n", &["line 1", "unknown field `particles`"]),
             (
                 "[particle]\ndetection = 1.5\n",
@@ -549,7 +552,10 @@ mod tests {
             ),
             (
                 "[particle]\ndetection_sets = \"random\"\n",
-                &["[particle]", "expected one of `threshold`, `stochastic`, `mc`"],
+                &[
+                    "[particle]",
+                    "expected one of `threshold`, `stochastic`, `mc`",
+                ],
             ),
             ("[particle]\nthreshold = 0.5\n", &["threshold applies only"]),
             (
@@ -566,7 +572,10 @@ mod tests {
             ),
             (
                 "[baseline]\nmotion = \"fast\"\n",
-                &["[baseline]", "expected `constant_velocity` or `perspective`"],
+                &[
+                    "[baseline]",
+                    "expected `constant_velocity` or `perspective`",
+                ],
             ),
             (
                 "[particle]\ncut_boxes = \"clipped\"\n",
@@ -601,9 +610,17 @@ mod tests {
                     output = \"marginal\"\nmotion = \"perspective\"\ncut_boxes = \"measured\"\n\
                     [baseline]\ndetection_sets = \"threshold\"\nweighting = \"joint\"\n\
                     output = \"map_bin\"\nmotion = \"constant_velocity\"\n";
-        let p = parse(text, Path::new("c.toml"), Variant::Particle).unwrap().tracker;
+        let p = parse(text, Path::new("c.toml"), Variant::Particle)
+            .unwrap()
+            .tracker;
         assert_eq!(
-            (p.detection_sets, p.weighting, p.output, p.motion, p.cut_boxes),
+            (
+                p.detection_sets,
+                p.weighting,
+                p.output,
+                p.motion,
+                p.cut_boxes
+            ),
             (
                 SetMode::MonteCarlo,
                 Weighting::PerSet,
@@ -612,7 +629,9 @@ mod tests {
                 CutBoxes::Measured
             )
         );
-        let b = parse(text, Path::new("c.toml"), Variant::Baseline).unwrap().tracker;
+        let b = parse(text, Path::new("c.toml"), Variant::Baseline)
+            .unwrap()
+            .tracker;
         assert_eq!(
             (b.detection_sets, b.weighting, b.output, b.motion),
             (

@@ -167,7 +167,7 @@ pub const UNCUT: [Cut; 2] = [Cut::None, Cut::None];
 
 impl Measurement {
     /// A box with both edges of each pair seen.
-    pub fn uncut(z: [f64; 4], variance: [f64; 4]) -> Self {
+    pub fn uncut(z: impl Into<Vector4<f64>>, variance: impl Into<Vector4<f64>>) -> Self {
         Measurement {
             z: z.into(),
             variance: variance.into(),
@@ -314,12 +314,17 @@ impl BoxState {
                 let du = (before.axes[centre].rate() - offset * ds / s) / s;
                 let new_u = u + du * dt_s;
                 self.axes[size].mean = Vector2::new(new_s, new_ds);
-                self.axes[centre].mean = Vector2::new(0.5 + new_u * new_s, du * new_s + new_u * new_ds);
+                self.axes[centre].mean =
+                    Vector2::new(0.5 + new_u * new_s, du * new_s + new_u * new_ds);
                 // `P ← D P D` with `D = diag(k, k²)`, entry by entry (the product would round
                 // `k · pp · k` where the pinned replays have `pp · (k · k)`).
                 for a in [centre, size] {
                     let axis = &mut self.axes[a];
-                    let (pp, pv, vv) = (axis.pp() * (k * k), axis.pv() * (k * k * k), axis.vv() * (k * k * k * k));
+                    let (pp, pv, vv) = (
+                        axis.pp() * (k * k),
+                        axis.pv() * (k * k * k),
+                        axis.vv() * (k * k * k * k),
+                    );
                     axis.covariance = Matrix2::new(pp, pv, pv, vv);
                 }
             }
@@ -672,7 +677,10 @@ mod tests {
         assert!((a.rate() - expected[1]).abs() < 1e-12);
         assert!((a.pp() - p[0][0]).abs() < 1e-12);
         assert!((a.pv() - p[0][1]).abs() < 1e-12);
-        assert!((a.pv() - p[1][0]).abs() < 1e-12, "covariance stays symmetric");
+        assert!(
+            (a.pv() - p[1][0]).abs() < 1e-12,
+            "covariance stays symmetric"
+        );
         assert!((a.vv() - p[1][1]).abs() < 1e-12);
     }
 
@@ -753,7 +761,9 @@ mod tests {
         near.update_with(&prior_measurement(&prior), outliers);
         let mut near_plain = prior;
         near_plain.update(&prior_measurement(&prior));
-        assert!((near.axes[W].pp() - near_plain.axes[W].pp()).abs() < 0.05 * near_plain.axes[W].pp());
+        assert!(
+            (near.axes[W].pp() - near_plain.axes[W].pp()).abs() < 0.05 * near_plain.axes[W].pp()
+        );
     }
 
     #[test]
@@ -932,11 +942,17 @@ mod tests {
     #[test]
     fn the_nalgebra_kernels_give_the_scalar_forms_bit_for_bit() {
         let mut rng = crate::core::rng::Rng::seed_from_u64(11);
-        let mut random_axis = |rng: &mut crate::core::rng::Rng| {
+        let random_axis = |rng: &mut crate::core::rng::Rng| {
             let pp = rng.uniform_in(1e-8, 0.1);
             let vv = rng.uniform_in(1e-8, 1.0);
             let pv = rng.uniform_in(-0.99, 0.99) * (pp * vv).sqrt();
-            Axis::new(rng.uniform_in(-0.5, 1.5), rng.uniform_in(-2.0, 2.0), pp, pv, vv)
+            Axis::new(
+                rng.uniform_in(-0.5, 1.5),
+                rng.uniform_in(-2.0, 2.0),
+                pp,
+                pv,
+                vv,
+            )
         };
         for _ in 0..20_000 {
             let a = random_axis(&mut rng);
@@ -947,7 +963,10 @@ mod tests {
             let (dt, q) = (rng.uniform_in(0.01, 0.5), rng.uniform_in(0.0, 2.0));
             let mut predicted = a;
             predicted.predict(dt, q);
-            assert_eq!(bits(parts(&predicted)), bits(scalar_predict(parts(&a), dt, q)));
+            assert_eq!(
+                bits(parts(&predicted)),
+                bits(scalar_predict(parts(&a), dt, q))
+            );
             let b = random_axis(&mut rng);
             let (wa, wb) = (rng.uniform(), rng.uniform());
             let mut moments = Moments::default();

@@ -96,7 +96,12 @@ pub(super) fn report(
     steps: u64,
     image: ImageSize,
 ) -> TrackReport {
-    let scale = [image.width_px, image.height_px, image.width_px, image.height_px];
+    let scale = [
+        image.width_px,
+        image.height_px,
+        image.width_px,
+        image.height_px,
+    ];
     let mut variance_px2 = [0.0; 4];
     let mut velocity_px_s = [0.0; 4];
     for a in 0..4 {

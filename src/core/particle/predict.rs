@@ -65,7 +65,12 @@ impl Prior {
 
     /// Step 2: the pair tables per (bin, pass), with the ratios of the particles' own
     /// likelihood (offset 0) and of the evidence with survival marginalised (offset 1).
-    pub fn build_tables(&mut self, boxes: &FrameBoxes, config: &ParticleConfig, terms: &WeightTerms) {
+    pub fn build_tables(
+        &mut self,
+        boxes: &FrameBoxes,
+        config: &ParticleConfig,
+        terms: &WeightTerms,
+    ) {
         let passes = boxes.passes.len().max(1);
         let outliers = config.outliers();
         let bins = self.bins();

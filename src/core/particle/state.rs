@@ -103,8 +103,11 @@ impl ParticleState {
             });
         }
         let total: f64 = self.bins.iter().map(|b| b.weight).sum();
-        let weights_ok = self.bins.iter().all(|b| b.weight >= 0.0 && b.weight.is_finite());
-        if !weights_ok || !(total > 0.0 && total.is_finite()) {
+        let weights_ok = self
+            .bins
+            .iter()
+            .all(|b| b.weight >= 0.0 && b.weight.is_finite());
+        if !(weights_ok && total > 0.0 && total.is_finite()) {
             return Err(StateFitError::BinWeights);
         }
         for (bin, b) in self.bins.iter().enumerate() {
@@ -133,7 +136,7 @@ impl ParticleState {
         }
         for (i, m) in memory.iter().enumerate() {
             let unique = !memory[..i].iter().any(|o| o.id == m.id);
-            if !unique || !(m.unseen_s >= 0.0 && m.unseen_s.is_finite()) {
+            if !(unique && m.unseen_s >= 0.0 && m.unseen_s.is_finite()) {
                 return Err(StateFitError::Memory { id: m.id });
             }
         }
@@ -154,7 +157,9 @@ pub enum StateFitError {
         tracker[1]
     )]
     ImageSize { state: [f64; 2], tracker: [f64; 2] },
-    #[error("the state holds {bins} cardinality bins; max_bins = {max_bins} allows 1 to {max_bins}")]
+    #[error(
+        "the state holds {bins} cardinality bins; max_bins = {max_bins} allows 1 to {max_bins}"
+    )]
     BinCount { bins: usize, max_bins: usize },
     #[error("the state's bin weights are not finite non-negative shares of a positive total")]
     BinWeights,

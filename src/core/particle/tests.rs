@@ -514,9 +514,8 @@ fn the_marginal_output_reports_objects_the_heaviest_bin_leaves_out() {
         output: OutputFrame::Marginal,
         ..map_bin.clone()
     };
-    let mean = |out: &[Vec<TrackReport>]| {
-        out[5..].iter().map(|f| f.len()).sum::<usize>() as f64 / 15.0
-    };
+    let mean =
+        |out: &[Vec<TrackReport>]| out[5..].iter().map(|f| f.len()).sum::<usize>() as f64 / 15.0;
     for seed in 1..4 {
         let (a, b) = (run(&map_bin, &frames, seed), run(&marginal, &frames, seed));
         assert!(mean(&a) < 3.5, "heaviest bin: {}", mean(&a));
@@ -672,8 +671,7 @@ fn round_trip_configs() -> Vec<(&'static str, ParticleConfig)> {
         ),
         (
             "baseline",
-            crate::formats::particle::defaults(crate::formats::particle::Variant::Baseline)
-                .tracker,
+            crate::formats::particle::defaults(crate::formats::particle::Variant::Baseline).tracker,
         ),
         (
             "marginal, perspective, censored, heavy tails, score gate",
@@ -779,12 +777,17 @@ fn a_tracker_read_back_from_its_state_steps_exactly_as_the_one_that_wrote_it() {
             for k in split..scene.frames.len() {
                 let a = tracker.step(0.1, frame(k), &mut rng, &mut ids).unwrap();
                 let a = report_bits(a);
-                let b = read.step(0.1, frame(k), &mut rng_read, &mut ids_read).unwrap();
+                let b = read
+                    .step(0.1, frame(k), &mut rng_read, &mut ids_read)
+                    .unwrap();
                 assert_eq!(a, report_bits(b), "{name}, split {split}, frame {k}");
                 assert_eq!(tracker.last_stats(), read.last_stats(), "{name}, frame {k}");
                 reported += a.len();
             }
-            assert!(reported > 50, "{name}: the scene is tracked ({reported} reports)");
+            assert!(
+                reported > 50,
+                "{name}: the scene is tracked ({reported} reports)"
+            );
             assert_eq!(
                 encode(&(tracker.state(), &rng, &ids)).unwrap(),
                 encode(&(read.state(), &rng_read, &ids_read)).unwrap(),
@@ -801,7 +804,9 @@ fn a_state_that_does_not_fit_is_an_error() {
     let mut tracker = ParticleTracker::new(config.clone(), 1242.0, 375.0).unwrap();
     let (mut rng, mut ids) = (Rng::seed_from_u64(1), IdSource::new());
     for f in &frames[..12] {
-        tracker.step(0.1, Frame::Boxes(f), &mut rng, &mut ids).unwrap();
+        tracker
+            .step(0.1, Frame::Boxes(f), &mut rng, &mut ids)
+            .unwrap();
     }
     let state = tracker.state().clone();
     assert!(state.bins.len() > 1, "several bins: {:?}", tracker.bins());
@@ -817,9 +822,12 @@ fn a_state_that_does_not_fit_is_an_error() {
         &state,
     )
     .unwrap_err();
-    assert!(matches!(err, StateFitError::BinCount { max_bins: 1, .. }), "{err}");
-    let err = ParticleTracker::from_state(config.clone(), 1280.0, 375.0, state.clone())
-        .unwrap_err();
+    assert!(
+        matches!(err, StateFitError::BinCount { max_bins: 1, .. }),
+        "{err}"
+    );
+    let err =
+        ParticleTracker::from_state(config.clone(), 1280.0, 375.0, state.clone()).unwrap_err();
     assert!(err.to_string().contains("1242×375"), "{err}");
     let bad_config = ParticleConfig {
         survival: 2.0,
@@ -845,7 +853,11 @@ fn a_state_that_does_not_fit_is_an_error() {
         .expect("a bin with an object")
         .components[0];
     let twice = broken(&|s| {
-        let b = s.bins.iter_mut().find(|b| !b.components.is_empty()).unwrap();
+        let b = s
+            .bins
+            .iter_mut()
+            .find(|b| !b.components.is_empty())
+            .unwrap();
         b.components.push(held);
     });
     assert!(twice.contains("held twice"), "{twice}");

@@ -266,12 +266,7 @@ impl ParticleTracker {
         s.posterior.existence(&posterior, slots);
 
         // 6. Output frame: metadata, labels, reports.
-        gather_candidates(
-            &mut s.reporting.candidates,
-            config,
-            &new_bins,
-            &s.posterior,
-        );
+        gather_candidates(&mut s.reporting.candidates, config, &new_bins, &s.posterior);
         let report = ReportContext {
             config,
             image,
