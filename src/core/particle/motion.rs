@@ -9,8 +9,12 @@
 //!
 //! Axes are independent: the process noise of an axis scales with the box's extent along it
 //! (white-noise acceleration, spectral density `(σ_a · size)²`), and a detector's box covariance
-//! enters through its diagonal (the off-diagonal terms are dropped). Four scalar Kalman filters
-//! are exact for this model and four times cheaper than one 8-state filter.
+//! enters through its diagonal (the off-diagonal terms are dropped). Four 2-state Kalman filters
+//! (an [`Axis`]: nalgebra `Vector2` mean, `Matrix2` covariance, `Vector2` gain) are exact for
+//! this model and four times cheaper than one 8-state filter. Where a nalgebra product would
+//! sum in another order than the pinned outputs were made with, the kernel is written entry by
+//! entry and says so ([`Axis::predict`], the perspective scaling in [`BoxState::predict`]); a
+//! test checks every kernel bit for bit against its scalar form.
 
 use nalgebra::{Matrix2, Vector2, Vector4};
 use serde::{Deserialize, Serialize};

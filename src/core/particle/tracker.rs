@@ -39,6 +39,11 @@
 //!   likelihood by the evidence of its own set under the predicted P_k, the `p(Z_{1:k})` of the
 //!   paper's equation (4), so that the sets are mixed by the detector's probabilities rather than
 //!   by how well they fit.
+//!
+//! The stages live in their own modules (`input`, `predict`, `particles`, `posterior`,
+//! `output`, [`super::labels`]); this one holds the public types and runs the stages in order.
+//! What carries over between frames is a [`ParticleState`] ([`ParticleTracker::state`],
+//! [`ParticleTracker::from_state`]); everything else is scratch.
 
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -229,11 +234,12 @@ impl ParticleTracker {
         state.last.dropped_boxes = s.boxes.prepare(frame, config, image)?;
         state.last.prior_bins = state.bins.len();
         let approximate_before = s.particles.solver.approximate;
-        // Sources of the posterior: per bin and component, "missed" or one of the boxes of any
-        // pass; then births, one per box.
-        // 1. Predict each bin's components; objects whose box left the image die.
+        // 1. Predict the remembered tracks and each bin's components; objects whose box left
+        // the image die.
         state.labels.predict_memory(config, image, dt_s);
         s.prior.predict(&state.bins, config, image, dt_s);
+        // Sources of the posterior: per bin and component, "missed" or one of the boxes of any
+        // pass; then births, one per box.
         let index = SourceIndex::of(s.prior.predicted.len(), s.boxes.total());
         // 2. Pair tables per (bin, pass).
         let terms = WeightTerms::of(config);
