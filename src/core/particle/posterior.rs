@@ -204,7 +204,7 @@ impl Posterior {
             }
             let state = self.source_state(ctx, src);
             let k = self.key_of_source[src];
-            self.key_moments[k].add(w, &state);
+            self.key_moments[k].add(w, &self.states[state]);
             if let Some(flat) = index.flat_box(src) {
                 self.key_detected[k] += w;
                 if winner {
@@ -214,11 +214,12 @@ impl Posterior {
         }
     }
 
-    /// The Gaussian of source `src`, computed once a frame: the predicted component, updated
-    /// with its box if it has one, or a birth at its box.
-    fn source_state(&mut self, ctx: &PosteriorContext<'_>, src: usize) -> BoxState {
-        if let Some(&i) = self.states.get(self.source_state[src] as usize) {
-            return i;
+    /// The Gaussian of source `src` (its index in `states`), computed once a frame: the
+    /// predicted component, updated with its box if it has one, or a birth at its box.
+    fn source_state(&mut self, ctx: &PosteriorContext<'_>, src: usize) -> usize {
+        let known = self.source_state[src];
+        if known != u32::MAX {
+            return known as usize;
         }
         let index = ctx.index;
         let state = if src < index.birth_base {
@@ -235,7 +236,7 @@ impl Posterior {
         };
         self.source_state[src] = self.states.len() as u32;
         self.states.push(state);
-        state
+        self.states.len() - 1
     }
 
     /// The components of `slot`'s bin: its `cardinality` heaviest keys; for the winner, their
