@@ -13,9 +13,9 @@ pub mod camera;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::core::occupancy::tracker::{self as occupancy, OccupancyTracker};
+use crate::core::occupancy::tracker::{self as occupancy, OccupancyState, OccupancyTracker};
 use crate::core::particle::tracker::{
-    self as particle, Detection, Frame, IdSource, InputError, ParticleTracker,
+    self as particle, Detection, Frame, IdSource, InputError, ParticleState, ParticleTracker,
 };
 use crate::core::rng::{sequence_seed, Rng};
 use crate::core::score_fit::{ScoreFitCheck, ScoreMisfit};
@@ -155,6 +155,65 @@ pub struct Counters {
     pub skipped_boxes: u64,
 }
 
+/// Everything a pipeline carries from one frame to the next, as data: each tracker's state,
+/// its generator's position, the id source, the score-fit tally, the time of the last frame
+/// and the counters. Not in it: the settings (the caller keeps them and hands them back to
+/// [`Pipeline::from_state`]) and an attached detector (made again by the shell; a box head's
+/// dropout generators then restart, so Monte-Carlo passes of camera frames after a restore
+/// differ from those of an uninterrupted run).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PipelineState {
+    pub name: String,
+    pub seed: u64,
+    pub last_timestamp_ns: Option<u64>,
+    pub counters: Counters,
+    pub trackers: TrackersState,
+}
+
+/// The trackers' part of a [`PipelineState`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum TrackersState {
+    Particle {
+        /// One filter per class, in the order they appeared (the order they step in).
+        filters: Vec<FilterState>,
+        ids: IdSource,
+        score_fit: ScoreFitCheck,
+    },
+    Occupancy {
+        tracker: OccupancyState,
+        rng: Rng,
+        /// The size of the pipeline's maps, once it has seen one.
+        size: Option<(usize, usize)>,
+    },
+}
+
+/// One class's particle filter as data.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FilterState {
+    pub class: String,
+    pub tracker: ParticleState,
+    pub rng: Rng,
+}
+
+/// A state that does not fit the settings it is read back with.
+#[derive(Debug, Error)]
+pub enum StateError {
+    #[error("the state is of a {state:?} pipeline, the settings are for {settings:?}")]
+    Mode { state: Mode, settings: Mode },
+    #[error("the state holds {classes} classes, more than the {limit} allowed")]
+    TooManyClasses { classes: usize, limit: usize },
+    #[error("class \"{class}\": {source}")]
+    Particle {
+        class: String,
+        #[source]
+        source: particle::StateFitError,
+    },
+    #[error(transparent)]
+    Occupancy(#[from] occupancy::InvalidState),
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+}
+
 /// One sequence's (or session's) path from frames to tracks.
 pub struct Pipeline {
     name: String,
@@ -209,6 +268,121 @@ impl Pipeline {
 
     pub fn counters(&self) -> Counters {
         self.counters
+    }
+
+    /// The pipeline's state, to write down ([`crate::formats::state::encode`]) and read back
+    /// with [`Pipeline::from_state`].
+    pub fn state(&self) -> PipelineState {
+        let trackers = match &self.trackers {
+            Trackers::Particle {
+                filters,
+                ids,
+                score_fit,
+                ..
+            } => TrackersState::Particle {
+                filters: filters
+                    .iter()
+                    .map(|f| FilterState {
+                        class: f.class.clone(),
+                        tracker: f.tracker.state().clone(),
+                        rng: f.rng.clone(),
+                    })
+                    .collect(),
+                ids: ids.clone(),
+                score_fit: score_fit.clone(),
+            },
+            Trackers::Occupancy { tracker, rng, size } => TrackersState::Occupancy {
+                tracker: tracker.state().clone(),
+                rng: rng.clone(),
+                size: *size,
+            },
+        };
+        PipelineState {
+            name: self.name.clone(),
+            seed: self.seed,
+            last_timestamp_ns: self.last_timestamp_ns,
+            counters: self.counters,
+            trackers,
+        }
+    }
+
+    /// A pipeline that continues exactly where the one that wrote `state` was, under the same
+    /// `settings` (checked to fit: mode, image size, bin count, …). Attach its detector again.
+    pub fn from_state(
+        settings: &TrackerSettings,
+        max_classes: usize,
+        state: PipelineState,
+    ) -> Result<Self, StateError> {
+        let mode_of_state = match &state.trackers {
+            TrackersState::Particle { .. } => Mode::Particle,
+            TrackersState::Occupancy { .. } => Mode::Occupancy,
+        };
+        let trackers = match (settings, state.trackers) {
+            (
+                TrackerSettings::Particle { settings, .. },
+                TrackersState::Particle {
+                    filters,
+                    ids,
+                    score_fit,
+                },
+            ) => {
+                new_filter(settings).map_err(ConfigError::from)?;
+                if filters.len() > max_classes {
+                    return Err(StateError::TooManyClasses {
+                        classes: filters.len(),
+                        limit: max_classes,
+                    });
+                }
+                let filters = filters
+                    .into_iter()
+                    .map(|f| {
+                        let tracker = ParticleTracker::from_state(
+                            settings.tracker.clone(),
+                            settings.image_width_px,
+                            settings.image_height_px,
+                            f.tracker,
+                        )
+                        .map_err(|source| StateError::Particle {
+                            class: f.class.clone(),
+                            source,
+                        })?;
+                        Ok(ClassFilter {
+                            class: f.class,
+                            tracker,
+                            rng: f.rng,
+                        })
+                    })
+                    .collect::<Result<Vec<_>, StateError>>()?;
+                Trackers::Particle {
+                    settings: settings.clone(),
+                    filters,
+                    ids,
+                    max_classes,
+                    score_fit,
+                }
+            }
+            (TrackerSettings::Occupancy(o), TrackersState::Occupancy { tracker, rng, size }) => {
+                Trackers::Occupancy {
+                    tracker: Box::new(OccupancyTracker::from_state(o.tracker.clone(), tracker)?),
+                    rng,
+                    size,
+                }
+            }
+            (settings, _) => {
+                return Err(StateError::Mode {
+                    state: mode_of_state,
+                    settings: settings.mode(),
+                })
+            }
+        };
+        Ok(Pipeline {
+            name: state.name,
+            seed: state.seed,
+            trackers,
+            last_timestamp_ns: state.last_timestamp_ns,
+            counters: state.counters,
+            camera: None,
+        })
     }
 
     /// Attaches the detector camera frames go through (loaded by the shell).
@@ -566,5 +740,201 @@ mod tests {
         };
         assert_eq!(by_class.keys().collect::<Vec<_>>(), ["car"]);
         assert_eq!(recorded_timestamp_ns(3, 1, 0.1), 200_000_000);
+    }
+    /// Runs `frames` through `fresh()`; after `cut` frames its state is written and read back
+    /// into a second pipeline; both go on over the rest and must agree on every output.
+    fn continues_exactly(
+        settings: &TrackerSettings,
+        frames: &[FrameInput],
+        cut: usize,
+    ) -> Vec<StepOutput> {
+        let mut original = Pipeline::new("seq", 9, settings, 4).unwrap();
+        let mut outputs = Vec::new();
+        for f in &frames[..cut] {
+            outputs.push(original.step(f.clone()).unwrap());
+        }
+        let bytes = crate::formats::state::encode(&original.state()).unwrap();
+        let state: PipelineState = crate::formats::state::decode(&bytes).unwrap();
+        assert_eq!(state, original.state());
+        let mut restored = Pipeline::from_state(settings, 4, state).unwrap();
+        for f in &frames[cut..] {
+            let a = original.step(f.clone()).unwrap();
+            let b = restored.step(f.clone()).unwrap();
+            assert_eq!(a, b, "frame {}", f.sequence);
+            outputs.push(a);
+        }
+        assert_eq!(
+            crate::formats::state::encode(&original.state()).unwrap(),
+            crate::formats::state::encode(&restored.state()).unwrap()
+        );
+        assert_eq!(original.counters(), restored.counters());
+        outputs
+    }
+
+    /// A generated box scene, its detections split over two classes (cars left of x = 600).
+    fn two_class_frames(passes: usize) -> Vec<FrameInput> {
+        let scene = crate::synth::boxes::generate(
+            &crate::synth::boxes::BoxSceneConfig {
+                frames: 40,
+                objects: 5,
+                ..Default::default()
+            },
+            2,
+        );
+        let mut rng = Rng::seed_from_u64(5);
+        let split = |boxes: &[Detection]| {
+            let mut by_class: BTreeMap<String, Vec<Detection>> = BTreeMap::new();
+            for class in ["car", "pedestrian"] {
+                by_class.insert(class.into(), Vec::new());
+            }
+            for d in boxes {
+                let class = if d.bbox.cx < 600.0 {
+                    "car"
+                } else {
+                    "pedestrian"
+                };
+                by_class.get_mut(class).unwrap().push(*d);
+            }
+            by_class
+        };
+        (1..)
+            .zip(&scene.frames)
+            .map(|(k, frame)| {
+                let boxes: Vec<Detection> = frame
+                    .iter()
+                    .map(|d| Detection {
+                        bbox: BoxCxcywh::from_xywh(d.bbox.to_xywh()),
+                        score: d.score,
+                        variance_px2: None,
+                    })
+                    .collect();
+                let content = if passes == 0 {
+                    FrameContent::Boxes(split(&boxes))
+                } else {
+                    // Monte-Carlo passes: each box jittered a little, per pass.
+                    let mut by_class: BTreeMap<String, Vec<Vec<Detection>>> = BTreeMap::new();
+                    for _ in 0..passes {
+                        let jittered: Vec<Detection> = boxes
+                            .iter()
+                            .map(|d| {
+                                let mut d = *d;
+                                d.bbox.cx += rng.normal();
+                                d.bbox.cy += rng.normal();
+                                d
+                            })
+                            .collect();
+                        for (class, pass) in split(&jittered) {
+                            by_class.entry(class).or_default().push(pass);
+                        }
+                    }
+                    FrameContent::Samples(by_class)
+                };
+                FrameInput {
+                    sequence: k,
+                    timestamp_ns: recorded_timestamp_ns(k as u32, 1, 0.1),
+                    content,
+                    skipped_boxes: 0,
+                }
+            })
+            .collect()
+    }
+
+    fn particle_variant(variant: Variant, sets: Option<&str>) -> TrackerSettings {
+        let mut settings = crate::formats::particle::defaults(variant);
+        if let Some(sets) = sets {
+            let text = format!("[particle]\ndetection_sets = \"{sets}\"\n");
+            settings = crate::formats::particle::parse(
+                &text,
+                std::path::Path::new("t.toml"),
+                Variant::Particle,
+            )
+            .unwrap();
+        }
+        TrackerSettings::Particle {
+            settings: Box::new(settings),
+            variant,
+            default_class: "car".into(),
+        }
+    }
+
+    #[test]
+    fn a_particle_pipeline_read_back_from_its_state_continues_exactly() {
+        for (variant, sets, passes) in [
+            (Variant::Particle, None, 0),
+            (Variant::Particle, Some("threshold"), 0),
+            (Variant::Particle, Some("mc"), 4),
+            (Variant::Baseline, None, 0),
+        ] {
+            let settings = particle_variant(variant, sets);
+            let frames = two_class_frames(passes);
+            for cut in [1, 17] {
+                let out = continues_exactly(&settings, &frames, cut);
+                assert!(
+                    out.iter().any(|o| o.update.tracks.len() >= 2),
+                    "{variant:?} {sets:?}: tracks of both classes"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn an_occupancy_pipeline_read_back_from_its_state_continues_exactly() {
+        let settings = TrackerSettings::Occupancy(OccupancySettings::default());
+        let scene = crate::synth::occupancy::generate_sequence(
+            &crate::synth::occupancy::SynthConfig {
+                frames: 24,
+                width: 320,
+                height: 160,
+                noise: 0.1,
+                seed: 4,
+                objects: 3,
+            },
+            0,
+        );
+        let frames: Vec<FrameInput> = (1..)
+            .zip(scene.maps)
+            .map(|(k, map)| FrameInput {
+                sequence: k,
+                timestamp_ns: recorded_timestamp_ns(k as u32, 1, 0.1),
+                content: FrameContent::Occupancy(map),
+                skipped_boxes: 0,
+            })
+            .collect();
+        let out = continues_exactly(&settings, &frames, 10);
+        assert!(out.iter().any(|o| !o.update.tracks.is_empty()));
+        assert!(out.iter().all(|o| o.uncertainty.is_some()));
+    }
+
+    #[test]
+    fn a_state_that_does_not_fit_its_settings_is_refused() {
+        let particle = particle_variant(Variant::Particle, None);
+        let mut p = Pipeline::new("s", 0, &particle, 4).unwrap();
+        p.step(boxes(1, &[("car", 100.0), ("bus", 300.0)])).unwrap();
+        let occupancy = TrackerSettings::Occupancy(OccupancySettings::default());
+        assert!(matches!(
+            Pipeline::from_state(&occupancy, 4, p.state()),
+            Err(StateError::Mode { .. })
+        ));
+        assert!(matches!(
+            Pipeline::from_state(&particle, 1, p.state()),
+            Err(StateError::TooManyClasses {
+                classes: 2,
+                limit: 1
+            })
+        ));
+        let TrackerSettings::Particle { settings, .. } = &particle else {
+            unreachable!()
+        };
+        let mut wider = settings.as_ref().clone();
+        wider.image_width_px *= 2.0;
+        let wider = TrackerSettings::Particle {
+            settings: Box::new(wider),
+            variant: Variant::Particle,
+            default_class: "car".into(),
+        };
+        assert!(matches!(
+            Pipeline::from_state(&wider, 4, p.state()),
+            Err(StateError::Particle { .. })
+        ));
     }
 }
