@@ -29,7 +29,9 @@ pub struct Propagated {
     pub logit_var: Vec<f32>,
 }
 
-/// The probit approximation of E[σ(x)] for x ~ N(μ, s²): σ(μ / sqrt(1 + π s²/8)).
+/// The probit approximation of E[σ(x)] for x ~ N(μ, s²): σ(μ / sqrt(1 + π s²/8)). In `f32`
+/// with the one-branch logistic, not `core::calibration::sigmoid` (f64, two branches): this is
+/// the per-pixel hot path of camera maps, and its bits are pinned by the camera goldens.
 pub fn probit_probability(mean: f32, var: f32) -> f32 {
     let k = 1.0 / (1.0 + std::f32::consts::PI * var.max(0.0) / 8.0).sqrt();
     1.0 / (1.0 + (-mean * k).exp())
@@ -213,7 +215,7 @@ impl OccupancyNet {
             vec![0.0; pixels],
             vec![0.0; pixels],
         );
-        let sigmoid = |x: f64| 1.0 / (1.0 + (-x).exp());
+        let sigmoid = crate::core::calibration::sigmoid;
         while n < samples {
             let k = chunk.max(1).min(samples - n);
             for draw in self.monte_carlo(image, k, true)? {
