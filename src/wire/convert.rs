@@ -600,15 +600,17 @@ pub fn object_id(session: &str, id: u64) -> [u8; 16] {
 }
 
 fn uuid_text(bytes: &[u8; 16]) -> String {
-    let hex: String = bytes.iter().map(|b| format!("{b:02x}")).collect();
-    format!(
-        "{}-{}-{}-{}-{}",
-        &hex[0..8],
-        &hex[8..12],
-        &hex[12..16],
-        &hex[16..20],
-        &hex[20..32]
-    )
+    // Written out digit by digit: every published track carries one, every frame.
+    const HEX: &[u8; 16] = b"0123456789abcdef";
+    let mut text = String::with_capacity(36);
+    for (i, b) in bytes.iter().enumerate() {
+        if matches!(i, 4 | 6 | 8 | 10) {
+            text.push('-');
+        }
+        text.push(char::from(HEX[usize::from(b >> 4)]));
+        text.push(char::from(HEX[usize::from(b & 15)]));
+    }
+    text
 }
 
 fn uuid_bytes(text: &str) -> Vec<u8> {
@@ -1154,6 +1156,10 @@ mod tests {
         assert_eq!(id[6] >> 4, 8);
         assert_eq!(id[8] >> 6, 2);
         assert_eq!(uuid_bytes(&uuid_text(&id)), id);
+        assert_eq!(
+            uuid_text(&[0xab; 16]),
+            "abababab-abab-abab-abab-abababababab"
+        );
         assert_ne!(object_id("kitti_0006", 43), id);
         assert_ne!(object_id("kitti_0007", 42), id);
     }
