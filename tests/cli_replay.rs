@@ -6,31 +6,7 @@ mod common;
 use std::fs;
 use std::path::Path;
 
-use common::{run, stderr, stdout};
-
-fn synth(out: &Path, noise: &str) {
-    let o = run(&[
-        "synth",
-        "occupancy",
-        "--output",
-        out.to_str().unwrap(),
-        "--sequences",
-        "2",
-        "--frames",
-        "40",
-        "--width",
-        "400",
-        "--height",
-        "200",
-        "--seed",
-        "3",
-        "--noise",
-        noise,
-        "--objects",
-        "3",
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-}
+use common::{run, stderr, stdout, synth_occupancy};
 
 fn replay(input: &Path, output: &Path, extra: &[&str]) -> std::process::Output {
     let mut args = vec![
@@ -67,7 +43,7 @@ fn tracks_generated_scenes_deterministically() {
         dir.path().join("b"),
         dir.path().join("c"),
     );
-    synth(&scenes, "0.05");
+    synth_occupancy(&scenes, "0.05");
     let maps = dir.path().join("u");
     let o = replay(
         &scenes,

@@ -23,7 +23,7 @@ use std::fmt::Write;
 use std::fs;
 use std::path::{Path, PathBuf};
 
-use common::{run, shared_data, stderr, write_box_scene};
+use common::{run, shared_data, stderr, synth_occupancy, write_box_scene};
 use sha2::{Digest, Sha256};
 use tracker::synth::boxes::BoxSceneConfig;
 
@@ -310,27 +310,7 @@ fn camera_occupancy_network() {
 fn occupancy_maps() {
     let dir = tempfile::tempdir().unwrap();
     let scenes = dir.path().join("scenes");
-    let o = run(&[
-        "synth",
-        "occupancy",
-        "--output",
-        scenes.to_str().unwrap(),
-        "--sequences",
-        "2",
-        "--frames",
-        "40",
-        "--width",
-        "400",
-        "--height",
-        "200",
-        "--seed",
-        "3",
-        "--noise",
-        "0.05",
-        "--objects",
-        "3",
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    synth_occupancy(&scenes, "0.05");
     let maps = dir.path().join("u");
     let out = replay(
         dir.path(),

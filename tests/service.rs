@@ -778,22 +778,7 @@ async fn a_session_publishes_what_replay_writes() {
     );
     let det = dir.path().join("scene/det/det.txt");
     std::fs::create_dir_all(det.parent().unwrap()).unwrap();
-    let mut text = String::new();
-    for (k, frame) in scene.frames.iter().enumerate() {
-        for d in frame {
-            let b = d.bbox.to_xywh();
-            text.push_str(&format!(
-                "{},-1,{},{},{},{},{},-1,-1,-1\n",
-                k + 1,
-                b.x,
-                b.y,
-                b.w,
-                b.h,
-                d.score
-            ));
-        }
-    }
-    std::fs::write(&det, text).unwrap();
+    std::fs::write(&det, common::mot_detections(&scene)).unwrap();
     let out = dir.path().join("replay");
     replay_boxes::run(&BoxReplayConfig {
         input: det.clone(),

@@ -22,7 +22,7 @@ use crate::inference::image;
 use crate::inference::occupancy::OccupancyNet;
 use crate::pipeline::camera::Camera;
 use crate::pipeline::{self as pipe, Pipeline, StepError, TrackerSettings};
-use crate::wire::convert::{FrameContent, FrameInput};
+use crate::wire::convert::FrameContent;
 
 /// A validated `tracker replay` invocation (occupancy mode).
 #[derive(Clone, Debug, PartialEq)]
@@ -264,26 +264,13 @@ pub fn run(config: &ReplayConfig) -> Result<ReplayReport, ReplayError> {
         let first_index = frames.first().map_or(0, |f| f.0);
         for (index, path) in &frames {
             let content = if config.images {
-                let rgb = read_camera_frame(path)?;
-                FrameContent::Camera {
-                    width: rgb.width() as usize,
-                    height: rgb.height() as usize,
-                    rgb: rgb.into_raw(),
-                }
+                pipe::camera_content(read_camera_frame(path)?)
             } else {
                 FrameContent::Occupancy(occupancy::read_png(path)?)
             };
-            let frame = index - first_index + 1;
-            let mut input = FrameInput {
-                sequence: u64::from(frame),
-                timestamp_ns: pipe::recorded_timestamp_ns(
-                    *index,
-                    first_index,
-                    settings.frame_interval_s,
-                ),
-                content,
-                skipped_boxes: 0,
-            };
+            let mut input =
+                pipe::recorded_frame(*index, first_index, settings.frame_interval_s, content);
+            let frame = input.sequence as u32;
             let step_error = |e| step_error(e, &name, path);
             pipeline.detect(&mut input).map_err(step_error)?;
             let t = Instant::now();

@@ -271,13 +271,9 @@ pub fn run(config: &BoxReplayConfig) -> Result<ReplayReport, BoxReplayError> {
         let mut boxes = Vec::new();
         let mut skipped = 0;
         let mut tracking = Duration::ZERO;
-        for (frame, detections) in (1..).zip(frames.iter().cloned()) {
-            let input = pipe::boxes_frame(
-                u64::from(frame),
-                pipe::recorded_timestamp_ns(frame, 1, frame_interval_s),
-                class,
-                detections,
-            );
+        let frame_count = frames.len();
+        for (frame, detections) in (1..).zip(frames) {
+            let input = pipe::boxes_frame(frame, frame_interval_s, class, detections);
             skipped += input.skipped_boxes;
             let t = Instant::now();
             let out = pipeline
@@ -295,11 +291,11 @@ pub fn run(config: &BoxReplayConfig) -> Result<ReplayReport, BoxReplayError> {
         let out_path = config.output.join(format!("{name}.txt"));
         write_tracks(&out_path, &boxes).map_err(write_error(&out_path))?;
         let total = started.elapsed();
-        all_frames += frames.len();
+        all_frames += frame_count;
         all_total += total;
         all_tracker += tracking;
         all_boxes += boxes.len();
-        let mut f = figures(name, frames.len(), total, tracking, boxes.len());
+        let mut f = figures(name, frame_count, total, tracking, boxes.len());
         f.skipped_boxes = skipped;
         all_skipped += skipped;
         if let Some(misfit) = pipeline.score_fit_verdict() {

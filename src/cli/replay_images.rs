@@ -19,7 +19,6 @@ use crate::inference::boxes::{self, BoxDetector};
 use crate::inference::model::ModelError;
 use crate::pipeline::camera::Camera;
 use crate::pipeline::{self as pipe, Pipeline, StepError, TrackerSettings};
-use crate::wire::convert::{FrameContent, FrameInput};
 
 /// A validated image replay into the particle trackers.
 #[derive(Clone, Debug, PartialEq)]
@@ -119,21 +118,13 @@ pub fn run(config: &ImageReplayConfig) -> Result<ImageReplayReport, ImageReplayE
             });
             for ((index, path), rgb) in frames.iter().zip(decoded) {
                 let rgb = rgb?;
-                let frame = index - first_index + 1;
-                let mut input = FrameInput {
-                    sequence: u64::from(frame),
-                    timestamp_ns: pipe::recorded_timestamp_ns(
-                        *index,
-                        first_index,
-                        settings.frame_interval_s,
-                    ),
-                    content: FrameContent::Camera {
-                        width: rgb.width() as usize,
-                        height: rgb.height() as usize,
-                        rgb: rgb.into_raw(),
-                    },
-                    skipped_boxes: 0,
-                };
+                let mut input = pipe::recorded_frame(
+                    *index,
+                    first_index,
+                    settings.frame_interval_s,
+                    pipe::camera_content(rgb),
+                );
+                let frame = input.sequence as u32;
                 let step_error = |source| ImageReplayError::Step {
                     path: path.clone(),
                     source,

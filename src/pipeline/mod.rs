@@ -590,34 +590,51 @@ fn content_name(content: &FrameContent) -> &'static str {
     }
 }
 
-/// One frame of recorded detections of one class as the pipeline's input: boxes without area
-/// are left out and counted (detectors emit a few; no tracker can use them as a measurement).
-/// The class is named even when the frame has no box of it, so its filter exists (and steps)
-/// from the first frame on.
-pub fn boxes_frame(
-    sequence: u64,
-    timestamp_ns: u64,
-    class: &str,
-    detections: Vec<Detection>,
+/// Frame `index` of a recorded sequence whose first frame is `first` and whose frames are
+/// `frame_interval_s` apart, as a client streaming it would send it: numbered from 1
+/// (`index − first + 1`) and stamped `(index − first) × round(interval × 10⁹)` ns.
+pub fn recorded_frame(
+    index: u32,
+    first: u32,
+    frame_interval_s: f64,
+    content: FrameContent,
 ) -> FrameInput {
-    let before = detections.len();
-    let kept: Vec<Detection> = detections
-        .into_iter()
-        .filter(|d| d.bbox.has_area())
-        .collect();
+    let offset = index.saturating_sub(first);
     FrameInput {
-        sequence,
-        timestamp_ns,
-        skipped_boxes: before - kept.len(),
-        content: FrameContent::Boxes([(class.to_string(), kept)].into()),
+        sequence: u64::from(offset) + 1,
+        timestamp_ns: u64::from(offset) * (frame_interval_s * 1e9).round() as u64,
+        content,
+        skipped_boxes: 0,
     }
 }
 
-/// The timestamp of frame `index` of a recorded sequence whose first frame is `first` and
-/// whose frames are `frame_interval_s` apart: `(index − first) × round(interval × 10⁹)` ns,
-/// as a client streaming the sequence would stamp it.
-pub fn recorded_timestamp_ns(index: u32, first: u32, frame_interval_s: f64) -> u64 {
-    u64::from(index.saturating_sub(first)) * (frame_interval_s * 1e9).round() as u64
+/// Recorded detections of one class in output frame `frame` (1-based) as the pipeline's input
+/// ([`recorded_frame`]): boxes without area are left out and counted (detectors emit a few; no
+/// tracker can use them as a measurement). The class is named even when the frame has no box
+/// of it, so its filter exists (and steps) from the first frame on.
+pub fn boxes_frame(
+    frame: u32,
+    frame_interval_s: f64,
+    class: &str,
+    mut detections: Vec<Detection>,
+) -> FrameInput {
+    let before = detections.len();
+    detections.retain(|d| d.bbox.has_area());
+    let skipped_boxes = before - detections.len();
+    let content = FrameContent::Boxes([(class.to_string(), detections)].into());
+    FrameInput {
+        skipped_boxes,
+        ..recorded_frame(frame, 1, frame_interval_s, content)
+    }
+}
+
+/// A decoded camera image as a frame's content.
+pub fn camera_content(rgb: ::image::RgbImage) -> FrameContent {
+    FrameContent::Camera {
+        width: rgb.width() as usize,
+        height: rgb.height() as usize,
+        rgb: rgb.into_raw(),
+    }
 }
 
 /// An update's tracks as MOT rows of output frame `frame` (boxes converted by the one
@@ -732,14 +749,16 @@ mod tests {
             score: 1.0,
             variance_px2: None,
         };
-        let f = boxes_frame(1, 0, "car", vec![d(4.0), d(0.0)]);
+        let f = boxes_frame(1, 0.1, "car", vec![d(4.0), d(0.0)]);
         assert_eq!(f.skipped_boxes, 1);
-        let empty = boxes_frame(2, 100, "car", Vec::new());
+        let empty = boxes_frame(2, 0.1, "car", Vec::new());
+        assert_eq!((empty.sequence, empty.timestamp_ns), (2, 100_000_000));
         let FrameContent::Boxes(by_class) = empty.content else {
             panic!()
         };
         assert_eq!(by_class.keys().collect::<Vec<_>>(), ["car"]);
-        assert_eq!(recorded_timestamp_ns(3, 1, 0.1), 200_000_000);
+        let third = recorded_frame(7, 5, 0.1, FrameContent::Boxes(BTreeMap::new()));
+        assert_eq!((third.sequence, third.timestamp_ns), (3, 200_000_000));
     }
     /// Runs `frames` through `fresh()`; after `cut` frames its state is written and read back
     /// into a second pipeline; both go on over the rest and must agree on every output.
@@ -829,12 +848,7 @@ mod tests {
                     }
                     FrameContent::Samples(by_class)
                 };
-                FrameInput {
-                    sequence: k,
-                    timestamp_ns: recorded_timestamp_ns(k as u32, 1, 0.1),
-                    content,
-                    skipped_boxes: 0,
-                }
+                recorded_frame(k, 1, 0.1, content)
             })
             .collect()
     }
@@ -893,12 +907,7 @@ mod tests {
         );
         let frames: Vec<FrameInput> = (1..)
             .zip(scene.maps)
-            .map(|(k, map)| FrameInput {
-                sequence: k,
-                timestamp_ns: recorded_timestamp_ns(k as u32, 1, 0.1),
-                content: FrameContent::Occupancy(map),
-                skipped_boxes: 0,
-            })
+            .map(|(k, map)| recorded_frame(k, 1, 0.1, FrameContent::Occupancy(map)))
             .collect();
         let out = continues_exactly(&settings, &frames, 10);
         assert!(out.iter().any(|o| !o.update.tracks.is_empty()));

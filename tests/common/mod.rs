@@ -42,13 +42,8 @@ pub fn shared_data(test: &str) -> Option<PathBuf> {
     }
 }
 
-/// A generated MOTChallenge sequence `dir/scene`: det, gt and seqinfo.ini (10 Hz, 1242 × 375).
-pub fn write_box_scene(dir: &Path, config: &tracker::synth::boxes::BoxSceneConfig, seed: u64) {
-    use std::fs;
-    let scene = tracker::synth::boxes::generate(config, seed);
-    let seq = dir.join("scene");
-    fs::create_dir_all(seq.join("det")).unwrap();
-    fs::create_dir_all(seq.join("gt")).unwrap();
+/// A generated box scene's detections as a MOTChallenge `det.txt`.
+pub fn mot_detections(scene: &tracker::synth::boxes::BoxScene) -> String {
     let mut det = String::new();
     for (k, frame) in scene.frames.iter().enumerate() {
         for d in frame {
@@ -64,7 +59,42 @@ pub fn write_box_scene(dir: &Path, config: &tracker::synth::boxes::BoxSceneConfi
             ));
         }
     }
-    fs::write(seq.join("det/det.txt"), det).unwrap();
+    det
+}
+
+/// `tracker synth occupancy` into `out`: 2 sequences of 40 maps, 400 × 200, 3 objects, seed 3.
+pub fn synth_occupancy(out: &Path, noise: &str) {
+    let o = run(&[
+        "synth",
+        "occupancy",
+        "--output",
+        out.to_str().unwrap(),
+        "--sequences",
+        "2",
+        "--frames",
+        "40",
+        "--width",
+        "400",
+        "--height",
+        "200",
+        "--seed",
+        "3",
+        "--noise",
+        noise,
+        "--objects",
+        "3",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+}
+
+/// A generated MOTChallenge sequence `dir/scene`: det, gt and seqinfo.ini (10 Hz, 1242 × 375).
+pub fn write_box_scene(dir: &Path, config: &tracker::synth::boxes::BoxSceneConfig, seed: u64) {
+    use std::fs;
+    let scene = tracker::synth::boxes::generate(config, seed);
+    let seq = dir.join("scene");
+    fs::create_dir_all(seq.join("det")).unwrap();
+    fs::create_dir_all(seq.join("gt")).unwrap();
+    fs::write(seq.join("det/det.txt"), mot_detections(&scene)).unwrap();
     let mut gt = Vec::new();
     tracker::formats::mot::write_ground_truth(&mut gt, &scene.ground_truth).unwrap();
     fs::write(seq.join("gt/gt.txt"), gt).unwrap();
