@@ -220,6 +220,44 @@ pub fn solve_min(
     Ok(out)
 }
 
+/// A scored (row, column) pair for [`greedy_matching`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ScoredPair {
+    pub score: f64,
+    pub row: usize,
+    pub col: usize,
+}
+
+/// Greedy one-to-one matching, best score first, ties by row then column. Sorts `pairs` into
+/// that order (a total order for distinct pairs, so the sort, which does not allocate, gives
+/// the same order as a stable one), then takes each pair whose row and column are both still
+/// free: afterwards `row_match[r]` is the column row `r` took (`rows` entries) and
+/// `col_taken[c]` whether column `c` was taken (`cols` entries). The buffers are reused.
+pub fn greedy_matching(
+    pairs: &mut [ScoredPair],
+    rows: usize,
+    cols: usize,
+    row_match: &mut Vec<Option<usize>>,
+    col_taken: &mut Vec<bool>,
+) {
+    pairs.sort_unstable_by(|a, b| {
+        b.score
+            .total_cmp(&a.score)
+            .then(a.row.cmp(&b.row))
+            .then(a.col.cmp(&b.col))
+    });
+    row_match.clear();
+    row_match.resize(rows, None);
+    col_taken.clear();
+    col_taken.resize(cols, false);
+    for p in pairs.iter() {
+        if row_match[p.row].is_none() && !col_taken[p.col] {
+            row_match[p.row] = Some(p.col);
+            col_taken[p.col] = true;
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -354,5 +392,23 @@ mod tests {
             solver.solve(5, 4, &b, &mut out).unwrap();
             prop_assert_eq!(out, solve_min(5, 4, &b).unwrap());
         }
+    }
+
+    #[test]
+    fn greedy_matching_takes_the_best_free_pair_first_ties_by_row_then_column() {
+        let pair = |score, row, col| ScoredPair { score, row, col };
+        let mut pairs = vec![
+            pair(0.5, 0, 0),
+            pair(0.9, 1, 0),
+            pair(0.7, 0, 1),
+            pair(0.7, 2, 1),
+            pair(0.6, 2, 2),
+        ];
+        let (mut rows, mut cols) = (Vec::new(), Vec::new());
+        greedy_matching(&mut pairs, 4, 3, &mut rows, &mut cols);
+        assert_eq!(rows, [Some(1), Some(0), Some(2), None]);
+        assert_eq!(cols, [true, true, true]);
+        assert_eq!(pairs[0], pair(0.9, 1, 0));
+        assert_eq!(pairs[1], pair(0.7, 0, 1));
     }
 }

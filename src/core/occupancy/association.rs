@@ -4,15 +4,8 @@ use super::cluster::Cluster;
 use super::motion::corners;
 use super::state::TrackState;
 use super::tracker::OccupancyConfig;
+use crate::core::assignment::{greedy_matching, ScoredPair};
 use crate::core::geometry::{iou, BoxXyxy};
-
-/// A (track, cluster) pair that overlaps enough to be associated.
-#[derive(Clone, Copy, Debug)]
-struct Candidate {
-    iou: f64,
-    track: usize,
-    cluster: usize,
-}
 
 /// The association of one frame.
 #[derive(Clone, Debug, Default)]
@@ -30,7 +23,8 @@ impl Association {
     /// are at least a pixel wide and high: cluster bounds are whole pixels, track sizes are
     /// kept at 1 px or more, so [`iou`]'s tests for empty boxes never decide.)
     pub fn greedy(config: &OccupancyConfig, tracks: &[TrackState], clusters: &[Cluster]) -> Self {
-        let mut candidates: Vec<Candidate> = Vec::new();
+        // (row, column) = (track, cluster), scored by IoU.
+        let mut candidates: Vec<ScoredPair> = Vec::new();
         for (t, track) in tracks.iter().enumerate() {
             let predicted = corners(&track.mean);
             for (c, cluster) in clusters.iter().enumerate() {
@@ -42,35 +36,29 @@ impl Association {
                 };
                 let overlap = iou(&predicted, &bounds);
                 if overlap >= config.association_min_iou && overlap > 0.0 {
-                    candidates.push(Candidate {
-                        iou: overlap,
-                        track: t,
-                        cluster: c,
+                    candidates.push(ScoredPair {
+                        score: overlap,
+                        row: t,
+                        col: c,
                     });
                 }
             }
         }
-        candidates.sort_by(|a, b| {
-            b.iou
-                .total_cmp(&a.iou)
-                .then(a.track.cmp(&b.track))
-                .then(a.cluster.cmp(&b.cluster))
-        });
-        let mut cluster_of: Vec<Option<usize>> = vec![None; tracks.len()];
-        let mut taken = vec![false; clusters.len()];
-        for c in &candidates {
-            if cluster_of[c.track].is_none() && !taken[c.cluster] {
-                cluster_of[c.track] = Some(c.cluster);
-                taken[c.cluster] = true;
-            }
-        }
+        let (mut cluster_of, mut taken) = (Vec::new(), Vec::new());
+        greedy_matching(
+            &mut candidates,
+            tracks.len(),
+            clusters.len(),
+            &mut cluster_of,
+            &mut taken,
+        );
         // A track left without a cluster of its own whose prediction overlaps a taken one
         // shares it: objects that touch or occlude each other form one cluster, and each of
         // their tracks then explains its own part of it (the other part is far from its box and
         // scores as "no object", at no cost). Shared clusters do not guide the proposal.
         for c in &candidates {
-            if cluster_of[c.track].is_none() {
-                cluster_of[c.track] = Some(c.cluster);
+            if cluster_of[c.row].is_none() {
+                cluster_of[c.row] = Some(c.col);
             }
         }
         let mut users = vec![0usize; clusters.len()];

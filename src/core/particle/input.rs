@@ -9,6 +9,7 @@ use super::config::{CutBoxes, ParticleConfig, SetMode};
 use super::motion::{Cut, Measurement, CX, CY, H, UNCUT, W};
 use super::state::ImageSize;
 use super::tracker::{Detection, Frame, InputError};
+use crate::core::assignment::{greedy_matching, ScoredPair};
 use crate::core::geometry::{iou, BoxXywh};
 
 /// One box of the frame, ready for the filter.
@@ -22,25 +23,17 @@ pub(super) struct FrameBox {
     pub pixels: BoxXywh,
 }
 
-/// A later pass's box and a pass-0 box it overlaps enough to share its birth group.
-#[derive(Clone, Copy, Debug)]
-struct GroupPair {
-    iou: f64,
-    /// Index in the later pass.
-    pass_box: usize,
-    /// Index in pass 0.
-    reference_box: usize,
-}
-
 /// The frame's boxes per pass (scratch: rebuilt every frame).
 #[derive(Debug, Default)]
 pub(super) struct FrameBoxes {
     pub passes: Vec<Vec<FrameBox>>,
     /// Where each pass's boxes start in the flat box index over all passes.
     pub pass_base: Vec<usize>,
-    group_pairs: Vec<GroupPair>,
+    /// (later pass's box, pass-0 box) pairs that overlap enough to share a birth group.
+    group_pairs: Vec<ScoredPair>,
+    /// Per later pass's box, the pass-0 box whose group it joins.
+    joined: Vec<Option<usize>>,
     taken_ref: Vec<bool>,
-    grouped: Vec<bool>,
 }
 
 impl FrameBoxes {
@@ -139,40 +132,28 @@ impl FrameBoxes {
                 for (r, a) in reference.iter().enumerate() {
                     let o = iou(&b.pixels.to_xyxy(), &a.pixels.to_xyxy());
                     if o >= 0.5 {
-                        pairs.push(GroupPair {
-                            iou: o,
-                            pass_box: k,
-                            reference_box: r,
+                        pairs.push(ScoredPair {
+                            score: o,
+                            row: k,
+                            col: r,
                         });
                     }
                 }
             }
-            // A total order (pairs are distinct), so the unstable sort, which does not allocate,
-            // gives the same order as a stable one.
-            pairs.sort_unstable_by(|a, b| {
-                b.iou
-                    .total_cmp(&a.iou)
-                    .then(a.pass_box.cmp(&b.pass_box))
-                    .then(a.reference_box.cmp(&b.reference_box))
-            });
-            let taken_ref = &mut self.taken_ref;
-            taken_ref.clear();
-            taken_ref.resize(reference.len(), false);
-            let grouped = &mut self.grouped;
-            grouped.clear();
-            grouped.resize(pass.len(), false);
-            for pair in pairs.iter() {
-                let (k, r) = (pair.pass_box, pair.reference_box);
-                if !taken_ref[r] && !grouped[k] {
-                    taken_ref[r] = true;
-                    grouped[k] = true;
-                    pass[k].group = reference[r].group;
-                }
-            }
-            for (k, b) in pass.iter_mut().enumerate() {
-                if !grouped[k] {
-                    b.group = groups;
-                    groups += 1;
+            greedy_matching(
+                pairs,
+                pass.len(),
+                reference.len(),
+                &mut self.joined,
+                &mut self.taken_ref,
+            );
+            for (b, joined) in pass.iter_mut().zip(&self.joined) {
+                match joined {
+                    Some(r) => b.group = reference[*r].group,
+                    None => {
+                        b.group = groups;
+                        groups += 1;
+                    }
                 }
             }
         }
