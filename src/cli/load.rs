@@ -306,9 +306,12 @@ async fn drive(args: &LoadArgs) -> Result<LoadReport> {
     let config = crate::service::zenoh::peer_of(base, &args.zenoh)?;
     let session = zenoh::open(config).await.map_err(z)?;
     let connect_started = Instant::now();
-    while session.info().peers_zid().await.next().is_none() {
+    // The service itself (a peer), or a router between the two (a service in client mode).
+    while session.info().peers_zid().await.next().is_none()
+        && session.info().routers_zid().await.next().is_none()
+    {
         if connect_started.elapsed() > Duration::from_secs(10) {
-            bail!("no Zenoh peer at {}", args.zenoh);
+            bail!("no Zenoh peer or router at {}", args.zenoh);
         }
         tokio::time::sleep(Duration::from_millis(20)).await;
     }

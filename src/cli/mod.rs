@@ -10,6 +10,7 @@ pub mod load;
 pub mod replay;
 pub mod replay_boxes;
 pub mod replay_images;
+pub mod router;
 pub mod serve;
 pub mod setup;
 pub mod synth;
@@ -50,6 +51,8 @@ pub enum Command {
     Detect(detect::DetectArgs),
     /// Run the tracking service (Zenoh and HTTP) until SIGINT or SIGTERM.
     Serve(serve::ServeArgs),
+    /// Run a Zenoh router (for services and detectors in client mode) until SIGINT or SIGTERM.
+    Router(router::RouterArgs),
     /// Drive N sessions at R frames/s over Zenoh or HTTP; report rate, latency and accounting.
     Load(load::LoadArgs),
     /// Exit 0 when the service at --url answers 200 (for container health checks: no curl needed).
@@ -427,6 +430,7 @@ pub fn run(cli: Cli, stdout: &mut impl Write, stderr: &mut impl Write) -> Result
         Command::Synth { command } => synth::run(&command, stdout),
         Command::Setup(args) => setup::run(&args, stdout, stderr),
         Command::Serve(args) => serve::run(&args),
+        Command::Router(args) => router::run(&args),
         Command::Healthcheck(args) => serve::healthcheck(&args, stdout),
         Command::Detect(args) => {
             let report = detect::run(&args)?;
