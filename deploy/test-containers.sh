@@ -164,7 +164,7 @@ fi
 
 # --- Helpers ----------------------------------------------------------------------------------
 has_state=0
-podman run --rm "$image" serve --help 2>/dev/null | grep -q -- '--state-dir' && has_state=1
+podman run --rm "$image" serve --help 2>>"$work/podman.log" | grep -q -- '--state-dir' && has_state=1
 state_flag=()
 ((has_state)) && state_flag=(--state-dir "$state_dir")
 no_state="this tracker has no --state-dir (the snapshot feature is not on this branch)"
@@ -175,7 +175,7 @@ ip_of() { podman inspect -f "{{(index .NetworkSettings.Networks \"$net\").IPAddr
 # client of tcp/zenohd:7447, the router's alias), the named volume at the state directory.
 start_service() {
     podman rm -f -t 0 "$svc" >/dev/null 2>&1
-    podman run -d --name "$svc" --network "$net" --read-only --cap-drop all \
+    pm run -d --name "$svc" --network "$net" --read-only --cap-drop all \
         --security-opt no-new-privileges -v "$vol:$state_dir" "$image" \
         serve --config /etc/tracker/service.toml "${state_flag[@]}" >/dev/null || return 1
     svc_ip=$(ip_of "$svc")
@@ -215,9 +215,12 @@ snapshot() { echo "$vol_dir/$1.snap"; }
 load() {
     local transport=$1
     shift
-    podman run --rm --network "$net" "$image" load --transport "$transport" \
+    pm run --rm --network "$net" "$image" load --transport "$transport" \
         --zenoh tcp/zenohd:7447 --http "$svc:8080" --json "$@" 2>"$work/load.err" | grep '^{'
 }
+# podman without the noise: with no systemd here, every container with a HEALTHCHECK makes
+# podman log that it cannot set up the check's timer (harmless: the checks are run by hand).
+pm() { podman "$@" 2>>"$work/podman.log"; }
 session_field() { jq -r ".$2 // \"absent\"" <<<"$1"; }
 
 # --- Network, router, service -----------------------------------------------------------------
@@ -225,7 +228,7 @@ podman network create --internal "$net" >/dev/null || fatal "network" "podman ne
 podman volume create "$vol" >/dev/null || fatal "volume" "podman volume create failed"
 vol_dir=$(podman volume inspect -f '{{.Mountpoint}}' "$vol")
 # The router: the same image, `tracker router`; no HTTP, so no health check.
-podman run -d --name "$router" --network "$net" --network-alias zenohd --read-only \
+pm run -d --name "$router" --network "$net" --network-alias zenohd --read-only \
     --cap-drop all --security-opt no-new-privileges --no-healthcheck "$image" \
     router --listen tcp/0.0.0.0:7447 >/dev/null || fatal "router" "podman run failed"
 start_service || fatal "service starts" "podman run failed"
@@ -270,7 +273,7 @@ check_load http
 # --- SIGTERM: drain, snapshot ------------------------------------------------------------------
 r=$(http GET /v1/sessions/load_0)
 last_before=$(session_field "$(body_of "$r")" last_sequence)
-podman stop -t 20 "$svc" >/dev/null
+pm stop -t 20 "$svc" >/dev/null
 code=$(podman inspect -f '{{.State.ExitCode}}' "$svc")
 if [[ $code == 0 ]]; then
     ok "podman stop (SIGTERM): exit code 0"
@@ -314,7 +317,7 @@ done
 ) &
 streamer=$!
 sleep 1.5
-podman kill "$svc" >/dev/null
+pm kill "$svc" >/dev/null
 wait "$streamer"
 sent_max=$(cat "$work/kill.sent")
 note "SIGKILL after frame $sent_max of ct_kill was sent (exit code $(podman inspect -f '{{.State.ExitCode}}' "$svc"))"
@@ -347,8 +350,8 @@ else
 fi
 
 # --- Off the network and back: reconnect, frames counted --------------------------------------
-# A fresh load_0 (DELETE also removes its snapshot), then 1 session × 20 frames/s for 30 s over
-# Zenoh, numbered 1..600. The service is taken off the network $cut_s s from 5 s in, and put
+# A fresh load_0 (DELETE also removes its snapshot), then 1 session × 20 frames/s for 26 s over
+# Zenoh, numbered 1..520. The service is taken off the network $cut_s s from 5 s in, and put
 # back with its address, so that the client's HTTP connection (for /metrics at the end) lives.
 r=$(http DELETE /v1/sessions/load_0)
 http DELETE /v1/sessions/load_1 >/dev/null
@@ -359,12 +362,12 @@ elif [[ $(status_of "$r") == 204 && ! -e $(snapshot load_0) ]]; then
 else
     fail "DELETE removes the snapshot" "DELETE answered $(status_of "$r"); $(ls "$vol_dir" | tr '\n' ' ')"
 fi
-podman run -d --name "$client" --network "$net" "$image" load --transport zenoh \
-    --zenoh tcp/zenohd:7447 --http "$svc:8080" --json --sessions 1 --rate 20 --duration-s 30 >/dev/null
+pm run -d --name "$client" --network "$net" "$image" load --transport zenoh \
+    --zenoh tcp/zenohd:7447 --http "$svc:8080" --json --sessions 1 --rate 20 --duration-s 26 >/dev/null
 sleep 5
-podman network disconnect "$net" "$svc" || fail "network disconnect" "podman network disconnect failed"
+pm network disconnect "$net" "$svc" || fail "network disconnect" "podman network disconnect failed"
 sleep "$cut_s"
-podman network connect --ip "$svc_ip" "$net" "$svc" || fail "network connect" "podman network connect failed"
+pm network connect --ip "$svc_ip" "$net" "$svc" || fail "network connect" "podman network connect failed"
 note "service off the network for $cut_s s"
 timeout 90 podman wait "$client" >/dev/null
 report=$(podman logs "$client" 2>/dev/null | grep '^{')
@@ -389,4 +392,4 @@ elif [[ $sent =~ ^[0-9]+$ ]] && ((processed + dropped + missing == sent)); then
 else
     fail "processed + dropped + missing = sent" "$processed + $dropped + $missing ≠ $sent"
 fi
-podman rm -f "$client" >/dev/null 2>&1
+pm rm -f "$client" >/dev/null 2>&1
