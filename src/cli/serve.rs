@@ -29,6 +29,10 @@ pub struct ServeArgs {
     /// Name of this vehicle or station in every key expression [default: default].
     #[arg(long)]
     pub platform: Option<String>,
+    /// Keep every session's state in this folder and restore it at start (config `[state] dir`;
+    /// snapshots every `state.snapshot_every_frames` frames, on shutdown, removed on DELETE).
+    #[arg(long = "state-dir")]
+    pub state_dir: Option<PathBuf>,
     /// Log lines on stderr: `text` for people, `json` (one object a line) for log collectors.
     /// The level comes from `RUST_LOG` [default: info].
     #[arg(long = "log-format", value_enum, default_value = "text")]
@@ -74,6 +78,7 @@ pub fn run(args: &ServeArgs) -> Result<()> {
             zenoh_connect: args.zenoh_connect.clone(),
             zenoh_mode: args.zenoh_mode,
             platform: args.platform.clone(),
+            state_dir: args.state_dir.clone(),
         },
     )?;
     let _log_guard = init_logging(args.log_format);

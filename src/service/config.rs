@@ -53,6 +53,14 @@ struct File {
     zenoh: Option<ZenohSection>,
     sessions: Option<SessionsSection>,
     limits: Option<LimitsSection>,
+    state: Option<StateSection>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct StateSection {
+    dir: Option<PathBuf>,
+    snapshot_every_frames: Option<u64>,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -151,6 +159,14 @@ impl SessionDefaults {
     }
 }
 
+/// Where sessions are kept across restarts (`[state]`, `--state-dir`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct StateSettings {
+    pub dir: PathBuf,
+    /// A snapshot of a session every this many frames through its pipeline.
+    pub snapshot_every_frames: u64,
+}
+
 /// The validated configuration of a running service.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ServiceSettings {
@@ -161,6 +177,8 @@ pub struct ServiceSettings {
     pub sessions: SessionDefaults,
     pub max_frame_bytes: usize,
     pub limits: FrameLimits,
+    /// `None`: sessions live in memory only.
+    pub state: Option<StateSettings>,
 }
 
 /// Flags of `tracker serve` that override the file.
@@ -171,6 +189,7 @@ pub struct Overrides {
     pub zenoh_connect: Vec<String>,
     pub zenoh_mode: Option<ZenohMode>,
     pub platform: Option<String>,
+    pub state_dir: Option<PathBuf>,
 }
 
 /// A name usable as one key-expression chunk: snake_case-safe, no wildcards or separators
@@ -398,6 +417,24 @@ fn resolve(
         },
         base_dir: base_dir.to_path_buf(),
     };
+    let st = file.state.unwrap_or_default();
+    let every = st.snapshot_every_frames.unwrap_or(30);
+    if every == 0 {
+        return Err(value(
+            "state.snapshot_every_frames must be at least 1".into(),
+        ));
+    }
+    let state = match overrides.state_dir {
+        Some(dir) => Some(dir),
+        None => st
+            .dir
+            .filter(|d| !d.as_os_str().is_empty())
+            .map(|d| base_dir.join(d)),
+    }
+    .map(|dir| StateSettings {
+        dir,
+        snapshot_every_frames: every,
+    });
     let l = file.limits.unwrap_or_default();
     let limits = FrameLimits {
         max_image_pixels: l.max_image_pixels.unwrap_or(1 << 24).max(1),
@@ -416,6 +453,7 @@ fn resolve(
             l.max_frame_bytes.unwrap_or(16 << 20),
         )?,
         limits,
+        state,
     })
 }
 
@@ -470,5 +508,6 @@ mod tests {
         assert!(bad("[http]\nlisten = \"nowhere\"").contains("http.listen"));
         assert!(bad("[sessions]\ntracker_config = \"missing.toml\"").contains("missing.toml"));
         assert!(bad("colour = 1").contains("colour"));
+        assert!(bad("[state]\nsnapshot_every_frames = 0").contains("snapshot_every_frames"));
     }
 }

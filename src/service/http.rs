@@ -25,7 +25,7 @@ use tokio::sync::{broadcast, watch};
 use utoipa::OpenApi;
 
 use super::metrics::{self as service_metrics, Transport};
-use super::registry::{Published, Registry, ServiceError};
+use super::registry::{Close, Published, Registry, ServiceError};
 use crate::formats::mot::{self, MotTrackBox};
 use crate::wire::convert::FrameError;
 use crate::wire::decode::{self, FrameEncoding, SpecError};
@@ -38,6 +38,10 @@ use crate::wire::{encoding, pb};
 
 /// Bodies of the JSON control routes (sessions) are small.
 const CONTROL_BODY_BYTES: usize = 1 << 20;
+/// A session snapshot's bytes (`PUT …/snapshot`): its export history makes it the largest body.
+const SNAPSHOT_BODY_BYTES: usize = 64 << 20;
+/// The media type of a session snapshot (`src/service/snapshot.rs` has its layout).
+const SNAPSHOT_TYPE: &str = "application/vnd.tracker.snapshot";
 /// How long `?wait=true` waits for the tracker.
 const WAIT_TIMEOUT: Duration = Duration::from_secs(10);
 
@@ -90,7 +94,9 @@ pub fn status_of(code: ErrorCode) -> StatusCode {
         | C::TooManyClasses
         | C::TimestampNotIncreasing
         | C::MapSizeChanged
-        | C::InvalidConfig => StatusCode::UNPROCESSABLE_ENTITY,
+        | C::InvalidConfig
+        | C::InvalidSnapshot
+        | C::SnapshotVersion => StatusCode::UNPROCESSABLE_ENTITY,
         C::UpgradeRequired => StatusCode::UPGRADE_REQUIRED,
         C::QueueFull | C::QueueOverflow | C::SessionLimit => StatusCode::TOO_MANY_REQUESTS,
         C::Internal => StatusCode::INTERNAL_SERVER_ERROR,
@@ -144,6 +150,10 @@ pub fn router(state: AppState) -> Router {
         .route("/v1/sessions/{id}/stream", get(stream_ws))
         .route("/v1/sessions/{id}/uncertainty.png", get(uncertainty_png))
         .route("/v1/sessions/{id}/export", get(export))
+        .route(
+            "/v1/sessions/{id}/snapshot",
+            get(get_snapshot).put(put_snapshot),
+        )
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
@@ -175,6 +185,8 @@ pub fn router(state: AppState) -> Router {
         stream_ws,
         uncertainty_png,
         export,
+        get_snapshot,
+        put_snapshot,
         healthz,
         readyz,
         metrics,
@@ -291,7 +303,7 @@ async fn delete_session(
     Path(SessionId { id }): Path<SessionId>,
 ) -> Result<StatusCode, ApiError> {
     app.registry
-        .remove(&id, "deleted")
+        .remove(&id, Close::Deleted)
         .ok_or_else(|| ApiError::from(ServiceError::UnknownSession(id.clone())))?;
     tracing::info!(session = %id, "session deleted");
     Ok(StatusCode::NO_CONTENT)
@@ -693,7 +705,7 @@ async fn export(
     let text = tokio::task::spawn_blocking(move || {
         let mut boxes = Vec::new();
         for (sequence, rows) in &history {
-            for r in rows {
+            for r in rows.iter() {
                 boxes.push(MotTrackBox {
                     // MOT frames are u32; sequence numbers beyond that are cut (documented).
                     frame: u32::try_from(*sequence).unwrap_or(u32::MAX),
@@ -717,6 +729,63 @@ async fn export(
         text,
     )
         .into_response())
+}
+
+/// The session's whole state as one file (`application/vnd.tracker.snapshot`): tracker state
+/// and generators, config, seed, export history, SSE resumption buffer, counters, and
+/// `last_sequence`, the last frame it includes. `PUT` of these bytes to another service (same
+/// settings) makes a session there that continues exactly as this one would.
+#[utoipa::path(get, path = "/v1/sessions/{id}/snapshot", tag = "sessions",
+    params(SessionId),
+    responses((status = 200, content_type = "application/vnd.tracker.snapshot", description = "the snapshot"),
+              (status = 404, body = ErrorBody)))]
+async fn get_snapshot(
+    State(app): State<AppState>,
+    Path(SessionId { id }): Path<SessionId>,
+) -> Result<Response, ApiError> {
+    let s = session(&app.registry, &id)?;
+    let bytes = tokio::task::spawn_blocking(move || super::snapshot::encode(&s.snapshot()))
+        .await
+        .map_err(internal)?
+        .map_err(ServiceError::from)?;
+    Ok((
+        [(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static(SNAPSHOT_TYPE),
+        )],
+        bytes,
+    )
+        .into_response())
+}
+
+/// Make a session from a snapshot (`GET …/snapshot` of this or another service): it continues
+/// exactly where the snapshot's session was; resend the frames after its `last_sequence`. The
+/// id in the path must be the snapshot's.
+#[utoipa::path(put, path = "/v1/sessions/{id}/snapshot", tag = "sessions",
+    params(SessionId),
+    request_body(content = Vec<u8>, content_type = "application/vnd.tracker.snapshot", description = "a snapshot's bytes"),
+    responses((status = 201, body = SessionInfo),
+              (status = 400, body = ErrorBody, description = "invalid_session_id, malformed_body"),
+              (status = 409, body = ErrorBody, description = "session_exists"),
+              (status = 413, body = ErrorBody, description = "payload_too_large"),
+              (status = 422, body = ErrorBody, description = "invalid_snapshot (damaged, truncated, another session's, or not fitting this service's settings), snapshot_version"),
+              (status = 429, body = ErrorBody, description = "session_limit"),
+              (status = 503, body = ErrorBody, description = "draining")))]
+async fn put_snapshot(
+    State(app): State<AppState>,
+    Path(SessionId { id }): Path<SessionId>,
+    body: Body,
+) -> Result<Response, ApiError> {
+    let bytes = read_body(body, SNAPSHOT_BODY_BYTES).await?;
+    if !super::config::valid_name(&id) {
+        return Err(ServiceError::InvalidSessionId(id).into());
+    }
+    let registry = app.registry.clone();
+    let session = tokio::task::spawn_blocking(move || registry.restore(&id, &bytes))
+        .await
+        .map_err(internal)??;
+    tracing::info!(session = %session.id, last_sequence = ?session.info().last_sequence, "session restored from an uploaded snapshot");
+    Ok((StatusCode::CREATED, Json(session.info())).into_response())
 }
 
 /// Alive.

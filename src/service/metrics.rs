@@ -84,6 +84,13 @@ pub struct Metrics {
     sessions_closed: Family<ReasonLabel, Counter>,
     steps: Histogram,
     ages: Histogram,
+    missing: Family<TransportLabel, Counter>,
+    snapshots_written: Counter,
+    snapshot_bytes: Counter,
+    snapshot_writes: Histogram,
+    snapshots_failed: Counter,
+    snapshots_rejected: Family<ReasonLabel, Counter>,
+    snapshots_restored: Counter,
     queued_frames: Gauge,
     sessions: Gauge,
     ready: Gauge,
@@ -173,6 +180,48 @@ impl Default for Metrics {
             "Time from a processed frame's arrival to the publication of its update (queue wait, decoding, detector, tracker, publication)",
             ages.clone(),
         );
+        let missing = Family::<TransportLabel, Counter>::default();
+        registry.register(
+            "tracker_frames_missing",
+            "Frames that never reached the service: sequence numbers a session's frames skipped (not counted in received)",
+            missing.clone(),
+        );
+        let snapshots_written = Counter::default();
+        registry.register(
+            "tracker_snapshots_written",
+            "Session snapshots written to the state store",
+            snapshots_written.clone(),
+        );
+        let snapshot_bytes = Counter::default();
+        registry.register(
+            "tracker_snapshot_bytes_written",
+            "Bytes of the session snapshots written",
+            snapshot_bytes.clone(),
+        );
+        let snapshot_writes = Histogram::new(AGE_BUCKETS_S);
+        registry.register(
+            "tracker_snapshot_write_seconds",
+            "Time to encode and durably write one snapshot (on the writer thread, off the frame path)",
+            snapshot_writes.clone(),
+        );
+        let snapshots_failed = Counter::default();
+        registry.register(
+            "tracker_snapshot_failures",
+            "Snapshot writes or removals that failed (logged)",
+            snapshots_failed.clone(),
+        );
+        let snapshots_rejected = Family::<ReasonLabel, Counter>::default();
+        registry.register(
+            "tracker_snapshots_rejected",
+            "Stored snapshots that could not be restored (moved aside), by reason",
+            snapshots_rejected.clone(),
+        );
+        let snapshots_restored = Counter::default();
+        registry.register(
+            "tracker_snapshots_restored",
+            "Sessions restored from a snapshot (at start or by PUT)",
+            snapshots_restored.clone(),
+        );
         let ready = Gauge::default();
         registry.register(
             "tracker_ready",
@@ -193,6 +242,13 @@ impl Default for Metrics {
             sessions_closed,
             steps,
             ages,
+            missing,
+            snapshots_written,
+            snapshot_bytes,
+            snapshot_writes,
+            snapshots_failed,
+            snapshots_rejected,
+            snapshots_restored,
             queued_frames,
             sessions,
             ready,
@@ -243,6 +299,34 @@ impl Metrics {
         self.sessions_closed
             .get_or_create(&ReasonLabel { reason })
             .inc();
+    }
+
+    /// `n` frames a session's sequence numbers skipped.
+    pub fn missing(&self, transport: Transport, n: u64) {
+        self.missing
+            .get_or_create(&TransportLabel { transport })
+            .inc_by(n);
+    }
+
+    pub fn snapshot_written(&self, bytes: usize, took: Duration) {
+        self.snapshots_written.inc();
+        self.snapshot_bytes.inc_by(bytes as u64);
+        self.snapshot_writes.observe(took.as_secs_f64());
+    }
+
+    pub fn snapshot_failed(&self) {
+        self.snapshots_failed.inc();
+    }
+
+    /// A stored snapshot that could not be restored; `reason` is an error code.
+    pub fn snapshot_rejected(&self, reason: &'static str) {
+        self.snapshots_rejected
+            .get_or_create(&ReasonLabel { reason })
+            .inc();
+    }
+
+    pub fn snapshot_restored(&self) {
+        self.snapshots_restored.inc();
     }
 
     /// Total frames received, processed and dropped (all transports).

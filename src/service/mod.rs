@@ -8,16 +8,24 @@
 //! - [`registry`]: sessions, their queues, workers and subscribers.
 //! - [`session`]: one session's trackers, synchronous and deterministic.
 //! - [`config`], [`metrics`]: settings read once; counters rendered on `/metrics`.
+//! - [`snapshot`], [`store`]: a session's state as one file, and where those files live
+//!   (`--state-dir`), written by a thread of their own.
+//!
+//! Start ([`start`]): with a state dir, every stored session is restored before the Zenoh
+//! subscriber and the HTTP server exist, so no frame can reach a session before its state.
 //!
 //! Shutdown ([`RunningService::shutdown`]): readiness goes false and intake stops (HTTP frames
 //! get 503 `draining`, the Zenoh subscriber is undeclared), queued frames finish, streams end,
-//! the HTTP server stops, then every Zenoh declaration is undone and the Zenoh session closed.
+//! the HTTP server stops, every session is snapshotted (with a state dir), then every Zenoh
+//! declaration is undone and the Zenoh session closed.
 
 pub mod config;
 pub mod http;
 pub mod metrics;
 pub mod registry;
 pub mod session;
+pub mod snapshot;
+pub mod store;
 pub mod zenoh;
 
 use std::net::SocketAddr;
@@ -35,6 +43,12 @@ use registry::Registry;
 pub enum StartError {
     #[error(transparent)]
     Zenoh(#[from] zenoh::ZenohError),
+    #[error("cannot open the state dir {}: {source}", dir.display())]
+    StateDir {
+        dir: std::path::PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
     #[error("cannot listen for HTTP on {addr}: {source}")]
     Http {
         addr: SocketAddr,
@@ -59,13 +73,39 @@ pub struct RunningService {
 /// Opens Zenoh, declares its keys, and starts the HTTP server.
 pub async fn start(settings: ServiceSettings) -> Result<RunningService, StartError> {
     let settings = Arc::new(settings);
+    let metrics = Arc::new(Metrics::default());
+    let snapshots = match &settings.state {
+        Some(state) => {
+            let store =
+                store::DirStore::open(&state.dir).map_err(|source| StartError::StateDir {
+                    dir: state.dir.clone(),
+                    source,
+                })?;
+            Some(store::Snapshots::start(
+                Arc::new(store),
+                state.snapshot_every_frames,
+                metrics.clone(),
+            ))
+        }
+        None => None,
+    };
     let session = zenoh::open(&settings).await?;
     let sink = Arc::new(zenoh::ZenohSink::new(session.clone(), &settings.platform));
-    let registry = Arc::new(Registry::new(
-        settings.clone(),
-        Arc::new(Metrics::default()),
-        sink,
-    ));
+    let registry = Arc::new(Registry::new(settings.clone(), metrics, sink, snapshots));
+    if let Some(state) = &settings.state {
+        let restoring = registry.clone();
+        let started = std::time::Instant::now();
+        let restored = tokio::task::spawn_blocking(move || restoring.restore_all())
+            .await
+            .unwrap_or_default();
+        tracing::info!(
+            sessions = restored.sessions,
+            rejected = restored.rejected,
+            "state dir {}: restored in {:.1} ms",
+            state.dir.display(),
+            started.elapsed().as_secs_f64() * 1e3
+        );
+    }
     let bridge = zenoh::ZenohBridge::start(session, registry.clone()).await?;
     let listener = tokio::net::TcpListener::bind(settings.http)
         .await
@@ -135,8 +175,10 @@ impl RunningService {
             _ => {}
         }
         self.expiry.abort();
+        let registry = self.registry.clone();
+        let _ = tokio::task::spawn_blocking(move || registry.snapshot_all_and_stop()).await;
         for s in self.registry.list() {
-            self.registry.remove(&s.id, "shutdown");
+            self.registry.remove(&s.id, registry::Close::Shutdown);
         }
         self.bridge.close().await;
         tracing::info!(drained, "stopped");

@@ -25,10 +25,13 @@ use tokio::sync::{broadcast, oneshot};
 use super::config::{valid_name, QueuePolicy, ServiceSettings};
 use super::metrics::{Gauges, Metrics, Transport};
 use super::session::{settings_from_json, SettingsError};
+pub use super::snapshot::MotRow;
+use super::snapshot::{SessionCounters, SessionSnapshot, SnapshotError};
+use super::store::Snapshots;
 use crate::inference::boxes::{self, BoxDetector, BoxHead};
 use crate::inference::occupancy::OccupancyNet;
 use crate::pipeline::camera::Camera;
-use crate::pipeline::{Pipeline, TrackerSettings};
+use crate::pipeline::{Pipeline, StateError, TrackerSettings};
 use crate::wire::convert::{self, CheckedFrame, FrameContent, FrameError, FrameLimits};
 use crate::wire::decode::{self, FrameEncoding};
 use crate::wire::error::ErrorCode;
@@ -65,6 +68,12 @@ pub enum ServiceError {
     SessionClosed,
     #[error("the service is shutting down")]
     Draining,
+    #[error(transparent)]
+    Snapshot(#[from] SnapshotError),
+    #[error("the snapshot is of session \"{inside}\", not \"{path}\"")]
+    SnapshotMismatch { path: String, inside: String },
+    #[error("the snapshot does not fit this service's settings: {0}")]
+    SnapshotState(String),
 }
 
 impl ServiceError {
@@ -83,20 +92,16 @@ impl ServiceError {
             ServiceError::Step(_, code) => *code,
             ServiceError::SessionClosed => ErrorCode::SessionClosed,
             ServiceError::Draining => ErrorCode::Draining,
+            ServiceError::Snapshot(SnapshotError::Version { .. }) => ErrorCode::SnapshotVersion,
+            ServiceError::Snapshot(_)
+            | ServiceError::SnapshotMismatch { .. }
+            | ServiceError::SnapshotState(_) => ErrorCode::InvalidSnapshot,
         }
     }
 }
 
 /// Updates kept for SSE resumption (about 4 s at 30 frames/s).
 pub const RESUME_FRAMES: usize = 128;
-
-/// One track of one frame, as the MOT export writes it.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct MotRow {
-    pub id: u64,
-    pub bbox: crate::core::geometry::BoxXywh,
-    pub existence: f64,
-}
 
 /// What one processed frame publishes.
 #[derive(Debug)]
@@ -148,17 +153,23 @@ struct Queue {
     last_timestamp_ns: Option<u64>,
     /// On the workers' run queue or being processed.
     scheduled: bool,
+    /// Frames of this session dropped before they were numbered (Zenoh samples refused at the
+    /// door, pushed out of the queue or undecodable) since the last numbered one: they explain
+    /// that many skipped sequence numbers, which are then not counted as missing.
+    unnumbered_drops: u64,
 }
 
 impl Queue {
     /// Gives a checked frame its place after the last accepted one: the client's numbers if it
     /// gave them (strictly increasing), else the next sequence number and the arrival time
     /// (`now_ns`, or one more than the last timestamp when the clock has not passed it).
+    /// Also returns how many frames the client's numbers skipped that no drop here explains
+    /// (frames lost on the way: counted as missing).
     fn place(
         &mut self,
         frame: CheckedFrame,
         now_ns: u64,
-    ) -> Result<convert::FrameInput, ServiceError> {
+    ) -> Result<(convert::FrameInput, u64), ServiceError> {
         let sequence = match (frame.sequence, self.last_sequence) {
             (Some(got), Some(last)) if got <= last => {
                 return Err(ServiceError::SequenceConflict { got, last })
@@ -182,9 +193,14 @@ impl Queue {
                 })?)
             }
         };
+        let skipped = self
+            .last_sequence
+            .map_or(0, |last| sequence.saturating_sub(last).saturating_sub(1));
+        let missing = skipped.saturating_sub(self.unnumbered_drops);
+        self.unnumbered_drops = 0;
         self.last_sequence = Some(sequence);
         self.last_timestamp_ns = Some(timestamp_ns);
-        Ok(frame.numbered(sequence, timestamp_ns))
+        Ok((frame.numbered(sequence, timestamp_ns), missing))
     }
 }
 
@@ -203,23 +219,35 @@ pub struct Session {
     pub config: serde_json::Map<String, serde_json::Value>,
     settings: TrackerSettings,
     queue: Mutex<Queue>,
-    /// Detector (camera frames) and trackers: the path `tracker replay` runs.
-    pipeline: Mutex<Pipeline>,
+    /// Detector, trackers and the last frame through them: what a snapshot holds. Locked for
+    /// a whole frame (step and keep), so a snapshot is always taken between two frames.
+    tracked: Mutex<Tracked>,
     updates: broadcast::Sender<Arc<Published>>,
     latest: Mutex<Option<Arc<Published>>>,
     /// The last [`RESUME_FRAMES`] updates, for SSE clients resuming with `Last-Event-ID`.
     recent: Mutex<VecDeque<Arc<TrackUpdate>>>,
     /// MOT rows of the last `history_frames` frames, for export (compact: 48 bytes a track).
-    rows: Mutex<VecDeque<(u64, Vec<MotRow>)>>,
+    rows: Mutex<VecDeque<(u64, Arc<[MotRow]>)>>,
     history_frames: usize,
     accepted: AtomicU64,
     processed: AtomicU64,
     dropped: AtomicU64,
+    missing: AtomicU64,
     last_activity: Mutex<Instant>,
     closed: AtomicBool,
     sink: Box<dyn SessionSink>,
     /// Why no track can start, once the session's boxes show it (particle sessions).
     score_misfit: Mutex<Option<String>>,
+}
+
+/// A session's pipeline and the last frame that went through it.
+struct Tracked {
+    /// Detector (camera frames) and trackers: the path `tracker replay` runs.
+    pipeline: Pipeline,
+    last_sequence: Option<u64>,
+    last_timestamp_ns: Option<u64>,
+    /// Frames through the pipeline since the last snapshot.
+    since_snapshot: u64,
 }
 
 fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -248,8 +276,53 @@ impl Session {
     }
 
     /// The kept MOT rows, oldest frame first: (sequence, rows).
-    pub fn rows(&self) -> Vec<(u64, Vec<MotRow>)> {
+    pub fn rows(&self) -> Vec<(u64, Arc<[MotRow]>)> {
         lock(&self.rows).iter().cloned().collect()
+    }
+
+    /// The session's whole state, now: taken between two frames (the pipeline's lock is held
+    /// while the rest is read, and a worker holds it for a whole frame).
+    pub fn snapshot(&self) -> SessionSnapshot {
+        let tracked = lock(&self.tracked);
+        self.snapshot_of(&tracked)
+    }
+
+    fn snapshot_of(&self, tracked: &Tracked) -> SessionSnapshot {
+        SessionSnapshot {
+            id: self.id.clone(),
+            mode: self.mode,
+            seed: self.seed,
+            config_json: serde_json::Value::Object(self.config.clone()).to_string(),
+            pipeline: tracked.pipeline.state(),
+            last_sequence: tracked.last_sequence,
+            last_timestamp_ns: tracked.last_timestamp_ns,
+            recent: lock(&self.recent).iter().cloned().collect(),
+            rows: lock(&self.rows).iter().cloned().collect(),
+            counters: SessionCounters {
+                accepted: self.accepted.load(Ordering::Relaxed),
+                processed: self.processed.load(Ordering::Relaxed),
+                dropped: self.dropped.load(Ordering::Relaxed),
+                missing: self.missing.load(Ordering::Relaxed),
+            },
+            score_misfit: lock(&self.score_misfit).clone(),
+        }
+    }
+
+    fn is_closed(&self) -> bool {
+        self.closed.load(Ordering::SeqCst)
+    }
+
+    /// A frame of this session dropped before it was numbered (it may explain a gap).
+    fn unnumbered_drop(&self) {
+        lock(&self.queue).unnumbered_drops += 1;
+        self.dropped.fetch_add(1, Ordering::Relaxed);
+    }
+
+    fn count_missing(&self, n: u64, transport: Transport, metrics: &Metrics) {
+        if n > 0 {
+            self.missing.fetch_add(n, Ordering::Relaxed);
+            metrics.missing(transport, n);
+        }
     }
 
     /// Says, once, that the session's settings do not fit its detector's scores.
@@ -288,6 +361,7 @@ impl Session {
                 existence: t.existence_probability,
             };
             rows.push_back((update.sequence, update.tracks.iter().map(row).collect()));
+            debug_assert!(rows.len() <= self.history_frames);
         }
         *lock(&self.latest) = Some(published.clone());
     }
@@ -312,6 +386,7 @@ impl Session {
             frames_accepted: self.accepted.load(Ordering::Relaxed),
             frames_processed: self.processed.load(Ordering::Relaxed),
             frames_dropped: self.dropped.load(Ordering::Relaxed),
+            frames_missing: self.missing.load(Ordering::Relaxed),
             queued: q.pending.len() as u64,
             last_sequence: q.last_sequence,
             tracks: self.latest().map_or(0, |p| p.update.tracks.len() as u64),
@@ -339,20 +414,279 @@ pub struct Registry {
     draining: AtomicBool,
     next_id: AtomicU64,
     workers: Arc<Workers>,
+    /// Where sessions are kept across restarts (`--state-dir`), if anywhere.
+    snapshots: Option<Arc<Snapshots>>,
+}
+
+/// Why a session closes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Close {
+    /// `DELETE`: its snapshot goes too.
+    Deleted,
+    /// No frame for `idle_timeout_s`: its snapshot goes too.
+    Idle,
+    /// The service stops: its snapshot stays, to be restored at the next start.
+    Shutdown,
+}
+
+impl Close {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Close::Deleted => "deleted",
+            Close::Idle => "idle",
+            Close::Shutdown => "shutdown",
+        }
+    }
+}
+
+/// What a start-up restore found.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Restored {
+    pub sessions: usize,
+    pub rejected: usize,
 }
 
 impl Registry {
-    /// Starts the worker threads; they stop when the registry is dropped.
-    pub fn new(settings: Arc<ServiceSettings>, metrics: Arc<Metrics>, sink: Arc<dyn Sink>) -> Self {
+    /// Starts the worker threads; they stop when the registry is dropped. With `snapshots`,
+    /// sessions are written there (call [`Registry::restore_all`] before taking frames).
+    pub fn new(
+        settings: Arc<ServiceSettings>,
+        metrics: Arc<Metrics>,
+        sink: Arc<dyn Sink>,
+        snapshots: Option<Arc<Snapshots>>,
+    ) -> Self {
         Registry {
             sessions: RwLock::new(BTreeMap::new()),
             sink,
             draining: AtomicBool::new(false),
             next_id: AtomicU64::new(1),
-            workers: Workers::start(settings.sessions.workers, metrics.clone(), settings.limits),
+            workers: Workers::start(
+                settings.sessions.workers,
+                metrics.clone(),
+                settings.limits,
+                snapshots.clone(),
+            ),
             settings,
             metrics,
+            snapshots,
         }
+    }
+
+    pub fn snapshots(&self) -> Option<&Arc<Snapshots>> {
+        self.snapshots.as_ref()
+    }
+
+    /// Queues a snapshot of every session (graceful shutdown), then waits until all are
+    /// written and stops the writer.
+    pub fn snapshot_all_and_stop(&self) {
+        let Some(snapshots) = &self.snapshots else {
+            return;
+        };
+        for s in self.list() {
+            snapshots.save(s.snapshot(), || s.is_closed());
+        }
+        snapshots.flush_and_stop();
+    }
+
+    /// Restores every session the store holds (start-up, before the service takes frames).
+    /// A snapshot that cannot be read or restored is logged, counted and moved aside; it never
+    /// stops the others.
+    pub fn restore_all(&self) -> Restored {
+        let Some(snapshots) = &self.snapshots else {
+            return Restored::default();
+        };
+        let store = snapshots.store();
+        let stored = match store.list() {
+            Ok(stored) => stored,
+            Err(e) => {
+                tracing::error!("cannot list the state store: {e}");
+                return Restored::default();
+            }
+        };
+        let mut restored = Restored::default();
+        for (name, bytes) in stored {
+            let result = bytes
+                .map_err(|e| (format!("cannot read it: {e}"), "unreadable"))
+                .and_then(|bytes| {
+                    self.restore(&name, &bytes)
+                        .map_err(|e| (e.to_string(), e.code().as_str()))
+                });
+            match result {
+                Ok(session) => {
+                    restored.sessions += 1;
+                    tracing::info!(
+                        session = %session.id,
+                        last_sequence = ?session.info().last_sequence,
+                        "session restored"
+                    );
+                }
+                Err((message, reason)) => {
+                    restored.rejected += 1;
+                    self.metrics.snapshot_rejected(reason);
+                    match store.reject(&name) {
+                        Ok(to) => tracing::warn!(
+                            snapshot = %name,
+                            "snapshot not restored ({message}); moved to {to}"
+                        ),
+                        Err(e) => tracing::error!(
+                            snapshot = %name,
+                            "snapshot not restored ({message}), and not moved aside: {e}"
+                        ),
+                    }
+                }
+            }
+        }
+        restored
+    }
+
+    /// A session from its snapshot's bytes (start-up restore, `PUT …/snapshot`), under the id
+    /// `id`, which must be the snapshot's own. The session continues exactly where the one
+    /// that wrote the snapshot was; it is written to the store at once.
+    pub fn restore(&self, id: &str, bytes: &[u8]) -> Result<Arc<Session>, ServiceError> {
+        let snapshot = super::snapshot::decode(bytes)?;
+        if snapshot.id != id || snapshot.pipeline.name != id {
+            return Err(ServiceError::SnapshotMismatch {
+                path: id.to_string(),
+                inside: snapshot.id,
+            });
+        }
+        let config: serde_json::Map<String, serde_json::Value> =
+            serde_json::from_str(&snapshot.config_json)
+                .map_err(|e| ServiceError::SnapshotState(format!("its config: {e}")))?;
+        let settings = self.settings_for(snapshot.mode, &config)?;
+        let pipeline = Pipeline::from_state(
+            &settings,
+            self.settings.limits.max_classes,
+            snapshot.pipeline,
+        )
+        .map_err(|e: StateError| ServiceError::SnapshotState(e.to_string()))?;
+        let tracked = Tracked {
+            pipeline,
+            last_sequence: snapshot.last_sequence,
+            last_timestamp_ns: snapshot.last_timestamp_ns,
+            since_snapshot: 0,
+        };
+        let mut sessions = self.sessions.write().unwrap_or_else(|e| e.into_inner());
+        self.check_room(&sessions, Some(id))?;
+        let session = self.session(
+            id.to_string(),
+            snapshot.mode,
+            snapshot.seed,
+            config,
+            settings,
+            tracked,
+        );
+        {
+            let mut q = lock(&session.queue);
+            q.last_sequence = snapshot.last_sequence;
+            q.last_timestamp_ns = snapshot.last_timestamp_ns;
+        }
+        let keep_recent = snapshot.recent.len().saturating_sub(RESUME_FRAMES);
+        *lock(&session.recent) = snapshot.recent.into_iter().skip(keep_recent).collect();
+        let keep_rows = snapshot.rows.len().saturating_sub(session.history_frames);
+        *lock(&session.rows) = snapshot.rows.into_iter().skip(keep_rows).collect();
+        *lock(&session.latest) = lock(&session.recent).back().map(|update| {
+            Arc::new(Published {
+                update: update.clone(),
+                uncertainty: None,
+                received_at: Instant::now(),
+            })
+        });
+        let c = snapshot.counters;
+        session.accepted.store(c.accepted, Ordering::Relaxed);
+        session.processed.store(c.processed, Ordering::Relaxed);
+        session.dropped.store(c.dropped, Ordering::Relaxed);
+        session.missing.store(c.missing, Ordering::Relaxed);
+        *lock(&session.score_misfit) = snapshot.score_misfit;
+        sessions.insert(id.to_string(), session.clone());
+        drop(sessions);
+        self.metrics.snapshot_restored();
+        self.save(&session);
+        Ok(session)
+    }
+
+    /// Queues a snapshot of the session as it is now.
+    fn save(&self, session: &Arc<Session>) {
+        if let Some(snapshots) = &self.snapshots {
+            snapshots.save(session.snapshot(), || session.is_closed());
+        }
+    }
+
+    /// The tracker settings of a session of `mode` with `config` (empty: the defaults).
+    fn settings_for(
+        &self,
+        mode: Mode,
+        config: &serde_json::Map<String, serde_json::Value>,
+    ) -> Result<TrackerSettings, ServiceError> {
+        let defaults = &self.settings.sessions;
+        if config.is_empty() {
+            return Ok(defaults.settings(mode).clone());
+        }
+        Ok(settings_from_json(
+            mode,
+            config,
+            &defaults.base_dir,
+            defaults.particle.default_class(),
+        )?)
+    }
+
+    /// Refuses a new session while draining, at the session limit, or when `id` is taken or
+    /// no name.
+    fn check_room(
+        &self,
+        sessions: &BTreeMap<String, Arc<Session>>,
+        id: Option<&str>,
+    ) -> Result<(), ServiceError> {
+        if self.draining() {
+            return Err(ServiceError::Draining);
+        }
+        if let Some(id) = id {
+            if !valid_name(id) {
+                return Err(ServiceError::InvalidSessionId(id.to_string()));
+            }
+            if sessions.contains_key(id) {
+                return Err(ServiceError::SessionExists(id.to_string()));
+            }
+        }
+        let limit = self.settings.sessions.max_sessions;
+        if sessions.len() >= limit {
+            return Err(ServiceError::SessionLimit(limit));
+        }
+        Ok(())
+    }
+
+    /// A new session's shell around `tracked` (not yet registered).
+    fn session(
+        &self,
+        id: String,
+        mode: Mode,
+        seed: u64,
+        config: serde_json::Map<String, serde_json::Value>,
+        settings: TrackerSettings,
+        tracked: Tracked,
+    ) -> Arc<Session> {
+        Arc::new(Session {
+            sink: self.sink.open(&id),
+            id,
+            mode,
+            seed,
+            config,
+            settings,
+            queue: Mutex::new(Queue::default()),
+            tracked: Mutex::new(tracked),
+            updates: broadcast::channel(64).0,
+            latest: Mutex::new(None),
+            recent: Mutex::new(VecDeque::new()),
+            rows: Mutex::new(VecDeque::new()),
+            history_frames: self.settings.sessions.history_frames,
+            accepted: AtomicU64::new(0),
+            processed: AtomicU64::new(0),
+            dropped: AtomicU64::new(0),
+            missing: AtomicU64::new(0),
+            last_activity: Mutex::new(Instant::now()),
+            closed: AtomicBool::new(false),
+            score_misfit: Mutex::new(None),
+        })
     }
 
     pub fn settings(&self) -> &ServiceSettings {
@@ -414,32 +748,13 @@ impl Registry {
         if self.draining() {
             return Err(ServiceError::Draining);
         }
-        let defaults = &self.settings.sessions;
-        let mode = spec.mode.unwrap_or(defaults.mode);
-        let (settings, config) = match spec.config {
-            Some(config) => (
-                settings_from_json(
-                    mode,
-                    &config,
-                    &defaults.base_dir,
-                    defaults.particle.default_class(),
-                )?,
-                config,
-            ),
-            None => (defaults.settings(mode).clone(), serde_json::Map::new()),
-        };
+        let mode = spec.mode.unwrap_or(self.settings.sessions.mode);
+        let config = spec.config.unwrap_or_default();
+        let settings = self.settings_for(mode, &config)?;
         let seed = spec.seed.unwrap_or(0);
         let mut sessions = self.sessions.write().unwrap_or_else(|e| e.into_inner());
         let id = match spec.id {
-            Some(id) => {
-                if !valid_name(&id) {
-                    return Err(ServiceError::InvalidSessionId(id));
-                }
-                if sessions.contains_key(&id) {
-                    return Err(ServiceError::SessionExists(id));
-                }
-                id
-            }
+            Some(id) => id,
             None => loop {
                 let id = format!("session_{}", self.next_id.fetch_add(1, Ordering::Relaxed));
                 if !sessions.contains_key(&id) {
@@ -447,46 +762,37 @@ impl Registry {
                 }
             },
         };
-        if sessions.len() >= defaults.max_sessions {
-            return Err(ServiceError::SessionLimit(defaults.max_sessions));
-        }
+        self.check_room(&sessions, Some(&id))?;
         let pipeline = Pipeline::new(&id, seed, &settings, self.settings.limits.max_classes)
             .expect("tracker settings are validated when they are read");
-        let session = Arc::new(Session {
-            sink: self.sink.open(&id),
-            id: id.clone(),
-            mode,
-            seed,
-            config,
-            settings,
-            queue: Mutex::new(Queue::default()),
-            pipeline: Mutex::new(pipeline),
-            updates: broadcast::channel(64).0,
-            latest: Mutex::new(None),
-            recent: Mutex::new(VecDeque::new()),
-            rows: Mutex::new(VecDeque::new()),
-            history_frames: defaults.history_frames,
-            accepted: AtomicU64::new(0),
-            processed: AtomicU64::new(0),
-            dropped: AtomicU64::new(0),
-            last_activity: Mutex::new(Instant::now()),
-            closed: AtomicBool::new(false),
-            score_misfit: Mutex::new(None),
-        });
+        let tracked = Tracked {
+            pipeline,
+            last_sequence: None,
+            last_timestamp_ns: None,
+            since_snapshot: 0,
+        };
+        let session = self.session(id.clone(), mode, seed, config, settings, tracked);
         sessions.insert(id, session.clone());
+        drop(sessions);
         self.metrics.session_created();
+        // Kept from the start: a session killed before its first periodic snapshot comes back
+        // with its config, not as a default session made by the resent frames.
+        self.save(&session);
         Ok(session)
     }
 
     /// Closes a session: waiting frames are dropped (`session_closed`), its Zenoh outputs
     /// undeclared once the last reference goes.
-    pub fn remove(&self, id: &str, reason: &'static str) -> Option<Arc<Session>> {
+    pub fn remove(&self, id: &str, reason: Close) -> Option<Arc<Session>> {
         let session = self
             .sessions
             .write()
             .unwrap_or_else(|e| e.into_inner())
             .remove(id)?;
         session.closed.store(true, Ordering::SeqCst);
+        if let (Some(snapshots), Close::Deleted | Close::Idle) = (&self.snapshots, reason) {
+            snapshots.remove(id);
+        }
         let pending: Vec<Pending> = lock(&session.queue).pending.drain(..).collect();
         for p in pending {
             self.metrics
@@ -496,7 +802,7 @@ impl Registry {
                 let _ = reply.send(Err(ServiceError::SessionClosed));
             }
         }
-        self.metrics.session_closed(reason);
+        self.metrics.session_closed(reason.as_str());
         Some(session)
     }
 
@@ -510,7 +816,7 @@ impl Registry {
             .map(|s| s.id.clone())
             .collect();
         for id in &stale {
-            self.remove(id, "idle");
+            self.remove(id, Close::Idle);
         }
         stale.len()
     }
@@ -576,7 +882,8 @@ impl Registry {
             (None, None)
         };
         let mut q = self.queue_with_room(&session)?;
-        let input = q.place(checked, unix_now_ns())?;
+        let (input, missing) = q.place(checked, unix_now_ns())?;
+        session.count_missing(missing, transport, &self.metrics);
         let sequence = input.sequence;
         let queued = self.enqueue(
             &session,
@@ -635,6 +942,14 @@ impl Registry {
         Ok(())
     }
 
+    /// A Zenoh sample for session `id` refused at the door (the caller counted the drop): the
+    /// session, if it exists, counts it, and it explains one skipped sequence number.
+    pub fn sample_refused(&self, id: &str) {
+        if let Some(session) = self.get(id) {
+            session.unnumbered_drop();
+        }
+    }
+
     /// The session's queue, locked, if it takes one more frame: the session is open and, under
     /// the `reject` policy, its queue is not full.
     fn queue_with_room<'a>(
@@ -661,6 +976,9 @@ impl Registry {
                 self.metrics
                     .dropped(old.arrival.transport, ErrorCode::QueueOverflow);
                 session.dropped.fetch_add(1, Ordering::Relaxed);
+                if matches!(old.work, Work::Sample { .. }) {
+                    q.unnumbered_drops += 1;
+                }
                 if let Some(reply) = old.arrival.reply {
                     let _ = reply.send(Err(ServiceError::Overflowed));
                 }
@@ -705,6 +1023,7 @@ struct Workers {
     metrics: Arc<Metrics>,
     detectors: Detectors,
     limits: FrameLimits,
+    snapshots: Option<Arc<Snapshots>>,
 }
 
 #[derive(Default)]
@@ -740,13 +1059,19 @@ fn yield_to_intake() {
 }
 
 impl Workers {
-    fn start(threads: usize, metrics: Arc<Metrics>, limits: FrameLimits) -> Arc<Self> {
+    fn start(
+        threads: usize,
+        metrics: Arc<Metrics>,
+        limits: FrameLimits,
+        snapshots: Option<Arc<Snapshots>>,
+    ) -> Arc<Self> {
         let workers = Arc::new(Workers {
             runnable: Mutex::new(RunQueue::default()),
             wake: Condvar::new(),
             metrics,
             detectors: Detectors::default(),
             limits,
+            snapshots,
         });
         for i in 0..threads.max(1) {
             let w = workers.clone();
@@ -863,7 +1188,7 @@ fn process_one(session: &Session, workers: &Workers) -> bool {
                 let arrived_ns = unix_now_ns().saturating_sub(
                     u64::try_from(arrival.received_at.elapsed().as_nanos()).unwrap_or(u64::MAX),
                 );
-                take_sample(session, &bytes, encoding, &workers.limits, arrived_ns)
+                take_sample(session, &bytes, encoding, workers, arrived_ns)
             }
         };
         match input {
@@ -871,7 +1196,12 @@ fn process_one(session: &Session, workers: &Workers) -> bool {
             Err(e) => {
                 tracing::warn!(session = %session.id, "Zenoh frame dropped: {e}");
                 workers.metrics.dropped(arrival.transport, e.code());
-                session.dropped.fetch_add(1, Ordering::Relaxed);
+                if matches!(e, ServiceError::SequenceConflict { .. }) {
+                    // A late or repeated number: it fills no gap.
+                    session.dropped.fetch_add(1, Ordering::Relaxed);
+                } else {
+                    session.unnumbered_drop();
+                }
             }
         }
     }
@@ -896,7 +1226,7 @@ fn take_sample(
     session: &Session,
     bytes: &[u8],
     encoding: FrameEncoding,
-    limits: &FrameLimits,
+    workers: &Workers,
     arrived_ns: u64,
 ) -> Result<convert::FrameInput, ServiceError> {
     let frame = decode::decode_frame(bytes, encoding)?;
@@ -905,13 +1235,16 @@ fn take_sample(
         frame,
         session.mode,
         session.settings.default_class(),
-        limits,
+        &workers.limits,
     )?;
-    lock(&session.queue).place(checked, arrived_ns)
+    let (input, missing) = lock(&session.queue).place(checked, arrived_ns)?;
+    session.count_missing(missing, Transport::Zenoh, &workers.metrics);
+    Ok(input)
 }
 
 /// Runs one numbered frame through the session's detector and trackers and publishes the
-/// update, or counts the frame as dropped.
+/// update, or counts the frame as dropped. Every `snapshot_every_frames` frames through the
+/// pipeline, a copy of the session's state goes to the snapshot writer.
 fn step_and_publish(
     session: &Session,
     workers: &Workers,
@@ -925,18 +1258,23 @@ fn step_and_publish(
         reply,
     } = arrival;
     let started = Instant::now();
-    let sequence = input.sequence;
-    let result = {
-        let mut pipeline = lock(&session.pipeline);
-        let camera_frame = matches!(input.content, FrameContent::Camera { .. });
-        if camera_frame && !pipeline.has_camera() {
-            attach_camera(&mut pipeline, &session.settings, detectors)
-                .map_err(|message| (message, ErrorCode::NoDetector))
-        } else {
-            Ok(())
-        }
-        .and_then(|()| pipeline.step(input).map_err(|e| (e.to_string(), e.code())))
-    };
+    let (sequence, timestamp_ns) = (input.sequence, input.timestamp_ns);
+    let mut tracked = lock(&session.tracked);
+    let camera_frame = matches!(input.content, FrameContent::Camera { .. });
+    let result = if camera_frame && !tracked.pipeline.has_camera() {
+        attach_camera(&mut tracked.pipeline, &session.settings, detectors)
+            .map_err(|message| (message, ErrorCode::NoDetector))
+    } else {
+        Ok(())
+    }
+    .and_then(|()| {
+        tracked
+            .pipeline
+            .step(input)
+            .map_err(|e| (e.to_string(), e.code()))
+    });
+    tracked.last_sequence = Some(sequence);
+    tracked.last_timestamp_ns = Some(timestamp_ns);
     let outcome = match result {
         Ok(out) => {
             metrics.processed(started.elapsed(), out.skipped_boxes);
@@ -950,12 +1288,6 @@ fn step_and_publish(
                 received_at,
             });
             session.keep(&published);
-            if !session.closed.load(Ordering::SeqCst) {
-                session.sink.publish(&published, metrics);
-            }
-            // No receiver is fine: nobody is streaming this session.
-            let _ = session.updates.send(published.clone());
-            metrics.published_age(received_at.elapsed());
             Ok(published)
         }
         Err((message, code)) => {
@@ -965,6 +1297,22 @@ fn step_and_publish(
             Err(ServiceError::Step(message, code))
         }
     };
+    if let Some(snapshots) = &workers.snapshots {
+        tracked.since_snapshot += 1;
+        if tracked.since_snapshot >= snapshots.every_frames {
+            tracked.since_snapshot = 0;
+            snapshots.save(session.snapshot_of(&tracked), || session.is_closed());
+        }
+    }
+    drop(tracked);
+    if let Ok(published) = &outcome {
+        if !session.is_closed() {
+            session.sink.publish(published, metrics);
+        }
+        // No receiver is fine: nobody is streaming this session.
+        let _ = session.updates.send(published.clone());
+        metrics.published_age(received_at.elapsed());
+    }
     if let Some(reply) = reply {
         let _ = reply.send(outcome);
     }

@@ -337,6 +337,9 @@ fn take(registry: &Registry, sample: &Sample) {
     if let Err(e) = result {
         tracing::warn!("Zenoh frame on {key} dropped: {e}");
         registry.metrics.dropped(Transport::Zenoh, e.code());
+        if let Some(id) = session_of(key) {
+            registry.sample_refused(id);
+        }
     }
 }
 

@@ -101,6 +101,11 @@ error_codes! {
     MapSizeChanged => "map_size_changed",
     /// Session settings the tracker config rejects.
     InvalidConfig => "invalid_config",
+    /// A session snapshot that is damaged, truncated, of another session, or does not fit
+    /// this service's settings.
+    InvalidSnapshot => "invalid_snapshot",
+    /// A session snapshot in a format version this build does not read.
+    SnapshotVersion => "snapshot_version",
     // Protocol (426).
     /// `GET .../stream` without a WebSocket handshake.
     UpgradeRequired => "upgrade_required",

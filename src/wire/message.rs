@@ -233,9 +233,13 @@ pub struct SessionInfo {
     pub frames_processed: u64,
     /// Frames dropped after acceptance (queue overflow).
     pub frames_dropped: u64,
+    /// Frames that never arrived: sequence numbers the session's frames skipped that no drop
+    /// here explains (lost on the way, e.g. while the service was cut off from its router).
+    pub frames_missing: u64,
     /// Frames waiting.
     pub queued: u64,
-    /// Sequence number of the last accepted frame.
+    /// Sequence number of the last accepted frame. After a restart with `--state-dir`: the
+    /// last frame the restored state includes, so a client resends the frames after it.
     pub last_sequence: Option<u64>,
     /// Tracks in the latest update.
     pub tracks: u64,
