@@ -387,10 +387,21 @@ fn shutdown_keeps_sessions_delete_forgets_them_and_damaged_files_are_set_aside()
         log.contains("snapshot not restored") && log.contains("checksum"),
         "{log}"
     );
-    // The restored session goes on; a repeated frame is still refused.
+    // The restored session goes on; a repeated frame is still refused, and frames the client
+    // numbered but that never came are counted as missing.
     assert_eq!(send(&s, "stochastic", 7).0, 409);
     let (status, body) = send(&s, "stochastic", 8);
     assert_eq!(status, 200, "{body}");
+    assert_eq!(send(&s, "stochastic", 11).0, 200);
+    let after = info(&s, "stochastic");
+    assert_eq!(
+        (&after["frames_processed"], &after["frames_missing"]),
+        (&json!(9), &json!(2))
+    );
+    assert_eq!(
+        s.metric("tracker_frames_missing_total{transport=\"http\"}"),
+        2.0
+    );
 }
 
 /// `GET …/snapshot` into a file, `PUT` of a file: (status, body text).
