@@ -45,6 +45,9 @@ services:
     volumes:
       # The same file is baked into the image; mounted so that an edit needs no rebuild.
       - ./config/service-container.toml:/etc/tracker/service.toml:ro
+      # Session snapshots ([state] dir): sessions survive restarts and re-creations of the
+      # container. A new named volume takes the image directory's owner (uid 10001).
+      - tracker-state:/var/lib/tracker/state
     depends_on:
       # Started, not ready: the router has no health check. The service retries the
       # connection for 30 s (zenoh/client.json5), then exits and is restarted.
@@ -71,3 +74,6 @@ services:
     # SIGTERM: readiness false, drain, exit 0; SIGKILL after this long.
     stop_grace_period: 15s
     restart: unless-stopped
+
+volumes:
+  tracker-state:

@@ -163,10 +163,10 @@ else
 fi
 
 # --- Helpers ----------------------------------------------------------------------------------
+# The image's service config names the state directory ([state] dir); a binary without the
+# snapshot feature makes the state checks fail with this reason.
 has_state=0
 podman run --rm "$image" serve --help 2>>"$work/podman.log" | grep -q -- '--state-dir' && has_state=1
-state_flag=()
-((has_state)) && state_flag=(--state-dir "$state_dir")
 no_state="this tracker has no --state-dir (the snapshot feature is not on this branch)"
 
 svc_ip=
@@ -177,7 +177,7 @@ start_service() {
     podman rm -f -t 0 "$svc" >/dev/null 2>&1
     pm run -d --name "$svc" --network "$net" --read-only --cap-drop all \
         --security-opt no-new-privileges -v "$vol:$state_dir" "$image" \
-        serve --config /etc/tracker/service.toml "${state_flag[@]}" >/dev/null || return 1
+        serve --config /etc/tracker/service.toml >/dev/null || return 1
     svc_ip=$(ip_of "$svc")
 }
 # `podman healthcheck run` (the image's HEALTHCHECK, tracker healthcheck → /readyz) until it
