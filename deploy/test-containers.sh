@@ -210,6 +210,7 @@ post_frame() {
 }
 vol_dir=
 snapshot() { echo "$vol_dir/$1.snap"; }
+in_volume() { (cd "$vol_dir" && echo *); }
 # `tracker load` in a client container: frames over $1 (zenoh or http), updates back over Zenoh
 # through the router; its --json report on stdout.
 load() {
@@ -283,9 +284,9 @@ fi
 if ((!has_state)); then
     fail "snapshot in the volume after stop" "$no_state"
 elif [[ -s $(snapshot load_0) ]]; then
-    ok "snapshot in the volume after stop ($(ls "$vol_dir" | tr '\n' ' '))"
+    ok "snapshot in the volume after stop ($(in_volume))"
 else
-    fail "snapshot in the volume after stop" "no $(basename "$(snapshot load_0)") in the volume (has: $(ls "$vol_dir" | tr '\n' ' '))"
+    fail "snapshot in the volume after stop" "no $(basename "$(snapshot load_0)") in the volume (has: $(in_volume))"
 fi
 
 # --- Restart on the same volume: restored -----------------------------------------------------
@@ -360,7 +361,7 @@ if ((!has_state)); then
 elif [[ $(status_of "$r") == 204 && ! -e $(snapshot load_0) ]]; then
     ok "DELETE removes the snapshot (load_0.snap gone)"
 else
-    fail "DELETE removes the snapshot" "DELETE answered $(status_of "$r"); $(ls "$vol_dir" | tr '\n' ' ')"
+    fail "DELETE removes the snapshot" "DELETE answered $(status_of "$r"); $(in_volume)"
 fi
 pm run -d --name "$client" --network "$net" "$image" load --transport zenoh \
     --zenoh tcp/zenohd:7447 --http "$svc:8080" --json --sessions 1 --rate 20 --duration-s 26 >/dev/null
@@ -393,3 +394,12 @@ else
     fail "processed + dropped + missing = sent" "$processed + $dropped + $missing ≠ $sent"
 fi
 pm rm -f "$client" >/dev/null 2>&1
+
+# --- The router stops cleanly -----------------------------------------------------------------
+pm stop -t 10 "$router" >/dev/null
+code=$(podman inspect -f '{{.State.ExitCode}}' "$router")
+if [[ $code == 0 ]]; then
+    ok "podman stop of the router (SIGTERM): exit code 0"
+else
+    fail "podman stop of the router (SIGTERM): exit code 0" "exit code $code"
+fi
