@@ -131,7 +131,9 @@ else
     t=$SECONDS
     (cd "$repo" && cargo build --release --locked --bin tracker) >"$work/cargo.log" 2>&1 ||
         fatal "release binary" "cargo build failed ($work/cargo.log)"
-    bin=${CARGO_TARGET_DIR:-$repo/target}/release/tracker
+    target_dir=${CARGO_TARGET_DIR:-target}
+    [[ $target_dir == /* ]] || target_dir=$repo/$target_dir # cargo reads it relative to $repo
+    bin=$target_dir/release/tracker
     note "cargo build --release: $((SECONDS - t)) s"
 fi
 [[ -x $bin ]] || fatal "release binary" "$bin is not an executable"
@@ -166,7 +168,8 @@ fi
 # The image's service config names the state directory ([state] dir); a binary without the
 # snapshot feature makes the state checks fail with this reason.
 has_state=0
-podman run --rm "$image" serve --help 2>>"$work/podman.log" | grep -q -- '--state-dir' && has_state=1
+serve_help=$(podman run --rm "$image" serve --help 2>>"$work/podman.log")
+[[ $serve_help == *--state-dir* ]] && has_state=1
 no_state="this tracker has no --state-dir (the snapshot feature is not on this branch)"
 
 svc_ip=
