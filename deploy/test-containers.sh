@@ -215,11 +215,11 @@ vol_dir=
 snapshot() { echo "$vol_dir/$1.snap"; }
 in_volume() { (cd "$vol_dir" && echo *); }
 # `tracker load` in a client container: frames over $1 (zenoh or http), updates back over Zenoh
-# through the router; its --json report on stdout.
+# through the router; its --json report on stdout, its errors (and podman's) in load.err.
 load() {
     local transport=$1
     shift
-    pm run --rm --network "$net" "$image" load --transport "$transport" \
+    podman run --rm --network "$net" "$image" load --transport "$transport" \
         --zenoh tcp/zenohd:7447 --http "$svc:8080" --json "$@" 2>"$work/load.err" | grep '^{'
 }
 # podman without the noise: with no systemd here, every container with a HEALTHCHECK makes
