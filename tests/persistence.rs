@@ -419,7 +419,7 @@ fn transfer(s: &Served, method: &str, name: &str, file: &Path) -> (u16, String) 
     if method == "GET" {
         c.arg("-o").arg(file);
     } else {
-        c.args(["-H", "content-type: application/vnd.tracker.snapshot"])
+        c.args(["-H", "content-type: application/octet-stream"])
             .arg("--data-binary")
             .arg(format!("@{}", file.display()));
     }

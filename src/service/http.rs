@@ -41,7 +41,7 @@ const CONTROL_BODY_BYTES: usize = 1 << 20;
 /// A session snapshot's bytes (`PUT …/snapshot`): its export history makes it the largest body.
 const SNAPSHOT_BODY_BYTES: usize = 64 << 20;
 /// The media type of a session snapshot (`src/service/snapshot.rs` has its layout).
-const SNAPSHOT_TYPE: &str = "application/vnd.tracker.snapshot";
+const SNAPSHOT_TYPE: &str = "application/octet-stream";
 /// How long `?wait=true` waits for the tracker.
 const WAIT_TIMEOUT: Duration = Duration::from_secs(10);
 
@@ -731,13 +731,13 @@ async fn export(
         .into_response())
 }
 
-/// The session's whole state as one file (`application/vnd.tracker.snapshot`): tracker state
+/// The session's whole state as one file (`application/octet-stream`): tracker state
 /// and generators, config, seed, export history, SSE resumption buffer, counters, and
 /// `last_sequence`, the last frame it includes. `PUT` of these bytes to another service (same
 /// settings) makes a session there that continues exactly as this one would.
 #[utoipa::path(get, path = "/v1/sessions/{id}/snapshot", tag = "sessions",
     params(SessionId),
-    responses((status = 200, content_type = "application/vnd.tracker.snapshot", description = "the snapshot"),
+    responses((status = 200, content_type = "application/octet-stream", description = "the snapshot"),
               (status = 404, body = ErrorBody)))]
 async fn get_snapshot(
     State(app): State<AppState>,
@@ -763,7 +763,7 @@ async fn get_snapshot(
 /// id in the path must be the snapshot's.
 #[utoipa::path(put, path = "/v1/sessions/{id}/snapshot", tag = "sessions",
     params(SessionId),
-    request_body(content = Vec<u8>, content_type = "application/vnd.tracker.snapshot", description = "a snapshot's bytes"),
+    request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "a snapshot's bytes"),
     responses((status = 201, body = SessionInfo),
               (status = 400, body = ErrorBody, description = "invalid_session_id, malformed_body"),
               (status = 409, body = ErrorBody, description = "session_exists"),
