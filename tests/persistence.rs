@@ -13,7 +13,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use common::served::{Log, Served};
+use common::served::{clients_bin, Log, Served};
 use common::Rng;
 use serde_json::{json, Value};
 
@@ -171,6 +171,40 @@ fn resumed(s: &Served, name: &str, after: u64) -> Vec<(u64, String)> {
     events
 }
 
+/// `last_sequence` of every session, as a Zenoh query on `…/sessions/*/info` answers it, asked
+/// by the Zenoh project's Python binding.
+fn zenoh_last_sequences(s: &Served, python: &Path) -> BTreeMap<String, Option<u64>> {
+    let script = r#"
+import json, sys, time, zenoh
+conf = zenoh.Config()
+conf.insert_json5("mode", '"peer"')
+conf.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
+conf.insert_json5("scouting/multicast/enabled", "false")
+session = zenoh.open(conf)
+deadline = time.time() + 20
+while not list(session.info.peers_zid()):
+    if time.time() > deadline:
+        sys.exit("the service never showed up as a peer")
+    time.sleep(0.05)
+out = {}
+for reply in session.get("tracker/@v1/default/sessions/*/info", timeout=10):
+    info = json.loads(reply.ok.payload.to_bytes())
+    out[info["id"]] = info["last_sequence"]
+print(json.dumps(out))
+session.close()
+"#;
+    let out = Command::new(python)
+        .args(["-c", script, &format!("tcp/127.0.0.1:{}", s.zenoh)])
+        .output()
+        .expect("the clients' python runs");
+    assert!(
+        out.status.success(),
+        "python zenoh client: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
 /// The run never interrupted: every session's updates by sequence, and its export.
 struct Reference {
     updates: BTreeMap<(String, u64), String>,
@@ -265,6 +299,13 @@ fn a_killed_service_restarted_on_its_state_dir_continues_byte_for_byte() {
     std::thread::sleep(Duration::from_millis(300));
     drop(s); // SIGKILL
     let s = start(dir.path(), Some(&state));
+    if let Some(bin) = clients_bin("zenoh info after a restore") {
+        let by_zenoh = zenoh_last_sequences(&s, &bin.join("python"));
+        assert_eq!(by_zenoh.len(), specs().len(), "{by_zenoh:?}");
+        for (name, last) in by_zenoh {
+            assert_eq!(last, info(&s, &name)["last_sequence"].as_u64(), "{name}");
+        }
+    }
     let restored = resume_and_compare(&s, &reference, &sent);
     assert!(
         restored >= 5 + 10 + 20 + 30,

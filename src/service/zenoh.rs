@@ -11,6 +11,9 @@
 //!   this key answers with the session's latest update.
 //! - `tracker/@v1/<platform>/sessions/<session>/out/uncertainty`: occupancy sessions'
 //!   `tracker.v1.UncertaintyMap` (protobuf, raw 8-bit pixels).
+//! - `tracker/@v1/<platform>/sessions/<session>/info`: a query answers with the session as
+//!   `GET /v1/sessions/{id}` shows it (JSON), `last_sequence` included: after a restart with
+//!   a state dir, the last frame the restored state holds, so a client resends from there.
 //! - `tracker/@v1/<platform>/replicas/<replica>`: liveliness token of this service.
 //!
 //! A sample that cannot be taken is dropped, logged and counted with its reason; nothing is
@@ -217,6 +220,7 @@ pub struct ZenohBridge {
     session: Session,
     intake: Option<Subscriber<()>>,
     queryable: Option<Queryable<()>>,
+    info: Option<Queryable<()>>,
     token: Option<zenoh::liveliness::LivelinessToken>,
 }
 
@@ -269,6 +273,33 @@ impl ZenohBridge {
             })
             .await
             .map_err(declare_error(&tracks_key))?;
+        let info_key = format!("{prefix}/sessions/*/info");
+        let asked = registry.clone();
+        let info = session
+            .declare_queryable(info_key.clone())
+            .callback(move |query| {
+                for s in asked.list() {
+                    let key = format!("{}/sessions/{}/info", prefix_of(&asked), s.id);
+                    let Ok(k) = KeyExpr::try_from(key) else {
+                        continue;
+                    };
+                    if !query.key_expr().intersects(&k) {
+                        continue;
+                    }
+                    let Ok(json) = serde_json::to_vec(&s.info()) else {
+                        continue;
+                    };
+                    if let Err(e) = query
+                        .reply(k, json)
+                        .encoding(Encoding::APPLICATION_JSON)
+                        .wait()
+                    {
+                        tracing::warn!("Zenoh reply failed: {e}");
+                    }
+                }
+            })
+            .await
+            .map_err(declare_error(&info_key))?;
         let token_key = format!("{prefix}/replicas/{}", settings.replica);
         let token = session
             .liveliness()
@@ -284,6 +315,7 @@ impl ZenohBridge {
             session,
             intake: Some(intake),
             queryable: Some(queryable),
+            info: Some(info),
             token: Some(token),
         })
     }
@@ -300,7 +332,10 @@ impl ZenohBridge {
     /// Undoes every declaration and closes the session.
     pub async fn close(mut self) {
         self.stop_intake().await;
-        if let Some(q) = self.queryable.take() {
+        for q in [self.queryable.take(), self.info.take()]
+            .into_iter()
+            .flatten()
+        {
             let _ = q.undeclare().await;
         }
         if let Some(t) = self.token.take() {
