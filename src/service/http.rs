@@ -744,7 +744,7 @@ async fn get_snapshot(
     Path(SessionId { id }): Path<SessionId>,
 ) -> Result<Response, ApiError> {
     let s = session(&app.registry, &id)?;
-    let bytes = tokio::task::spawn_blocking(move || super::snapshot::encode(&s.snapshot()))
+    let bytes = tokio::task::spawn_blocking(move || super::snapshot::encode(s.snapshot()))
         .await
         .map_err(internal)?
         .map_err(ServiceError::from)?;

@@ -1039,19 +1039,19 @@ struct RunQueue {
 /// one at 0).
 const WORKER_NICE: i32 = 10;
 
-/// Lowers the calling thread's scheduling priority to [`WORKER_NICE`] (Linux: nice values are
-/// per thread). Elsewhere, or if refused, the thread keeps its priority.
-fn yield_to_intake() {
+/// Lowers the calling thread's scheduling priority to `nice` (Linux: nice values are per
+/// thread). Elsewhere, or if refused, the thread keeps its priority.
+pub(super) fn lower_priority(nice: i32) {
     #[cfg(target_os = "linux")]
     {
         // SAFETY: gettid and setpriority take plain integers and touch no memory of ours.
         let done = unsafe {
             let tid = libc::gettid();
-            libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, WORKER_NICE)
+            libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, nice)
         };
         if done != 0 {
             tracing::debug!(
-                "worker thread keeps its priority: {}",
+                "thread keeps its priority: {}",
                 std::io::Error::last_os_error()
             );
         }
@@ -1078,7 +1078,7 @@ impl Workers {
             std::thread::Builder::new()
                 .name(format!("tracker-worker-{i}"))
                 .spawn(move || {
-                    yield_to_intake();
+                    lower_priority(WORKER_NICE);
                     w.run()
                 })
                 .expect("spawning a worker thread");

@@ -111,6 +111,10 @@ impl SnapshotStore for DirStore {
     }
 }
 
+/// The writer's nice value: the lowest priority, below the workers (10), so that encoding and
+/// writing snapshots takes only CPU time that frames do not need.
+const WRITER_NICE: i32 = 19;
+
 /// What the writer does next for one session: the newest request wins.
 enum Op {
     Save(Box<SessionSnapshot>),
@@ -160,7 +164,10 @@ impl Snapshots {
         let writer = snapshots.clone();
         std::thread::Builder::new()
             .name("tracker-snapshots".into())
-            .spawn(move || writer.run())
+            .spawn(move || {
+                super::registry::lower_priority(WRITER_NICE);
+                writer.run()
+            })
             .expect("spawning the snapshot writer");
         snapshots
     }
@@ -234,7 +241,7 @@ impl Snapshots {
         match op {
             Op::Save(snapshot) => {
                 let started = Instant::now();
-                let written = snapshot::encode(&snapshot)
+                let written = snapshot::encode(*snapshot)
                     .map_err(|e| e.to_string())
                     .and_then(|bytes| {
                         self.store
