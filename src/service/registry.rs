@@ -1317,3 +1317,40 @@ fn step_and_publish(
         let _ = reply.send(outcome);
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame(sequence: Option<u64>) -> CheckedFrame {
+        CheckedFrame {
+            sequence,
+            timestamp_ns: sequence.map(|s| s * 10),
+            content: FrameContent::Boxes(BTreeMap::new()),
+            skipped_boxes: 0,
+        }
+    }
+
+    #[test]
+    fn skipped_numbers_are_missing_unless_a_drop_here_explains_them() {
+        let mut q = Queue::default();
+        let missing = |q: &mut Queue, s: Option<u64>| q.place(frame(s), 1_000).unwrap().1;
+        assert_eq!(missing(&mut q, Some(5)), 0, "a first frame skips nothing");
+        assert_eq!(missing(&mut q, Some(6)), 0);
+        assert_eq!(missing(&mut q, Some(9)), 2);
+        // Two samples dropped before they were numbered explain two of three skipped numbers.
+        q.unnumbered_drops = 2;
+        assert_eq!(missing(&mut q, Some(13)), 1);
+        assert_eq!(q.unnumbered_drops, 0, "explanations do not carry over");
+        q.unnumbered_drops = 5;
+        assert_eq!(missing(&mut q, Some(14)), 0);
+        assert_eq!(missing(&mut q, Some(16)), 1);
+        assert_eq!(
+            missing(&mut q, None),
+            0,
+            "an unnumbered frame takes the next number"
+        );
+        assert_eq!(q.last_sequence, Some(17));
+        assert!(q.place(frame(Some(17)), 1_000).is_err());
+    }
+}
