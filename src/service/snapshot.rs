@@ -77,6 +77,9 @@ struct Body {
 
 const ROW_BYTES: usize = 48;
 
+/// The export history: (sequence, that frame's tracks), oldest first.
+pub type History = Vec<(u64, Arc<[MotRow]>)>;
+
 fn pack_rows(rows: &[(u64, Arc<[MotRow]>)]) -> Vec<u8> {
     let n: usize = rows.iter().map(|(_, r)| r.len()).sum();
     let mut out = Vec::with_capacity(rows.len() * 12 + n * ROW_BYTES);
@@ -93,7 +96,7 @@ fn pack_rows(rows: &[(u64, Arc<[MotRow]>)]) -> Vec<u8> {
     out
 }
 
-fn unpack_rows(bytes: &[u8]) -> Result<Vec<(u64, Arc<[MotRow]>)>, SnapshotError> {
+fn unpack_rows(bytes: &[u8]) -> Result<History, SnapshotError> {
     let short = || SnapshotError::Body("export history: cut short".into());
     let u64_at = |i: usize| u64::from_le_bytes(bytes[i..i + 8].try_into().expect("8 bytes"));
     let f64_at = |i: usize| f64::from_bits(u64_at(i));
@@ -145,8 +148,8 @@ pub struct SessionSnapshot {
     pub last_timestamp_ns: Option<u64>,
     /// The SSE resumption buffer, oldest first.
     pub recent: Vec<Arc<TrackUpdate>>,
-    /// The export history: (sequence, tracks), oldest first.
-    pub rows: Vec<(u64, Arc<[MotRow]>)>,
+    /// The export history.
+    pub rows: History,
     pub counters: SessionCounters,
     pub score_misfit: Option<String>,
 }
