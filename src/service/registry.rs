@@ -1039,19 +1039,19 @@ struct RunQueue {
 /// one at 0).
 const WORKER_NICE: i32 = 10;
 
-/// Lowers the calling thread's scheduling priority to [`WORKER_NICE`] (Linux: nice values are
-/// per thread). Elsewhere, or if refused, the thread keeps its priority.
-fn yield_to_intake() {
+/// Lowers the calling thread's scheduling priority to `nice` (Linux: nice values are per
+/// thread). Elsewhere, or if refused, the thread keeps its priority.
+pub(super) fn lower_priority(nice: i32) {
     #[cfg(target_os = "linux")]
     {
         // SAFETY: gettid and setpriority take plain integers and touch no memory of ours.
         let done = unsafe {
             let tid = libc::gettid();
-            libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, WORKER_NICE)
+            libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, nice)
         };
         if done != 0 {
             tracing::debug!(
-                "worker thread keeps its priority: {}",
+                "thread keeps its priority: {}",
                 std::io::Error::last_os_error()
             );
         }
@@ -1078,7 +1078,7 @@ impl Workers {
             std::thread::Builder::new()
                 .name(format!("tracker-worker-{i}"))
                 .spawn(move || {
-                    yield_to_intake();
+                    lower_priority(WORKER_NICE);
                     w.run()
                 })
                 .expect("spawning a worker thread");
@@ -1315,5 +1315,42 @@ fn step_and_publish(
     }
     if let Some(reply) = reply {
         let _ = reply.send(outcome);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame(sequence: Option<u64>) -> CheckedFrame {
+        CheckedFrame {
+            sequence,
+            timestamp_ns: sequence.map(|s| s * 10),
+            content: FrameContent::Boxes(BTreeMap::new()),
+            skipped_boxes: 0,
+        }
+    }
+
+    #[test]
+    fn skipped_numbers_are_missing_unless_a_drop_here_explains_them() {
+        let mut q = Queue::default();
+        let missing = |q: &mut Queue, s: Option<u64>| q.place(frame(s), 1_000).unwrap().1;
+        assert_eq!(missing(&mut q, Some(5)), 0, "a first frame skips nothing");
+        assert_eq!(missing(&mut q, Some(6)), 0);
+        assert_eq!(missing(&mut q, Some(9)), 2);
+        // Two samples dropped before they were numbered explain two of three skipped numbers.
+        q.unnumbered_drops = 2;
+        assert_eq!(missing(&mut q, Some(13)), 1);
+        assert_eq!(q.unnumbered_drops, 0, "explanations do not carry over");
+        q.unnumbered_drops = 5;
+        assert_eq!(missing(&mut q, Some(14)), 0);
+        assert_eq!(missing(&mut q, Some(16)), 1);
+        assert_eq!(
+            missing(&mut q, None),
+            0,
+            "an unnumbered frame takes the next number"
+        );
+        assert_eq!(q.last_sequence, Some(17));
+        assert!(q.place(frame(Some(17)), 1_000).is_err());
     }
 }
