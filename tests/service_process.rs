@@ -127,3 +127,62 @@ async fn a_service_process_serves_zenoh_and_stops_on_sigterm() {
     assert!(!out.status.success());
     t(z.close()).await.unwrap();
 }
+
+/// `tracker router` as the Zenoh router, `tracker serve` as its client, and `tracker load`
+/// through it: the topology of deploy/compose.yaml, on loopback.
+#[test]
+fn a_service_in_client_mode_works_through_tracker_router() {
+    let (http, zport) = (free_port(), free_port());
+    let endpoint = format!("tcp/127.0.0.1:{zport}");
+    let mut router = std::process::Command::new(env!("CARGO_BIN_EXE_tracker"))
+        .args(["router", "--listen", &endpoint])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut serve = std::process::Command::new(env!("CARGO_BIN_EXE_tracker"))
+        .args(["serve", "--http", &format!("127.0.0.1:{http}")])
+        .args(["--zenoh-mode", "client", "--zenoh-connect", &endpoint])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let ready = format!("http://127.0.0.1:{http}/readyz");
+    let started = Instant::now();
+    while !common::run(&["healthcheck", "--url", &ready, "--timeout-s", "1"])
+        .status
+        .success()
+    {
+        assert!(started.elapsed() < T, "the service never got ready");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let out = common::run(&[
+        "load",
+        "--sessions",
+        "2",
+        "--rate",
+        "10",
+        "--duration-s",
+        "2",
+        "--zenoh",
+        &endpoint,
+        "--http",
+        &format!("127.0.0.1:{http}"),
+        "--json",
+    ]);
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("load report ({e}): {}", common::stderr(&out)));
+    assert_eq!(report["frames_sent"], 40, "{report}");
+    assert_eq!(report["updates_received"], 40, "{report}");
+    assert_eq!(report["processed"], 40, "{report}");
+    for child in [&mut serve, &mut router] {
+        let pid = child.id().to_string();
+        assert!(std::process::Command::new("kill")
+            .args(["-TERM", &pid])
+            .status()
+            .unwrap()
+            .success());
+        let status = child.wait().unwrap();
+        assert!(status.success(), "exit status {status}");
+    }
+}

@@ -55,13 +55,7 @@ pub fn run(args: &RouterArgs) -> Result<()> {
     let listen = config
         .get_json("listen/endpoints")
         .unwrap_or_else(|_| "[]".into());
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .try_init();
+    let _log_guard = super::serve::init_logging(super::serve::LogFormat::Text);
     tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
@@ -71,7 +65,7 @@ pub fn run(args: &RouterArgs) -> Result<()> {
                 .await
                 .map_err(|e| anyhow::anyhow!("cannot open the Zenoh router: {e}"))?;
             tracing::info!(zid = %session.zid(), "Zenoh router listening on {listen}");
-            wait_for_signal().await?;
+            crate::service::wait_for_signal().await;
             tracing::info!("shutting down");
             session
                 .close()
@@ -80,23 +74,6 @@ pub fn run(args: &RouterArgs) -> Result<()> {
             tracing::info!("stopped");
             Ok(())
         })
-}
-
-/// SIGINT or SIGTERM.
-async fn wait_for_signal() -> Result<()> {
-    let ctrl_c = tokio::signal::ctrl_c();
-    #[cfg(unix)]
-    {
-        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-            .context("installing a SIGTERM handler")?;
-        tokio::select! {
-            r = ctrl_c => r.context("waiting for SIGINT")?,
-            _ = term.recv() => {}
-        }
-    }
-    #[cfg(not(unix))]
-    ctrl_c.await.context("waiting for SIGINT")?;
-    Ok(())
 }
 
 #[cfg(test)]

@@ -49,7 +49,7 @@ pub enum LogFormat {
 /// thread of their own that writes stderr, so no worker ever waits on stderr (a stalled
 /// reader costs log lines, counted by the writer, never the service). The guard flushes the
 /// queue when dropped, at the end of `serve`.
-fn init_logging(format: LogFormat) -> tracing_appender::non_blocking::WorkerGuard {
+pub(crate) fn init_logging(format: LogFormat) -> tracing_appender::non_blocking::WorkerGuard {
     let (writer, guard) = tracing_appender::non_blocking::NonBlockingBuilder::default()
         .lossy(true)
         .thread_name("tracker-log")

@@ -195,7 +195,8 @@ pub async fn serve(settings: ServiceSettings) -> Result<(), StartError> {
     Ok(())
 }
 
-async fn wait_for_signal() {
+/// Returns on SIGINT or SIGTERM.
+pub async fn wait_for_signal() {
     let ctrl_c = tokio::signal::ctrl_c();
     #[cfg(unix)]
     {
