@@ -296,7 +296,19 @@ fn a_killed_service_restarted_on_its_state_dir_continues_byte_for_byte() {
         }
         sent.insert(name.to_string(), stop);
     }
-    std::thread::sleep(Duration::from_millis(300));
+    // Once written, each session's snapshot_sequence is its last snapshot point.
+    let started = Instant::now();
+    for ((name, _), &stop) in specs().iter().zip(&stops) {
+        let point = stop / EVERY * EVERY;
+        while info(&s, name)["snapshot_sequence"].as_u64().unwrap_or(0) != point {
+            assert!(
+                started.elapsed() < Duration::from_secs(20),
+                "{name}: {}",
+                info(&s, name)
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
     drop(s); // SIGKILL
     let s = start(dir.path(), Some(&state));
     if let Some(bin) = clients_bin("zenoh info after a restore") {
@@ -306,10 +318,15 @@ fn a_killed_service_restarted_on_its_state_dir_continues_byte_for_byte() {
             assert_eq!(last, info(&s, &name)["last_sequence"].as_u64(), "{name}");
         }
     }
+    for (name, _) in specs() {
+        let i = info(&s, name);
+        assert_eq!(i["snapshot_sequence"], i["last_sequence"], "{name}");
+    }
     let restored = resume_and_compare(&s, &reference, &sent);
-    assert!(
-        restored >= 5 + 10 + 20 + 30,
-        "restored only {restored} frames"
+    assert_eq!(
+        restored,
+        5 + 10 + 20 + 30,
+        "every written snapshot was restored"
     );
     drop(s);
 

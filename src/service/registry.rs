@@ -27,7 +27,7 @@ use super::metrics::{Gauges, Metrics, Transport};
 use super::session::{settings_from_json, SettingsError};
 pub use super::snapshot::MotRow;
 use super::snapshot::{SessionCounters, SessionSnapshot, SnapshotError};
-use super::store::Snapshots;
+use super::store::{Snapshots, Written};
 use crate::inference::boxes::{self, BoxDetector, BoxHead};
 use crate::inference::occupancy::OccupancyNet;
 use crate::pipeline::camera::Camera;
@@ -233,6 +233,8 @@ pub struct Session {
     processed: AtomicU64,
     dropped: AtomicU64,
     missing: AtomicU64,
+    /// The last frame the newest snapshot written to the state store includes.
+    written: Arc<Written>,
     last_activity: Mutex<Instant>,
     closed: AtomicBool,
     sink: Box<dyn SessionSink>,
@@ -389,6 +391,7 @@ impl Session {
             frames_missing: self.missing.load(Ordering::Relaxed),
             queued: q.pending.len() as u64,
             last_sequence: q.last_sequence,
+            snapshot_sequence: self.written.get(),
             tracks: self.latest().map_or(0, |p| p.update.tracks.len() as u64),
             idle_s: lock(&self.last_activity).elapsed().as_secs_f64(),
             score_misfit: lock(&self.score_misfit).clone(),
@@ -483,7 +486,7 @@ impl Registry {
             return;
         };
         for s in self.list() {
-            snapshots.save(s.snapshot(), || s.is_closed());
+            snapshots.save(s.snapshot(), &s.written, || s.is_closed());
         }
         snapshots.flush_and_stop();
     }
@@ -514,6 +517,8 @@ impl Registry {
             match result {
                 Ok(session) => {
                     restored.sessions += 1;
+                    // The file it came from holds that much already.
+                    session.written.set(lock(&session.tracked).last_sequence);
                     tracing::info!(
                         session = %session.id,
                         last_sequence = ?session.info().last_sequence,
@@ -608,7 +613,7 @@ impl Registry {
     /// Queues a snapshot of the session as it is now.
     fn save(&self, session: &Arc<Session>) {
         if let Some(snapshots) = &self.snapshots {
-            snapshots.save(session.snapshot(), || session.is_closed());
+            snapshots.save(session.snapshot(), &session.written, || session.is_closed());
         }
     }
 
@@ -683,6 +688,7 @@ impl Registry {
             processed: AtomicU64::new(0),
             dropped: AtomicU64::new(0),
             missing: AtomicU64::new(0),
+            written: Arc::new(Written::default()),
             last_activity: Mutex::new(Instant::now()),
             closed: AtomicBool::new(false),
             score_misfit: Mutex::new(None),
@@ -1301,7 +1307,9 @@ fn step_and_publish(
         tracked.since_snapshot += 1;
         if tracked.since_snapshot >= snapshots.every_frames {
             tracked.since_snapshot = 0;
-            snapshots.save(session.snapshot_of(&tracked), || session.is_closed());
+            snapshots.save(session.snapshot_of(&tracked), &session.written, || {
+                session.is_closed()
+            });
         }
     }
     drop(tracked);

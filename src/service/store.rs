@@ -6,6 +6,7 @@ use std::collections::HashMap;
 use std::fs::{self, File};
 use std::io::{self, Write};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
@@ -115,9 +116,27 @@ impl SnapshotStore for DirStore {
 /// writing snapshots takes only CPU time that frames do not need.
 const WRITER_NICE: i32 = 19;
 
+/// The last frame a session's newest written snapshot includes (what a restart would restore).
+#[derive(Debug, Default)]
+pub struct Written(AtomicU64);
+
+impl Written {
+    pub fn get(&self) -> Option<u64> {
+        self.0.load(Ordering::Acquire).checked_sub(1)
+    }
+
+    pub fn set(&self, sequence: Option<u64>) {
+        self.0.store(
+            sequence.map_or(0, |s| s.saturating_add(1)),
+            Ordering::Release,
+        );
+    }
+}
+
 /// What the writer does next for one session: the newest request wins.
 enum Op {
-    Save(Box<SessionSnapshot>),
+    /// Write the snapshot, then record its `last_sequence` in the session's [`Written`].
+    Save(Box<SessionSnapshot>, Arc<Written>),
     Remove,
 }
 
@@ -178,13 +197,20 @@ impl Snapshots {
 
     /// Queues a save of `snapshot`, unless `closed` says the session is gone (checked under
     /// the writer's lock, so a save never lands after the session's removal).
-    pub fn save(&self, snapshot: SessionSnapshot, closed: impl Fn() -> bool) {
+    pub fn save(
+        &self,
+        snapshot: SessionSnapshot,
+        written: &Arc<Written>,
+        closed: impl Fn() -> bool,
+    ) {
         let mut p = lock(&self.pending);
         if p.stopped || closed() {
             return;
         }
-        p.ops
-            .insert(snapshot.id.clone(), Op::Save(Box::new(snapshot)));
+        p.ops.insert(
+            snapshot.id.clone(),
+            Op::Save(Box::new(snapshot), written.clone()),
+        );
         self.wake.notify_one();
     }
 
@@ -239,8 +265,9 @@ impl Snapshots {
 
     fn apply(&self, session: &str, op: Op) {
         match op {
-            Op::Save(snapshot) => {
+            Op::Save(snapshot, done) => {
                 let started = Instant::now();
+                let sequence = snapshot.last_sequence;
                 let written = snapshot::encode(*snapshot)
                     .map_err(|e| e.to_string())
                     .and_then(|bytes| {
@@ -250,7 +277,10 @@ impl Snapshots {
                             .map_err(|e| e.to_string())
                     });
                 match written {
-                    Ok(bytes) => self.metrics.snapshot_written(bytes, started.elapsed()),
+                    Ok(bytes) => {
+                        done.set(sequence);
+                        self.metrics.snapshot_written(bytes, started.elapsed());
+                    }
                     Err(e) => {
                         tracing::warn!(session, "snapshot not written: {e}");
                         self.metrics.snapshot_failed();

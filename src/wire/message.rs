@@ -241,6 +241,10 @@ pub struct SessionInfo {
     /// Sequence number of the last accepted frame. After a restart with `--state-dir`: the
     /// last frame the restored state includes, so a client resends the frames after it.
     pub last_sequence: Option<u64>,
+    /// With a state dir: the last frame the newest snapshot written to disk includes, what a
+    /// restart would restore (null before one is written, or while it holds no frame). A
+    /// client that must survive a restart keeps the frames after it for resending.
+    pub snapshot_sequence: Option<u64>,
     /// Tracks in the latest update.
     pub tracks: u64,
     /// Seconds since the last frame.
