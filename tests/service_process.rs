@@ -140,20 +140,33 @@ fn a_service_in_client_mode_works_through_tracker_router() {
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
+    // A Zenoh client gives up at once on a router that does not answer yet (the deploy configs
+    // retry for 30 s): start the service once the router listens.
+    let started = Instant::now();
+    while std::net::TcpStream::connect(("127.0.0.1", zport)).is_err() {
+        assert!(started.elapsed() < T, "the router never listened");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let log = tempfile::NamedTempFile::new().unwrap();
     let mut serve = std::process::Command::new(env!("CARGO_BIN_EXE_tracker"))
         .args(["serve", "--http", &format!("127.0.0.1:{http}")])
         .args(["--zenoh-mode", "client", "--zenoh-connect", &endpoint])
         .stdout(Stdio::null())
-        .stderr(Stdio::null())
+        .stderr(log.reopen().unwrap())
         .spawn()
         .unwrap();
     let ready = format!("http://127.0.0.1:{http}/readyz");
-    let started = Instant::now();
     while !common::run(&["healthcheck", "--url", &ready, "--timeout-s", "1"])
         .status
         .success()
     {
-        assert!(started.elapsed() < T, "the service never got ready");
+        if started.elapsed() > T {
+            let _ = (serve.kill(), router.kill());
+            panic!(
+                "the service never got ready: {}",
+                std::fs::read_to_string(log.path()).unwrap_or_default()
+            );
+        }
         std::thread::sleep(Duration::from_millis(100));
     }
     let out = common::run(&[

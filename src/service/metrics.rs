@@ -89,6 +89,7 @@ pub struct Metrics {
     snapshot_bytes: Counter,
     snapshot_writes: Histogram,
     snapshots_failed: Counter,
+    snapshots_superseded: Counter,
     snapshots_rejected: Family<ReasonLabel, Counter>,
     snapshots_restored: Counter,
     queued_frames: Gauge,
@@ -210,6 +211,12 @@ impl Default for Metrics {
             "Snapshot writes or removals that failed (logged)",
             snapshots_failed.clone(),
         );
+        let snapshots_superseded = Counter::default();
+        registry.register(
+            "tracker_snapshots_superseded",
+            "Snapshots replaced by a newer one of the same session before the writer got to them (the disk is not keeping up)",
+            snapshots_superseded.clone(),
+        );
         let snapshots_rejected = Family::<ReasonLabel, Counter>::default();
         registry.register(
             "tracker_snapshots_rejected",
@@ -247,6 +254,7 @@ impl Default for Metrics {
             snapshot_bytes,
             snapshot_writes,
             snapshots_failed,
+            snapshots_superseded,
             snapshots_rejected,
             snapshots_restored,
             queued_frames,
@@ -316,6 +324,10 @@ impl Metrics {
 
     pub fn snapshot_failed(&self) {
         self.snapshots_failed.inc();
+    }
+
+    pub fn snapshot_superseded(&self) {
+        self.snapshots_superseded.inc();
     }
 
     /// A stored snapshot that could not be restored; `reason` is an error code.

@@ -207,10 +207,14 @@ impl Snapshots {
         if p.stopped || closed() {
             return;
         }
-        p.ops.insert(
+        let replaced = p.ops.insert(
             snapshot.id.clone(),
             Op::Save(Box::new(snapshot), written.clone()),
         );
+        if matches!(replaced, Some(Op::Save(..))) {
+            // The writer has not kept up: the older snapshot is never written.
+            self.metrics.snapshot_superseded();
+        }
         self.wake.notify_one();
     }
 
