@@ -175,3 +175,105 @@ fn bad_flags_and_existing_output_are_clear_errors() {
     assert!(!o.status.success());
     assert!(stderr(&o).contains("already exists"), "{}", stderr(&o));
 }
+
+/// `tracker synth crossing`, the second generator: the same layout with 16-bit maps, the same
+/// bytes for a seed, phenomena that can be left out, and sequences that `tracker replay
+/// --format occupancy` tracks and `tracker eval` scores.
+#[test]
+fn the_crossing_generator_writes_sequences_that_replay_and_eval_read() {
+    let dir = tempfile::tempdir().unwrap();
+    let crossing = |out: &Path, extra: &[&str]| {
+        let out = out.display().to_string();
+        let mut args = vec![
+            "synth",
+            "crossing",
+            "--output",
+            &out,
+            "--sequences",
+            "2",
+            "--frames",
+            "30",
+            "--width",
+            "320",
+            "--height",
+            "120",
+            "--objects",
+            "6",
+            "--seed",
+            "5",
+        ];
+        args.extend_from_slice(extra);
+        let o = run(&args);
+        assert!(o.status.success(), "{}", stderr(&o));
+        stdout(&o)
+    };
+    let (a, b, plain) = (
+        dir.path().join("a"),
+        dir.path().join("b"),
+        dir.path().join("plain"),
+    );
+    let text = crossing(&a, &[]);
+    assert!(
+        text.contains("cross-0000") && text.contains("30 frames"),
+        "{text}"
+    );
+    crossing(&b, &[]);
+    crossing(
+        &plain,
+        &["--without", "noise,clutter", "--without", "dropouts"],
+    );
+    let frame = |root: &Path, i: usize| fs::read(root.join(format!("cross-0000/{i:06}.png")));
+    assert_eq!(
+        frame(&a, 7).unwrap(),
+        frame(&b, 7).unwrap(),
+        "same seed, same bytes"
+    );
+    assert_ne!(frame(&a, 7).unwrap(), frame(&plain, 7).unwrap());
+    let map = occupancy::decode_png(&frame(&a, 7).unwrap()).unwrap();
+    assert_eq!((map.width(), map.height()), (320, 120));
+    let ini = fs::read_to_string(a.join("cross-0001/seqinfo.ini")).unwrap();
+    assert!(
+        ini.contains("seqLength=30") && ini.contains("imWidth=320"),
+        "{ini}"
+    );
+
+    let results = dir.path().join("results");
+    let out = run(&[
+        "replay",
+        "--input",
+        &a.display().to_string(),
+        "--format",
+        "occupancy",
+        "--tracker",
+        "occupancy",
+        "--output",
+        &results.display().to_string(),
+    ]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let v = eval_json(&[
+        "--format",
+        "mot",
+        "--gt",
+        &a.display().to_string(),
+        "--results",
+        &results.display().to_string(),
+    ]);
+    let combined = &v["combined"];
+    assert_eq!(combined["frames"], 60, "{combined}");
+    assert!(combined["tp"].as_u64().unwrap() > 0, "{combined}");
+
+    let bad = run(&[
+        "synth",
+        "crossing",
+        "--output",
+        &dir.path().join("c").display().to_string(),
+        "--without",
+        "rain",
+    ]);
+    assert!(!bad.status.success());
+    assert!(
+        stderr(&bad).contains("crossings, weak, dropouts"),
+        "{}",
+        stderr(&bad)
+    );
+}

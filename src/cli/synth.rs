@@ -9,6 +9,8 @@
 //! ```
 //!
 //! which `tracker replay --format occupancy` reads and `tracker eval --format mot` scores.
+//! `tracker synth crossing` writes `DIR/cross-<iiii>/` the same way, with 16-bit maps from the
+//! second, independent generator ([`crate::synth::crossing`]).
 
 use std::fs;
 use std::io::{BufWriter, Write};
@@ -20,12 +22,99 @@ use thiserror::Error;
 
 use crate::formats::mot;
 use crate::formats::occupancy::{self, OccupancyFileError, MAX_PIXELS};
+use crate::synth::crossing::{CrossingConfig, CrossingScene, Phenomena};
 use crate::synth::occupancy::{SequenceGenerator, SynthConfig};
 
 #[derive(Debug, Subcommand)]
 pub enum SynthCommand {
     /// Occupancy-map sequences (8-bit PNG of P(occupied)) with MOT ground truth.
     Occupancy(OccupancyArgs),
+    /// Occupancy-map sequences from a second, independent generator (16-bit PNG): crossing
+    /// objects whose blobs merge and split, weak objects, one-frame uncertainty dropouts,
+    /// clutter and pixel noise, each of which can be left out.
+    Crossing(CrossingArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct CrossingArgs {
+    /// Where to write the `cross-<NNNN>/` sequence folders (created if missing).
+    #[arg(long)]
+    pub output: PathBuf,
+    #[arg(long, default_value_t = 3)]
+    pub sequences: usize,
+    /// Maps per sequence.
+    #[arg(long, default_value_t = 120)]
+    pub frames: usize,
+    #[arg(long, default_value_t = 1242)]
+    pub width: usize,
+    #[arg(long, default_value_t = 375)]
+    pub height: usize,
+    /// Objects per sequence, each crossing the map once (pairs of them on paths that meet).
+    #[arg(long, default_value_t = 9)]
+    pub objects: usize,
+    /// Seed: the same flags and seed write the same files, byte for byte.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Phenomena to leave out (repeatable or comma-separated): crossings, weak, dropouts,
+    /// clutter, noise; `all` leaves only the objects.
+    #[arg(long, value_delimiter = ',')]
+    pub without: Vec<String>,
+}
+
+impl CrossingArgs {
+    pub fn validate(&self) -> Result<(PathBuf, usize, CrossingConfig)> {
+        check_scene_size(self.width, self.height, self.frames, self.sequences)?;
+        if !(1..=MAX_OBJECTS).contains(&self.objects) {
+            bail!("--objects {} is outside 1..={MAX_OBJECTS}", self.objects);
+        }
+        let mut phenomena = Phenomena::ALL;
+        for name in &self.without {
+            match name.trim() {
+                "crossings" => phenomena.crossings = false,
+                "weak" => phenomena.weak = false,
+                "dropouts" => phenomena.dropouts = false,
+                "clutter" => phenomena.clutter = false,
+                "noise" => phenomena.noise = false,
+                "all" => phenomena = Phenomena::NONE,
+                other => bail!(
+                    "--without {other}: the phenomena are crossings, weak, dropouts, clutter, noise (or all)"
+                ),
+            }
+        }
+        Ok((
+            self.output.clone(),
+            self.sequences,
+            CrossingConfig {
+                width: self.width,
+                height: self.height,
+                frames: self.frames,
+                objects: self.objects,
+                phenomena,
+            },
+        ))
+    }
+}
+
+/// The size checks both generators share.
+fn check_scene_size(width: usize, height: usize, frames: usize, sequences: usize) -> Result<()> {
+    for (flag, value) in [("--width", width), ("--height", height)] {
+        if value < MIN_SIDE {
+            bail!("{flag} {value} is below the minimum of {MIN_SIDE} pixels");
+        }
+    }
+    if (width as u64).saturating_mul(height as u64) > MAX_PIXELS {
+        bail!(
+            "--width {width} × --height {height} is over {} megapixels, the largest map `read_png` accepts",
+            MAX_PIXELS / 1_000_000
+        );
+    }
+    if !(1..=MAX_FRAMES).contains(&frames) {
+        bail!("--frames {frames} is outside 1..={MAX_FRAMES}");
+    }
+    if !(1..=MAX_SEQUENCES).contains(&sequences) {
+        bail!("--sequences {sequences} is outside 1..={MAX_SEQUENCES}");
+    }
+    Ok(())
 }
 
 #[derive(Debug, Args)]
@@ -76,28 +165,7 @@ pub struct OccupancySynthConfig {
 
 impl OccupancyArgs {
     pub fn validate(&self) -> Result<OccupancySynthConfig> {
-        for (flag, value) in [("--width", self.width), ("--height", self.height)] {
-            if value < MIN_SIDE {
-                bail!("{flag} {value} is below the minimum of {MIN_SIDE} pixels");
-            }
-        }
-        if (self.width as u64).saturating_mul(self.height as u64) > MAX_PIXELS {
-            bail!(
-                "--width {} × --height {} is over {} megapixels, the largest map `read_png` accepts",
-                self.width,
-                self.height,
-                MAX_PIXELS / 1_000_000
-            );
-        }
-        if !(1..=MAX_FRAMES).contains(&self.frames) {
-            bail!("--frames {} is outside 1..={MAX_FRAMES}", self.frames);
-        }
-        if !(1..=MAX_SEQUENCES).contains(&self.sequences) {
-            bail!(
-                "--sequences {} is outside 1..={MAX_SEQUENCES}",
-                self.sequences
-            );
-        }
+        check_scene_size(self.width, self.height, self.frames, self.sequences)?;
         if !(0.0..=1.0).contains(&self.noise) {
             bail!("--noise {} is outside [0, 1]", self.noise);
         }
@@ -155,41 +223,96 @@ pub fn sequence_name(index: usize) -> String {
     format!("occ-{index:04}")
 }
 
-/// Generates and writes sequence `index`, frame by frame (a sequence never sits in memory).
-pub fn write_occupancy_sequence(
-    config: &OccupancySynthConfig,
-    index: usize,
+/// Writes one sequence folder `dir`: each map through `write_map` (as `<index>.png`), then the
+/// ground truth and `seqinfo.ini`. Frames are written as they come (a sequence never sits in
+/// memory).
+fn write_sequence<M>(
+    dir: &Path,
+    size: (usize, usize),
+    frames: impl Iterator<Item = (M, Vec<mot::MotGroundTruth>)>,
+    mut write_map: impl FnMut(&Path, &M) -> Result<(), OccupancyFileError>,
 ) -> Result<SequenceSummary, SynthError> {
-    let name = sequence_name(index);
-    let dir = config.output.join(&name);
     if dir.exists() {
-        return Err(SynthError::Exists(dir));
+        return Err(SynthError::Exists(dir.to_path_buf()));
     }
+    let name = dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let gt_dir = dir.join("gt");
     fs::create_dir_all(&gt_dir).map_err(io_error(&gt_dir))?;
     let mut ground_truth = Vec::new();
-    for (i, frame) in SequenceGenerator::new(&config.scene, index).enumerate() {
-        occupancy::write_probability_png(&dir.join(format!("{i:06}.png")), &frame.map)?;
-        ground_truth.extend(frame.ground_truth);
+    let mut count = 0;
+    for (i, (map, truth)) in frames.enumerate() {
+        write_map(&dir.join(format!("{i:06}.png")), &map)?;
+        ground_truth.extend(truth);
+        count += 1;
     }
     let gt_path = gt_dir.join("gt.txt");
     let file = fs::File::create(&gt_path).map_err(io_error(&gt_path))?;
     let mut out = BufWriter::new(file);
     mot::write_ground_truth(&mut out, &ground_truth).map_err(io_error(&gt_path))?;
     out.flush().map_err(io_error(&gt_path))?;
-    let scene = &config.scene;
     let ini = format!(
-        "[Sequence]\nname={name}\nimDir=.\nframeRate=10\nseqLength={}\nimWidth={}\nimHeight={}\nimExt=.png\n",
-        scene.frames, scene.width, scene.height
+        "[Sequence]\nname={name}\nimDir=.\nframeRate=10\nseqLength={count}\nimWidth={}\nimHeight={}\nimExt=.png\n",
+        size.0, size.1
     );
     let ini_path = dir.join("seqinfo.ini");
     fs::write(&ini_path, ini).map_err(io_error(&ini_path))?;
     Ok(SequenceSummary {
         name,
-        dir,
-        frames: scene.frames,
+        dir: dir.to_path_buf(),
+        frames: count,
         boxes: ground_truth.len(),
     })
+}
+
+/// Generates and writes sequence `index` of `tracker synth occupancy`.
+pub fn write_occupancy_sequence(
+    config: &OccupancySynthConfig,
+    index: usize,
+) -> Result<SequenceSummary, SynthError> {
+    let scene = &config.scene;
+    write_sequence(
+        &config.output.join(sequence_name(index)),
+        (scene.width, scene.height),
+        SequenceGenerator::new(scene, index).map(|f| (f.map, f.ground_truth)),
+        occupancy::write_probability_png,
+    )
+}
+
+/// The folder name of `tracker synth crossing`'s sequence `index`.
+pub fn crossing_name(index: usize) -> String {
+    format!("cross-{index:04}")
+}
+
+/// Writes every sequence, refusing before writing anything if one exists already; prints a
+/// line per sequence.
+fn write_all(
+    output: &Path,
+    names: impl Fn(usize) -> String,
+    sequences: usize,
+    mut write: impl FnMut(usize) -> Result<SequenceSummary, SynthError>,
+    stdout: &mut impl Write,
+) -> Result<()> {
+    fs::create_dir_all(output).map_err(io_error(output))?;
+    for index in 0..sequences {
+        let dir = output.join(names(index));
+        if dir.exists() {
+            return Err(SynthError::Exists(dir).into());
+        }
+    }
+    for index in 0..sequences {
+        let s = write(index)?;
+        writeln!(
+            stdout,
+            "{}: {} frames, {} ground-truth boxes",
+            s.dir.display(),
+            s.frames,
+            s.boxes
+        )?;
+    }
+    Ok(())
 }
 
 /// Runs a `tracker synth` command, printing one line per sequence written.
@@ -197,25 +320,34 @@ pub fn run(cmd: &SynthCommand, stdout: &mut impl Write) -> Result<()> {
     match cmd {
         SynthCommand::Occupancy(args) => {
             let config = args.validate()?;
-            fs::create_dir_all(&config.output).map_err(io_error(&config.output))?;
-            // Refuse before writing anything, rather than after some sequences.
-            for index in 0..config.sequences {
-                let dir = config.output.join(sequence_name(index));
-                if dir.exists() {
-                    return Err(SynthError::Exists(dir).into());
-                }
-            }
-            for index in 0..config.sequences {
-                let s = write_occupancy_sequence(&config, index)?;
-                writeln!(
-                    stdout,
-                    "{}: {} frames, {} ground-truth boxes",
-                    s.dir.display(),
-                    s.frames,
-                    s.boxes
-                )?;
-            }
-            Ok(())
+            write_all(
+                &config.output,
+                sequence_name,
+                config.sequences,
+                |index| write_occupancy_sequence(&config, index),
+                stdout,
+            )
+        }
+        SynthCommand::Crossing(args) => {
+            let (output, sequences, config) = args.validate()?;
+            let (w, h) = (config.width, config.height);
+            write_all(
+                &output,
+                crossing_name,
+                sequences,
+                |index| {
+                    // Each sequence its own stream of the seed, as `synth occupancy` does.
+                    let seed = crate::core::rng::sequence_seed(args.seed, &crossing_name(index));
+                    write_sequence(
+                        &output.join(crossing_name(index)),
+                        (w, h),
+                        CrossingScene::new(config.clone(), seed)
+                            .map(|f| (f.probability, f.ground_truth)),
+                        |path, values| occupancy::write_probability_png16(path, w, h, values),
+                    )
+                },
+                stdout,
+            )
         }
     }
 }

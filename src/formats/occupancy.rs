@@ -304,6 +304,41 @@ pub fn write_probability_png(path: &Path, map: &OccupancyMap) -> Result<(), Occu
     write_bytes(path, &encode_probability_png(map))
 }
 
+/// A 16-bit grayscale PNG of `value / 65535` = P(occupied), `width × height` values row-major,
+/// which [`decode_png`] reads back to within 1/131070.
+///
+/// # Panics
+///
+/// If `values.len() != width · height` or a side is 0 or above `u32::MAX` (a caller bug).
+pub fn encode_probability_png16(width: usize, height: usize, values: &[u16]) -> Vec<u8> {
+    assert_eq!(
+        Some(values.len()),
+        width.checked_mul(height),
+        "PNG of {width} × {height} needs width · height pixels"
+    );
+    let (w, h) = (
+        u32::try_from(width).expect("PNG width fits in u32"),
+        u32::try_from(height).expect("PNG height fits in u32"),
+    );
+    // PNG stores 16-bit samples big-endian; the encoder takes them in native order.
+    let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_ne_bytes()).collect();
+    let mut out = Vec::new();
+    PngEncoder::new(&mut out)
+        .write_image(&bytes, w, h, ExtendedColorType::L16)
+        .expect("encoding a well-sized grayscale image into memory cannot fail");
+    out
+}
+
+/// Writes [`encode_probability_png16`] to `path`.
+pub fn write_probability_png16(
+    path: &Path,
+    width: usize,
+    height: usize,
+    values: &[u16],
+) -> Result<(), OccupancyFileError> {
+    write_bytes(path, &encode_probability_png16(width, height, values))
+}
+
 /// The frame maps of a sequence folder, sorted by index: `<index>.png` files whose stem is all
 /// ASCII digits (`000123.png` and `123.png` are both frame 123).
 ///

@@ -5,4 +5,5 @@
 //! bit, on every run.
 
 pub mod boxes;
+pub mod crossing;
 pub mod occupancy;
