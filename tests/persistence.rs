@@ -174,18 +174,8 @@ fn resumed(s: &Served, name: &str, after: u64) -> Vec<(u64, String)> {
 /// `last_sequence` of every session, as a Zenoh query on `…/sessions/*/info` answers it, asked
 /// by the Zenoh project's Python binding.
 fn zenoh_last_sequences(s: &Served, python: &Path) -> BTreeMap<String, Option<u64>> {
-    let script = r#"
-import json, sys, time, zenoh
-conf = zenoh.Config()
-conf.insert_json5("mode", '"peer"')
-conf.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
-conf.insert_json5("scouting/multicast/enabled", "false")
-session = zenoh.open(conf)
-deadline = time.time() + 20
-while not list(session.info.peers_zid()):
-    if time.time() > deadline:
-        sys.exit("the service never showed up as a peer")
-    time.sleep(0.05)
+    let script = common::served::PYTHON_ZENOH_PEER.to_string()
+        + r#"
 out = {}
 for reply in session.get("tracker/@v1/default/sessions/*/info", timeout=10):
     info = json.loads(reply.ok.payload.to_bytes())
@@ -194,7 +184,7 @@ print(json.dumps(out))
 session.close()
 "#;
     let out = Command::new(python)
-        .args(["-c", script, &format!("tcp/127.0.0.1:{}", s.zenoh)])
+        .args(["-c", &script, &format!("tcp/127.0.0.1:{}", s.zenoh)])
         .output()
         .expect("the clients' python runs");
     assert!(

@@ -64,18 +64,8 @@ fn every_route_answers(s: &Served, session: &str) {
 /// Sends samples over Zenoh with the Zenoh project's own Python binding: four that cannot be
 /// taken, two good frames without numbers, and a bare PNG map for the occupancy session.
 fn zenoh_samples(s: &Served, python: &std::path::Path) {
-    let script = r#"
-import json, sys, time, zenoh
-conf = zenoh.Config()
-conf.insert_json5("mode", '"peer"')
-conf.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
-conf.insert_json5("scouting/multicast/enabled", "false")
-session = zenoh.open(conf)
-deadline = time.time() + 20
-while not list(session.info.peers_zid()):
-    if time.time() > deadline:
-        sys.exit("the service never showed up as a peer")
-    time.sleep(0.05)
+    let script = common::served::PYTHON_ZENOH_PEER.to_string()
+        + r#"
 time.sleep(0.5)
 key = "tracker/@v1/default/sessions/{}/in/frames"
 good = json.dumps({"detections": [{"bbox": {"center_x": 300, "center_y": 200, "size_x": 80, "size_y": 50}, "score": 4.0}]})
@@ -92,7 +82,7 @@ session.close()
     let png = s.dir.path().join("map.png");
     std::fs::write(&png, map_png(28)).unwrap();
     let out = Command::new(python)
-        .args(["-c", script, &format!("tcp/127.0.0.1:{}", s.zenoh)])
+        .args(["-c", &script, &format!("tcp/127.0.0.1:{}", s.zenoh)])
         .arg(&png)
         .output()
         .expect("the clients' python runs");

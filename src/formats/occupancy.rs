@@ -252,9 +252,22 @@ pub fn read_raw_f32(
 /// If `pixels.len() != width · height`, or a side is 0 or above `u32::MAX`: the callers pass a
 /// map's own size and pixels, so a mismatch is a bug, not bad input.
 fn encode_gray8(width: usize, height: usize, pixels: &[u8]) -> Vec<u8> {
+    encode_gray(width, height, pixels, ExtendedColorType::L8)
+}
+
+/// A grayscale PNG of `width × height` samples in `bytes` (`L8`: a byte each; `L16`: two,
+/// native-endian, as the encoder takes them).
+fn encode_gray(width: usize, height: usize, bytes: &[u8], color: ExtendedColorType) -> Vec<u8> {
+    let per_sample = if color == ExtendedColorType::L16 {
+        2
+    } else {
+        1
+    };
     assert_eq!(
-        Some(pixels.len()),
-        width.checked_mul(height),
+        Some(bytes.len()),
+        width
+            .checked_mul(height)
+            .and_then(|n| n.checked_mul(per_sample)),
         "PNG of {width} × {height} needs width · height pixels"
     );
     let (w, h) = (
@@ -263,7 +276,7 @@ fn encode_gray8(width: usize, height: usize, pixels: &[u8]) -> Vec<u8> {
     );
     let mut out = Vec::new();
     PngEncoder::new(&mut out)
-        .write_image(pixels, w, h, ExtendedColorType::L8)
+        .write_image(bytes, w, h, color)
         .expect("encoding a well-sized grayscale image into memory cannot fail");
     out
 }
@@ -311,22 +324,9 @@ pub fn write_probability_png(path: &Path, map: &OccupancyMap) -> Result<(), Occu
 ///
 /// If `values.len() != width · height` or a side is 0 or above `u32::MAX` (a caller bug).
 pub fn encode_probability_png16(width: usize, height: usize, values: &[u16]) -> Vec<u8> {
-    assert_eq!(
-        Some(values.len()),
-        width.checked_mul(height),
-        "PNG of {width} × {height} needs width · height pixels"
-    );
-    let (w, h) = (
-        u32::try_from(width).expect("PNG width fits in u32"),
-        u32::try_from(height).expect("PNG height fits in u32"),
-    );
     // PNG stores 16-bit samples big-endian; the encoder takes them in native order.
     let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_ne_bytes()).collect();
-    let mut out = Vec::new();
-    PngEncoder::new(&mut out)
-        .write_image(&bytes, w, h, ExtendedColorType::L16)
-        .expect("encoding a well-sized grayscale image into memory cannot fail");
-    out
+    encode_gray(width, height, &bytes, ExtendedColorType::L16)
 }
 
 /// Writes [`encode_probability_png16`] to `path`.

@@ -235,14 +235,6 @@ impl Snapshots {
         self.wake.notify_all();
     }
 
-    /// Waits until everything queued so far is written.
-    pub fn flush(&self) {
-        let mut p = lock(&self.pending);
-        while !p.ops.is_empty() || p.busy {
-            p = self.done.wait(p).unwrap_or_else(|e| e.into_inner());
-        }
-    }
-
     fn run(&self) {
         loop {
             let ops = {

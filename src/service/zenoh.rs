@@ -243,63 +243,21 @@ impl ZenohBridge {
             .callback(move |sample| take(&taking, &sample))
             .await
             .map_err(declare_error(&frames_key))?;
-        let tracks_key = format!("{prefix}/sessions/*/out/tracks");
-        let answers = registry.clone();
-        let queryable = session
-            .declare_queryable(tracks_key.clone())
-            .callback(move |query| {
-                for s in answers.list() {
-                    let key = format!("{}/sessions/{}/out/tracks", prefix_of(&answers), s.id);
-                    let Ok(k) = KeyExpr::try_from(key) else {
-                        continue;
-                    };
-                    if !query.key_expr().intersects(&k) {
-                        continue;
-                    }
-                    if let Some(latest) = s.latest() {
-                        let bytes = pb::TrackUpdate::from(latest.update.as_ref()).encode_to_vec();
-                        if let Err(e) = query
-                            .reply(k, bytes)
-                            .encoding(
-                                Encoding::APPLICATION_PROTOBUF
-                                    .with_schema(encoding::TRACK_UPDATE_SCHEMA),
-                            )
-                            .wait()
-                        {
-                            tracing::warn!("Zenoh reply failed: {e}");
-                        }
-                    }
-                }
-            })
-            .await
-            .map_err(declare_error(&tracks_key))?;
-        let info_key = format!("{prefix}/sessions/*/info");
-        let asked = registry.clone();
-        let info = session
-            .declare_queryable(info_key.clone())
-            .callback(move |query| {
-                for s in asked.list() {
-                    let key = format!("{}/sessions/{}/info", prefix_of(&asked), s.id);
-                    let Ok(k) = KeyExpr::try_from(key) else {
-                        continue;
-                    };
-                    if !query.key_expr().intersects(&k) {
-                        continue;
-                    }
-                    let Ok(json) = serde_json::to_vec(&s.info()) else {
-                        continue;
-                    };
-                    if let Err(e) = query
-                        .reply(k, json)
-                        .encoding(Encoding::APPLICATION_JSON)
-                        .wait()
-                    {
-                        tracing::warn!("Zenoh reply failed: {e}");
-                    }
-                }
-            })
-            .await
-            .map_err(declare_error(&info_key))?;
+        // A query on a session key answers for every session it matches.
+        let queryable = session_queryable(&session, &registry, "out/tracks", |s| {
+            let latest = s.latest()?;
+            let bytes = pb::TrackUpdate::from(latest.update.as_ref()).encode_to_vec();
+            Some((
+                bytes,
+                Encoding::APPLICATION_PROTOBUF.with_schema(encoding::TRACK_UPDATE_SCHEMA),
+            ))
+        })
+        .await?;
+        let info = session_queryable(&session, &registry, "info", |s| {
+            let json = serde_json::to_vec(&s.info()).ok()?;
+            Some((json, Encoding::APPLICATION_JSON))
+        })
+        .await?;
         let token_key = format!("{prefix}/replicas/{}", settings.replica);
         let token = session
             .liveliness()
@@ -376,6 +334,42 @@ fn take(registry: &Registry, sample: &Sample) {
             registry.sample_refused(id);
         }
     }
+}
+
+/// Declares a queryable on `<prefix>/sessions/*/<suffix>` that answers a query, for each
+/// session whose key it matches, with what `answer` gives (nothing: no reply for that one).
+async fn session_queryable(
+    session: &Session,
+    registry: &Arc<Registry>,
+    suffix: &'static str,
+    answer: impl Fn(&super::registry::Session) -> Option<(Vec<u8>, Encoding)> + Send + Sync + 'static,
+) -> Result<Queryable<()>, ZenohError> {
+    let key = format!("{}/sessions/*/{suffix}", prefix_of(registry));
+    let registry = registry.clone();
+    session
+        .declare_queryable(key.clone())
+        .callback(move |query| {
+            for s in registry.list() {
+                let key = format!("{}/sessions/{}/{suffix}", prefix_of(&registry), s.id);
+                let Ok(k) = KeyExpr::try_from(key) else {
+                    continue;
+                };
+                if !query.key_expr().intersects(&k) {
+                    continue;
+                }
+                let Some((bytes, encoding)) = answer(&s) else {
+                    continue;
+                };
+                if let Err(e) = query.reply(k, bytes).encoding(encoding).wait() {
+                    tracing::warn!("Zenoh reply failed: {e}");
+                }
+            }
+        })
+        .await
+        .map_err(|e| ZenohError::Declare {
+            what: key,
+            message: e.to_string(),
+        })
 }
 
 fn prefix_of(registry: &Registry) -> String {

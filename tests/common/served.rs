@@ -170,3 +170,20 @@ pub fn clients_bin(test: &str) -> Option<PathBuf> {
         }
     }
 }
+
+/// The start of a Python script run with the outside clients' python (`clients_bin`): a Zenoh
+/// peer (`eclipse-zenoh`) of the endpoint in `sys.argv[1]`, once the service shows up, as
+/// `session`.
+pub const PYTHON_ZENOH_PEER: &str = r#"
+import json, sys, time, zenoh
+conf = zenoh.Config()
+conf.insert_json5("mode", '"peer"')
+conf.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
+conf.insert_json5("scouting/multicast/enabled", "false")
+session = zenoh.open(conf)
+deadline = time.time() + 20
+while not list(session.info.peers_zid()):
+    if time.time() > deadline:
+        sys.exit("the service never showed up as a peer")
+    time.sleep(0.05)
+"#;
