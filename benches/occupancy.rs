@@ -3,12 +3,15 @@
 //! A 1242 × 375 map (KITTI's image size) with ten moving objects, tracked with 500 particles
 //! per track (forty maps in turn, 75 MB: each comes from memory, not the cache; and the same
 //! with the map just read), against two plain passes over the same map for scale: summing the
-//! probabilities, and computing the 8-bit uncertainty map.
+//! probabilities, and computing the 8-bit uncertainty map. And the same size of map from the
+//! second generator (`tracker synth crossing`: crossing elliptical blobs that merge and split,
+//! weak objects, one-frame uncertainty dropouts, clutter, pixel noise), ten objects.
 
 use divan::{black_box, Bencher};
 use tracker::core::occupancy::map::OccupancyMap;
 use tracker::core::occupancy::tracker::{OccupancyConfig, OccupancyTracker};
 use tracker::core::rng::Rng;
+use tracker::synth::crossing::{CrossingConfig, CrossingScene, Phenomena};
 
 fn main() {
     divan::main();
@@ -111,4 +114,51 @@ fn track_1242x375_ten_objects_map_in_cache(bencher: Bencher, particles: usize) {
             map
         })
         .bench_local_values(|map| tracker.step(black_box(map), 0.1, &mut rng).tracks.len());
+}
+
+/// Frames 30–69 of a `synth crossing` sequence with ten objects (most of them in view by
+/// then), as maps.
+fn crossing_frames() -> Vec<OccupancyMap> {
+    let config = CrossingConfig {
+        width: WIDTH,
+        height: HEIGHT,
+        frames: 120,
+        objects: OBJECTS,
+        phenomena: Phenomena::ALL,
+    };
+    CrossingScene::new(config, 3)
+        .skip(30 - WARM_UP)
+        .take(40 + WARM_UP)
+        .map(|f| {
+            let p = f
+                .probability
+                .iter()
+                .map(|&v| f32::from(v) / 65535.0)
+                .collect();
+            OccupancyMap::new(WIDTH, HEIGHT, p).unwrap()
+        })
+        .collect()
+}
+
+#[divan::bench(args = [500])]
+fn track_1242x375_crossing_scene(bencher: Bencher, particles: usize) {
+    let maps = crossing_frames();
+    let config = OccupancyConfig {
+        particles,
+        ..OccupancyConfig::default()
+    };
+    let mut tracker = OccupancyTracker::new(config).unwrap();
+    let mut rng = Rng::seed_from_u64(1);
+    for map in &maps[..WARM_UP] {
+        tracker.step(map, 0.1, &mut rng);
+    }
+    let timed = &maps[WARM_UP..];
+    let mut k = 0;
+    bencher
+        .counter(divan::counter::ItemsCount::new(1usize))
+        .bench_local(|| {
+            let out = tracker.step(black_box(&timed[k % timed.len()]), 0.1, &mut rng);
+            k += 1;
+            out.tracks.len()
+        });
 }

@@ -55,6 +55,7 @@ struct PixelSection {
     p_false_positive: Option<f64>,
     p_true_positive: Option<f64>,
     sigma_px: Option<f64>,
+    correlation_px: Option<f64>,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -73,6 +74,7 @@ struct OccupancySection {
     kill_existence: Option<f64>,
     report_existence: Option<f64>,
     max_log_odds: Option<f64>,
+    evidence_pixels: Option<f64>,
     acceleration_std_fraction: Option<f64>,
     birth_rate_std_px_s: Option<f64>,
     position_floor_px: Option<f64>,
@@ -116,6 +118,7 @@ fn apply(section: &OccupancySection) -> (OccupancyConfig, Option<f64>) {
         p_false_positive: p.p_false_positive.unwrap_or(d.pixel.p_false_positive),
         p_true_positive: p.p_true_positive.unwrap_or(d.pixel.p_true_positive),
         sigma_px: p.sigma_px.unwrap_or(d.pixel.sigma_px),
+        correlation_px: p.correlation_px.unwrap_or(d.pixel.correlation_px),
     };
     let config = OccupancyConfig {
         pixel,
@@ -129,6 +132,7 @@ fn apply(section: &OccupancySection) -> (OccupancyConfig, Option<f64>) {
         kill_existence: section.kill_existence.unwrap_or(d.kill_existence),
         report_existence: section.report_existence.unwrap_or(d.report_existence),
         max_log_odds: section.max_log_odds.unwrap_or(d.max_log_odds),
+        evidence_pixels: section.evidence_pixels.unwrap_or(d.evidence_pixels),
         acceleration_std_fraction: section
             .acceleration_std_fraction
             .unwrap_or(d.acceleration_std_fraction),

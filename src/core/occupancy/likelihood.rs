@@ -36,6 +36,12 @@ pub struct PixelModel {
     pub p_true_positive: f64,
     /// Fall-off of the object's footprint beyond its box, pixels.
     pub sigma_px: f64,
+    /// Side of the square of pixels that counts as one independent observation, pixels: every
+    /// pixel's log-likelihood is weighted by 1 / correlation_px² (a composite likelihood).
+    /// A map's pixels are not independent readings: a network's output is smooth over its
+    /// receptive field, and when its belief about an object wavers, all the object's pixels
+    /// waver together. 1 is the paper's product over pixels.
+    pub correlation_px: f64,
 }
 
 impl Default for PixelModel {
@@ -45,6 +51,7 @@ impl Default for PixelModel {
             p_false_positive: 0.2,
             p_true_positive: 0.75,
             sigma_px: 1.0,
+            correlation_px: 1.0,
         }
     }
 }
@@ -55,6 +62,8 @@ pub enum ModelError {
     Probabilities(f64, f64),
     #[error("pixel model sigma_px must be in (0, 20], got {0}")]
     Sigma(f64),
+    #[error("pixel model correlation_px must be in [1, 64], got {0}")]
+    Correlation(f64),
 }
 
 impl PixelModel {
@@ -66,7 +75,15 @@ impl PixelModel {
         if !(self.sigma_px > 0.0 && self.sigma_px <= 20.0) {
             return Err(ModelError::Sigma(self.sigma_px));
         }
+        if !(1.0..=64.0).contains(&self.correlation_px) {
+            return Err(ModelError::Correlation(self.correlation_px));
+        }
         Ok(())
+    }
+
+    /// The weight of one pixel's log-likelihood: 1 / correlation_px².
+    pub fn pixel_weight(&self) -> f64 {
+        1.0 / (self.correlation_px * self.correlation_px)
     }
 
     /// p(o = 1, u | d); `distance_px = None` for "no object".
@@ -144,15 +161,17 @@ impl LogTables {
         // NOT_MEMBER keeps its zero row: it contributes nothing.
         let mut telescoped = vec![0.0; TERM_ROWS * layers];
         let mut gain = vec![0.0; layers];
+        let weight = model.pixel_weight();
         for code in (0..CODES as u16).filter(|&c| c != NOT_MEMBER) {
             let (o, u) = decode(code);
             let a = model.likelihood(o, u, None).ln();
-            absent[code as usize] = a;
+            absent[code as usize] = weight * a;
             for (ring, g) in gain.iter_mut().enumerate() {
-                *g = model
-                    .likelihood(o, u, Some(PixelModel::ring_distance(ring)))
-                    .ln()
-                    - a;
+                *g = weight
+                    * (model
+                        .likelihood(o, u, Some(PixelModel::ring_distance(ring)))
+                        .ln()
+                        - a);
             }
             let t = &mut telescoped[code as usize * layers..(code as usize + 1) * layers];
             for k in 0..rings {
@@ -1052,7 +1071,7 @@ mod tests {
             let (px, py) = (x as f64 + 0.5, y as f64 + 0.5);
             let dx = (b.x1 as f64 - px).max(px - b.x2 as f64).max(0.0);
             let dy = (b.y1 as f64 - py).max(py - b.y2 as f64).max(0.0);
-            total += model.likelihood(o, u, Some(dx.max(dy))).ln();
+            total += model.pixel_weight() * model.likelihood(o, u, Some(dx.max(dy))).ln();
         }
         total
     }

@@ -75,3 +75,35 @@ pub(super) fn predict(config: &OccupancyConfig, track: &mut TrackState, dt_s: f6
     let p_exist = config.survival * sigmoid(track.log_odds);
     track.log_odds = logit(p_exist.clamp(1e-300, 1.0 - 1e-16)).max(-config.max_log_odds);
 }
+
+/// Keeps a track's box within the `width × height` image: an edge beyond the border is moved
+/// onto it and stops there (its rate becomes 0), the other edge keeps its rate. The pixels
+/// say nothing about the part of an object outside the image, so nothing holds such an edge:
+/// without this, the box of an object entering through a border grows without bound into
+/// the unseen side, and its centre and width drift with it. The box reported is what can be
+/// seen of the object, and that is what is tracked: an object entering shows an edge fixed on
+/// the border and the other moving in, one leaving the reverse. A box wholly outside is left
+/// alone (the prune ends it).
+pub(super) fn pin_to_image(track: &mut TrackState, width: usize, height: usize) {
+    let m = &mut track.mean;
+    for (axis, limit) in [(0, width as f64), (1, height as f64)] {
+        let (c, s, vc, vs) = (m[axis], m[axis + 2], m[axis + 4], m[axis + 6]);
+        let (mut lo, mut hi) = (c - s / 2.0, c + s / 2.0);
+        if hi <= 0.0 || lo >= limit || (lo >= 0.0 && hi <= limit) {
+            continue;
+        }
+        let (mut rate_lo, mut rate_hi) = (vc - vs / 2.0, vc + vs / 2.0);
+        if lo < 0.0 {
+            lo = 0.0;
+            rate_lo = 0.0;
+        }
+        if hi > limit {
+            hi = limit;
+            rate_hi = 0.0;
+        }
+        m[axis] = (lo + hi) / 2.0;
+        m[axis + 2] = (hi - lo).max(1.0);
+        m[axis + 4] = (rate_lo + rate_hi) / 2.0;
+        m[axis + 6] = rate_hi - rate_lo;
+    }
+}

@@ -59,6 +59,10 @@ pub(super) struct Particles {
     deltas: Vec<f64>,
     /// Cholesky factor of the predicted box covariance.
     factor: Matrix4<f64>,
+    /// Per hypothesis, the pixels' part of its log weight (the likelihood ratio to no object).
+    pixel_gains: Vec<f64>,
+    /// Per hypothesis, its log weight with the pixels' part capped (see [`capped_log_factor`]).
+    capped: Vec<f64>,
 }
 
 impl Particles {
@@ -201,9 +205,22 @@ impl Particles {
             &pixels.codes,
             &self.pixel_boxes,
         );
+        self.pixel_gains.clear();
         for (g, b) in self.gains.iter_mut().zip(&self.pixel_boxes) {
-            *g += tables.gain(b);
+            let pixel_gain = tables.gain(b);
+            self.pixel_gains.push(pixel_gain);
+            *g += pixel_gain;
         }
+        // The existence factor, before the gains become weights.
+        let capped_factor = (config.evidence_pixels > 0.0).then(|| {
+            capped_log_factor(
+                config.evidence_pixels,
+                &self.pixel_boxes,
+                &self.gains,
+                &self.pixel_gains,
+                &mut self.capped,
+            )
+        });
         let max_gain = self.gains.iter().copied().fold(f64::NEG_INFINITY, f64::max);
         // Turn the log-weights into weights in place (the gains are not needed after this).
         for g in &mut self.gains {
@@ -213,7 +230,7 @@ impl Particles {
         let weights = &self.gains;
         let weight_sum: f64 = weights.iter().sum();
         // Log of the mean weight over the no-object likelihood: the likelihood-ratio factor.
-        let log_factor = max_gain + (weight_sum / n as f64).ln();
+        let log_factor = capped_factor.unwrap_or_else(|| max_gain + (weight_sum / n as f64).ln());
         if log_factor.is_finite() {
             track.log_odds =
                 (track.log_odds + log_factor).clamp(-config.max_log_odds, config.max_log_odds);
@@ -403,4 +420,43 @@ mod tests {
             }
         }
     }
+}
+
+/// The log likelihood ratio of a frame for a track's existence, with each hypothesis' pixel
+/// evidence counted as at most `evidence_pixels` independent pixels: log mean over the
+/// hypotheses of exp(log prior ratio + c·pixel gain), c = min(1, evidence_pixels / box area).
+/// A map's pixels are not independent readings: when a network's belief about an object
+/// wavers, all its pixels waver together, and thousands of pixels at p = 0.45 would otherwise
+/// add up to hundreds of nats against an object the network is merely unsure of. Each box's
+/// evidence becomes its mean per-pixel log ratio times at most `evidence_pixels`: certain
+/// absence (≈ −1.2 nats a pixel) still ends a track in one frame, an uncertain frame (≈ −0.1)
+/// lowers its existence a little. `gains` are the full log weights, `pixel_gains` their pixel
+/// part; `capped` is scratch space.
+fn capped_log_factor(
+    evidence_pixels: f64,
+    boxes: &[PixelBox],
+    gains: &[f64],
+    pixel_gains: &[f64],
+    capped: &mut Vec<f64>,
+) -> f64 {
+    capped.clear();
+    capped.extend(
+        boxes
+            .iter()
+            .zip(gains)
+            .zip(pixel_gains)
+            .map(|((b, &g), &p)| {
+                let area = ((b.x2 - b.x1) * (b.y2 - b.y1)).max(1) as f64;
+                g - p + p * (evidence_pixels / area).min(1.0)
+            }),
+    );
+    let max = capped.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    if !max.is_finite() {
+        return max;
+    }
+    for v in capped.iter_mut() {
+        *v -= max;
+    }
+    exp_nonpositive_in_place(capped);
+    max + (capped.iter().sum::<f64>() / capped.len() as f64).ln()
 }

@@ -88,41 +88,57 @@ impl PixelSet {
                 &mut local[at..at + b - a],
             );
         }
-        // Occupied pixels inside another track's predicted box (and not inside this one's) are
-        // that track's to explain: without this, a box grows over a touching neighbour, whose
+        // Occupied pixels nearer to another track's predicted box than to this one's are that
+        // track's to explain: the tracks that share a cluster split its pixels by their
+        // predictions (L∞ distance, in rings; a pixel inside this track's box, or as near to it
+        // as to any other, stays). Without this, a box grows over a touching neighbour, whose
         // pixels read as evidence for any box that covers them.
         let own = pixel_box(&track.mean);
-        for other in with.others {
-            let (ax, bx) = (
-                (other.x1 - x0).clamp(0, rw as i64) as usize,
-                (other.x2 - x0).clamp(0, rw as i64) as usize,
-            );
-            let (ay, by) = (
-                (other.y1 - y0).clamp(0, rh as i64) as usize,
-                (other.y2 - y0).clamp(0, rh as i64) as usize,
-            );
-            for ry in ay..by {
-                for rx in ax..bx {
-                    let (x, y) = (x0 + rx as i64, y0 + ry as i64);
-                    let inside_own = x >= own.x1 && x < own.x2 && y >= own.y1 && y < own.y2;
-                    let c = &mut local[ry * rw + rx];
-                    if (256..NOT_MEMBER).contains(c) && !inside_own {
-                        *c = NOT_MEMBER;
-                    }
+        let region_box = PixelBox {
+            x1: x0,
+            y1: y0,
+            x2: x1,
+            y2: y1,
+        };
+        let near = near_boxes(with.others, region_box);
+        if near.is_empty() {
+            return;
+        }
+        for run in &cluster.runs {
+            let y = i64::from(run.y);
+            let row = (y - y0) as usize * rw;
+            for x in i64::from(run.x1)..i64::from(run.x2) {
+                if owner_is_other(&own, &near, x, y) {
+                    local[row + (x - x0) as usize] = NOT_MEMBER;
                 }
             }
         }
     }
 
-    /// The unoccupied pixels around a track's predicted box: evidence that it is not there.
-    pub fn absence(&mut self, frame: &StepContext, track: &TrackState) {
+    /// The unoccupied pixels around a track's predicted box, and under every hypothesis drawn
+    /// for it (`particles`, grown by the likelihood's rings): evidence that it is not there.
+    /// Covering every hypothesis matters: a box that lies partly outside the pixels looked at
+    /// pays only for the part inside, and such boxes would carry the mean weight — the object
+    /// would seem to have merely moved out of view.
+    pub fn absence(
+        &mut self,
+        frame: &StepContext,
+        track: &TrackState,
+        particles: Option<PixelBox>,
+    ) {
         let (width, height) = (frame.map.width(), frame.map.height());
         let b = pixel_box(&track.mean);
         let m = i64::from(frame.config.absence_margin_px);
-        let x0 = (b.x1 - m).clamp(0, width as i64);
-        let y0 = (b.y1 - m).clamp(0, height as i64);
-        let x1 = (b.x2 + m).clamp(0, width as i64);
-        let y1 = (b.y2 + m).clamp(0, height as i64);
+        let rings = frame.tables.rings() as i64;
+        let (mut x0, mut y0, mut x1, mut y1) = (b.x1 - m, b.y1 - m, b.x2 + m, b.y2 + m);
+        if let Some(p) = particles {
+            (x0, y0) = (x0.min(p.x1 - rings), y0.min(p.y1 - rings));
+            (x1, y1) = (x1.max(p.x2 + rings), y1.max(p.y2 + rings));
+        }
+        let x0 = x0.clamp(0, width as i64);
+        let y0 = y0.clamp(0, height as i64);
+        let x1 = x1.clamp(0, width as i64);
+        let y1 = y1.clamp(0, height as i64);
         self.region = Region {
             x0,
             y0,
@@ -136,6 +152,112 @@ impl PixelSet {
             &mut self.codes,
         );
     }
+}
+
+/// The boxes of `others` that meet `region`: the only ones that can be nearer than a track's
+/// own box to pixels of its measurement. (Boxes just outside could be nearer to a pixel on the
+/// region's rim; such pixels are far from every box and weigh nothing either way.)
+fn near_boxes(others: &[PixelBox], region: PixelBox) -> Vec<PixelBox> {
+    others
+        .iter()
+        .filter(|b| b.x1 < region.x2 && region.x1 < b.x2 && b.y1 < region.y2 && region.y1 < b.y2)
+        .copied()
+        .collect()
+}
+
+/// Whether pixel (x, y) is strictly nearer (in L∞ rings) to one of `others` than to `own`.
+#[inline]
+fn owner_is_other(own: &PixelBox, others: &[PixelBox], x: i64, y: i64) -> bool {
+    let d_own = own.ring(x, y);
+    d_own > 0 && others.iter().any(|o| o.ring(x, y) < d_own)
+}
+
+/// A track's part of a cluster it shares: the bounding box of the cluster's occupied pixels
+/// that are not nearer to another track's predicted box (`others`) than to its own, as
+/// (cx, cy, w, h) cut to the reach of the prediction; None when the part is empty or out of
+/// reach. It guides the proposal as a whole cluster guides a track that is alone on it.
+pub(super) fn shared_guide_box(
+    c: &Cluster,
+    track: &TrackState,
+    others: &[PixelBox],
+) -> Option<Vector4<f64>> {
+    let own = pixel_box(&track.mean);
+    let bounds = PixelBox {
+        x1: i64::from(c.x1),
+        y1: i64::from(c.y1),
+        x2: i64::from(c.x2),
+        y2: i64::from(c.y2),
+    };
+    let near = near_boxes(others, bounds);
+    let (mut x1, mut y1, mut x2, mut y2) = (i64::MAX, i64::MAX, i64::MIN, i64::MIN);
+    for run in &c.runs {
+        let y = i64::from(run.y);
+        for x in i64::from(run.x1)..i64::from(run.x2) {
+            if !owner_is_other(&own, &near, x, y) {
+                (x1, x2) = (x1.min(x), x2.max(x + 1));
+                (y1, y2) = (y1.min(y), y2.max(y + 1));
+            }
+        }
+    }
+    if x1 >= x2 || y1 >= y2 {
+        return None;
+    }
+    let part = Cluster {
+        runs: Vec::new(),
+        x1: x1 as u32,
+        y1: y1 as u32,
+        x2: x2 as u32,
+        y2: y2 as u32,
+        pixels: 0,
+    };
+    guide_box(&part, track)
+}
+
+/// What can be seen of a track's object: the bounding box of the occupied pixels of its
+/// cluster that it explains (not nearer to another track's predicted box, `others`) and that
+/// lie within its box grown by `grow` of its width and height on each side. The likelihood's
+/// best box is the one that pays least for empty pixels, so for a rounded blob it is the box
+/// inside it, not around it; the extent is the box a user compares with the object's.
+pub(super) fn extent_box(
+    c: &Cluster,
+    track: &TrackState,
+    others: &[PixelBox],
+    grow: f64,
+) -> Option<PixelBox> {
+    let m = &track.mean;
+    let limit = PixelBox::snap(
+        m[0],
+        m[1],
+        m[2] * (1.0 + 2.0 * grow),
+        m[3] * (1.0 + 2.0 * grow),
+    );
+    let own = pixel_box(m);
+    let near = near_boxes(others, limit);
+    let (mut x1, mut y1, mut x2, mut y2) = (i64::MAX, i64::MAX, i64::MIN, i64::MIN);
+    for run in &c.runs {
+        let y = i64::from(run.y);
+        if y < limit.y1 || y >= limit.y2 {
+            continue;
+        }
+        let (a, b) = (
+            i64::from(run.x1).max(limit.x1),
+            i64::from(run.x2).min(limit.x2),
+        );
+        if near.is_empty() {
+            if a < b {
+                (x1, x2) = (x1.min(a), x2.max(b));
+                (y1, y2) = (y1.min(y), y2.max(y + 1));
+            }
+            continue;
+        }
+        for x in a..b {
+            if !owner_is_other(&own, &near, x, y) {
+                (x1, x2) = (x1.min(x), x2.max(x + 1));
+                (y1, y2) = (y1.min(y), y2.max(y + 1));
+            }
+        }
+    }
+    (x1 < x2 && y1 < y2).then_some(PixelBox { x1, y1, x2, y2 })
 }
 
 /// The smallest box holding every one of `boxes` (None for none).
