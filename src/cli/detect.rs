@@ -138,7 +138,15 @@ pub fn run(args: &DetectArgs) -> Result<DetectOutcome> {
 #[derive(Debug, Serialize)]
 pub struct BoxOut {
     pub class: String,
+    /// The confidence: the heatmap peak, or its frequency over the samples when the detector
+    /// samples the heatmap; in a sample set, the peak as that sample saw it.
     pub score: f32,
+    /// Detections of a heatmap-sampling detector with `--samples K`: the deterministic peak
+    /// and the share of the K samples the peak passed in.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub peak: Option<f32>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub frequency: Option<f32>,
     /// `[x1, y1, x2, y2]`, pixels.
     #[serde(rename = "box")]
     pub box_xyxy: [f64; 4],
@@ -225,6 +233,7 @@ fn run_boxes(args: &DetectArgs, dir: &Path) -> Result<BoxReport> {
     let options = DetectOptions {
         samples,
         min_score: args.min_score,
+        candidate_score: None,
         max_detections: 100,
         downscale: args.downscale,
     };
@@ -240,6 +249,8 @@ fn run_boxes(args: &DetectArgs, dir: &Path) -> Result<BoxReport> {
     let out = |class: usize, score: f32, b: [f64; 4], cov: Option<Vec<f64>>| BoxOut {
         class: classes[class].clone(),
         score,
+        peak: None,
+        frequency: None,
         box_xyxy: b,
         cov,
     };
@@ -254,7 +265,11 @@ fn run_boxes(args: &DetectArgs, dir: &Path) -> Result<BoxReport> {
         detections: found
             .detections
             .iter()
-            .map(|d| out(d.class, d.score, d.box_xyxy, Some(d.cov_xyxy.to_vec())))
+            .map(|d| BoxOut {
+                peak: d.frequency.map(|_| d.peak),
+                frequency: d.frequency,
+                ..out(d.class, d.score, d.box_xyxy, Some(d.cov_xyxy.to_vec()))
+            })
             .collect(),
         samples: found
             .samples

@@ -85,7 +85,19 @@ pub struct DetectorMeta {
     pub covariance_scale: f64,
     /// The head predicts its own per-coordinate noise (`box_log_var`).
     pub aleatoric: bool,
+    /// The head also samples the heatmap (`tracker.mc_membership = heatmap`, a `heatmap`
+    /// output): Monte-Carlo sets differ in which detections they hold, not only in their boxes.
+    pub membership: bool,
     pub source: String,
+}
+
+/// How the Monte-Carlo samples decide which detections they hold.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Membership {
+    /// Every sample holds every detection (dropout only in the box branch).
+    Fixed,
+    /// The head samples the heatmap too: sample k holds the candidate peaks that pass in it.
+    Heatmap,
 }
 
 /// One detection: the mean over the samples (or the deterministic pass).
@@ -93,8 +105,13 @@ pub struct DetectorMeta {
 pub struct BoxDetection {
     /// Index into [`DetectorMeta::classes`].
     pub class: usize,
-    /// The heatmap peak: the detector's confidence.
+    /// The detector's confidence: the deterministic heatmap peak, or, when the head samples
+    /// the heatmap and K ≥ 1, the detection's frequency over the K samples.
     pub score: f32,
+    /// The deterministic heatmap peak (dropout off).
+    pub peak: f32,
+    /// Share of the K samples in which the peak passes (`None` without heatmap sampling).
+    pub frequency: Option<f32>,
     /// `[x1, y1, x2, y2]`, pixels of the input image.
     pub box_xyxy: [f64; 4],
     /// Covariance of `[x1, y1, x2, y2]`, pixels², row-major: `covariance_scale` × (the sample
@@ -106,8 +123,12 @@ pub struct BoxDetection {
 #[derive(Clone, Debug, PartialEq)]
 pub struct SampleBox {
     pub class: usize,
+    /// The peak in this sample: the sampled heatmap with heatmap sampling, else the
+    /// deterministic peak.
     pub score: f32,
     pub box_xyxy: [f64; 4],
+    /// Index of its detection in [`BoxDetections::detections`].
+    pub detection: usize,
 }
 
 /// A frame's detector output.
@@ -116,7 +137,8 @@ pub struct BoxDetections {
     pub width: usize,
     pub height: usize,
     pub detections: Vec<BoxDetection>,
-    /// K sets (one per pass, each holding every detection's k-th sample); empty when MC is off.
+    /// K sets (one per pass); empty when MC is off. Without heatmap sampling each holds every
+    /// detection's k-th box; with it, the detections whose peak passes in sample k.
     pub samples: Vec<Vec<SampleBox>>,
 }
 
@@ -125,8 +147,11 @@ pub struct BoxDetections {
 pub struct DetectOptions {
     /// Monte-Carlo passes of the box head; 0 = one deterministic pass (dropout off).
     pub samples: usize,
-    /// Heatmap peaks below this are not detections.
+    /// Heatmap peaks below this are not detections (in a sample, with heatmap sampling).
     pub min_score: f32,
+    /// With heatmap sampling and K ≥ 1: the deterministic peaks at or above this are the
+    /// candidates whose peak each sample tests (`None`: a third of `min_score`).
+    pub candidate_score: Option<f32>,
     pub max_detections: usize,
     /// [`BoxHead::detect_rgb`] shrinks the image this many times before the network (box
     /// filter) and scales boxes and covariances back: about f² times less work.
@@ -138,9 +163,20 @@ impl Default for DetectOptions {
         DetectOptions {
             samples: 20,
             min_score: 0.3,
+            candidate_score: None,
             max_detections: 100,
             downscale: 1,
         }
+    }
+}
+
+impl DetectOptions {
+    /// The candidates' threshold under heatmap sampling: `candidate_score`, else a third of
+    /// `min_score`, never above `min_score`.
+    pub fn candidates(&self) -> f32 {
+        self.candidate_score
+            .unwrap_or(self.min_score / 3.0)
+            .min(self.min_score)
     }
 }
 
@@ -149,6 +185,7 @@ impl From<&crate::formats::particle::CameraDetector> for DetectOptions {
         DetectOptions {
             samples: c.samples,
             min_score: c.min_score as f32,
+            candidate_score: None,
             max_detections: c.max_detections,
             downscale: c.downscale,
         }
@@ -201,7 +238,12 @@ fn meta_number<T: std::str::FromStr>(
     }
 }
 
-fn read_meta(session: &Session, path: &Path, aleatoric: bool) -> Result<DetectorMeta, ModelError> {
+fn read_meta(
+    session: &Session,
+    path: &Path,
+    aleatoric: bool,
+    heatmap_output: bool,
+) -> Result<DetectorMeta, ModelError> {
     let classes: Vec<String> = meta_value(session, path, "tracker.classes")?
         .ok_or_else(|| ModelError::contract(path, "metadata `tracker.classes` is missing"))?
         .split(',')
@@ -238,6 +280,36 @@ fn read_meta(session: &Session, path: &Path, aleatoric: bool) -> Result<Detector
             format!("covariance scale must be positive, got {covariance_scale}"),
         ));
     }
+    let membership = match meta_value(session, path, "tracker.mc_membership")?.as_deref() {
+        None | Some("fixed") => Membership::Fixed,
+        Some("heatmap") => Membership::Heatmap,
+        Some(other) => {
+            return Err(ModelError::contract(
+                path,
+                format!("metadata `tracker.mc_membership` = {other:?}: must be `fixed` or `heatmap`"),
+            ))
+        }
+    };
+    if membership == Membership::Heatmap {
+        let rf: usize = meta_number(session, path, "tracker.heatmap_receptive_field", None)?;
+        if rf % 2 == 0 || rf + 2 > receptive_field {
+            return Err(ModelError::contract(
+                path,
+                format!("heatmap receptive field must be odd and at most the head's receptive field − 2 ({}), got {rf}: the crop must hold every sample's 3 × 3 peak window", receptive_field.saturating_sub(2)),
+            ));
+        }
+        if !heatmap_output {
+            return Err(ModelError::contract(
+                &path.with_file_name(HEAD_FILE),
+                "metadata `tracker.mc_membership` = \"heatmap\" but the box head has no `heatmap` output",
+            ));
+        }
+    } else if heatmap_output {
+        return Err(ModelError::contract(
+            &path.with_file_name(HEAD_FILE),
+            "the box head has a `heatmap` output: metadata `tracker.mc_membership` must be \"heatmap\" (with `tracker.heatmap_receptive_field`)",
+        ));
+    }
     Ok(DetectorMeta {
         classes,
         stride,
@@ -245,11 +317,13 @@ fn read_meta(session: &Session, path: &Path, aleatoric: bool) -> Result<Detector
         receptive_field,
         covariance_scale,
         aleatoric,
+        membership: membership == Membership::Heatmap,
         source: meta_value(session, path, "tracker.source")?.unwrap_or_default(),
     })
 }
 
-fn open_head(path: &Path, intra_threads: usize) -> Result<(Session, bool), ModelError> {
+/// The head session, whether it has `box_log_var` and whether it has `heatmap`.
+fn open_head(path: &Path, intra_threads: usize) -> Result<(Session, bool, bool), ModelError> {
     use TensorElementType::{Bool, Float32};
     let head = open(path, intra_threads)?;
     check_contract(
@@ -257,10 +331,11 @@ fn open_head(path: &Path, intra_threads: usize) -> Result<(Session, bool), Model
         path,
         &[("features", Float32, 4), ("mc_dropout", Bool, 0)],
         &[("box", Float32, 4)],
-        &[("box_log_var", Float32, 4)],
+        &[("box_log_var", Float32, 4), ("heatmap", Float32, 4)],
     )?;
-    let aleatoric = head.outputs().iter().any(|o| o.name() == "box_log_var");
-    Ok((head, aleatoric))
+    let has = |name: &str| head.outputs().iter().any(|o| o.name() == name);
+    let (aleatoric, heatmap) = (has("box_log_var"), has("heatmap"));
+    Ok((head, aleatoric, heatmap))
 }
 
 impl BoxDetector {
@@ -277,9 +352,9 @@ impl BoxDetector {
             &[("heatmap", Float32, 4), ("features", Float32, 4)],
             &[],
         )?;
-        let (head, aleatoric) = open_head(&head_path, intra_threads)?;
-        let meta = read_meta(&backbone, &backbone_path, aleatoric)?;
-        let head_meta = read_meta(&head, &head_path, aleatoric)?;
+        let (head, aleatoric, heatmap) = open_head(&head_path, intra_threads)?;
+        let meta = read_meta(&backbone, &backbone_path, aleatoric, heatmap)?;
+        let head_meta = read_meta(&head, &head_path, aleatoric, heatmap)?;
         if head_meta != meta {
             return Err(ModelError::contract(
                 &head_path,
@@ -296,7 +371,7 @@ impl BoxDetector {
 
     /// A fresh head for one stream (a session or a replayed sequence).
     pub fn head(self: &Arc<Self>) -> Result<BoxHead, ModelError> {
-        let (session, _) = open_head(&self.dir.join(HEAD_FILE), self.intra_threads)?;
+        let (session, ..) = open_head(&self.dir.join(HEAD_FILE), self.intra_threads)?;
         Ok(BoxHead {
             session,
             detector: self.clone(),
@@ -349,7 +424,12 @@ impl BoxDetector {
         let channels = feat_shape[1] as usize;
         let rows = image.height.div_ceil(s).min(gh);
         let cols = image.width.div_ceil(s).min(gw);
-        let peaks = find_peaks(heat, classes, gh, gw, rows, cols, options);
+        let threshold = if self.meta.membership && options.samples > 0 {
+            options.candidates()
+        } else {
+            options.min_score
+        };
+        let peaks = find_peaks(heat, classes, gh, gw, rows, cols, threshold, options);
         let crops = crop_features(
             features,
             channels,
@@ -372,8 +452,9 @@ struct Peak {
 }
 
 /// 3 × 3 non-maximum suppression per class (a cell is kept when no neighbour is larger), score
-/// at least `min_score`, strongest first (ties by class, row, column), one class per cell, at
+/// at least `threshold`, strongest first (ties by class, row, column), one class per cell, at
 /// most `max_detections`.
+#[allow(clippy::too_many_arguments)]
 fn find_peaks(
     heat: &[f32],
     classes: usize,
@@ -381,6 +462,7 @@ fn find_peaks(
     gw: usize,
     rows: usize,
     cols: usize,
+    threshold: f32,
     options: &DetectOptions,
 ) -> Vec<Peak> {
     let mut peaks = Vec::new();
@@ -389,7 +471,7 @@ fn find_peaks(
         for row in 0..rows {
             for col in 0..cols {
                 let v = plane[row * gw + col];
-                if v.is_nan() || v < options.min_score {
+                if v.is_nan() || v < threshold {
                     continue;
                 }
                 let mut top = true;
@@ -571,8 +653,37 @@ impl BoxHead {
             Some(v) => Some(v.try_extract_tensor::<f32>().map_err(run)?.1),
             None => None,
         };
+        // Heatmap sampling: the sampled heatmap of every crop, when the head has one and
+        // dropout is on.
+        let sampled_heat = match (meta.membership && options.samples > 0, outputs.get("heatmap")) {
+            (true, Some(v)) => {
+                let (shape, heat) = v.try_extract_tensor::<f32>().map_err(run)?;
+                let want = [n as i64, meta.classes.len() as i64, p as i64, p as i64];
+                if shape[..] != want {
+                    return Err(ModelError::Run(format!(
+                        "box head gave heatmap {shape:?}, expected {want:?}"
+                    )));
+                }
+                Some(heat)
+            }
+            _ => None,
+        };
         let centre = (p / 2) * p + p / 2;
         let at = |t: &[f32], sample: usize, coord: usize| t[(sample * 4 + coord) * p * p + centre];
+        // The largest sampled heat of the peak's class in the crop's centre 3 × 3 window: the
+        // peak as this sample sees it (it may move by one cell).
+        let classes = meta.classes.len();
+        let window_peak = |heat: &[f32], sample: usize, class: usize| {
+            let plane = &heat[(sample * classes + class) * p * p..][..p * p];
+            let c = p / 2;
+            let mut top = f32::NEG_INFINITY;
+            for r in c - 1..=c + 1 {
+                for col in c - 1..=c + 1 {
+                    top = top.max(plane[r * p + col]);
+                }
+            }
+            top
+        };
         let s = meta.stride as f64;
         for (d, peak) in peaks.iter().enumerate() {
             let (rx, ry) = ((peak.col as f64 + 0.5) * s, (peak.row as f64 + 0.5) * s);
@@ -595,18 +706,40 @@ impl BoxHead {
                     peak.row, peak.col
                 )));
             }
+            // Per sample: the peak's score there, or `None` when it does not pass.
+            let scores: Vec<Option<f32>> = match sampled_heat {
+                Some(heat) => (0..k)
+                    .map(|j| {
+                        let q = window_peak(heat, d * k + j, peak.class);
+                        (q >= options.min_score).then_some(q)
+                    })
+                    .collect(),
+                None => vec![Some(peak.score); k],
+            };
+            let frequency = sampled_heat.map(|_| {
+                scores.iter().filter(|q| q.is_some()).count() as f32 / k as f32
+            });
+            if frequency == Some(0.0) {
+                continue; // a candidate that passes in no sample
+            }
+            let detection = out.detections.len();
             out.detections.push(BoxDetection {
                 class: peak.class,
-                score: peak.score,
+                score: frequency.unwrap_or(peak.score),
+                peak: peak.score,
+                frequency,
                 box_xyxy: mean,
                 cov_xyxy: cov,
             });
-            for (set, corner) in out.samples.iter_mut().zip(&corners) {
-                set.push(SampleBox {
-                    class: peak.class,
-                    score: peak.score,
-                    box_xyxy: *corner,
-                });
+            for ((set, corner), q) in out.samples.iter_mut().zip(&corners).zip(&scores) {
+                if let Some(q) = q {
+                    set.push(SampleBox {
+                        class: peak.class,
+                        score: *q,
+                        box_xyxy: *corner,
+                        detection,
+                    });
+                }
             }
         }
         Ok(out)
@@ -669,10 +802,11 @@ mod tests {
         let options = DetectOptions {
             samples: 0,
             min_score: 0.3,
+            candidate_score: None,
             max_detections: 10,
             downscale: 1,
         };
-        let peaks = find_peaks(&heat, 1, 3, 4, 3, 3, &options);
+        let peaks = find_peaks(&heat, 1, 3, 4, 3, 3, 0.3, &options);
         let cells: Vec<(usize, usize)> = peaks.iter().map(|p| (p.row, p.col)).collect();
         assert_eq!(cells, vec![(0, 1), (0, 2), (2, 0)]);
         let top = find_peaks(
@@ -682,6 +816,7 @@ mod tests {
             4,
             3,
             4,
+            0.3,
             &DetectOptions {
                 max_detections: 1,
                 ..options
@@ -690,7 +825,7 @@ mod tests {
         assert_eq!((top[0].row, top[0].col), (2, 3));
         // Two classes peaking at one cell: the stronger one keeps it.
         let two = [0.8, 0.1, 0.6, 0.1];
-        let peaks = find_peaks(&two, 2, 1, 2, 1, 2, &options);
+        let peaks = find_peaks(&two, 2, 1, 2, 1, 2, 0.3, &options);
         assert_eq!(
             peaks.iter().map(|p| (p.class, p.col)).collect::<Vec<_>>(),
             vec![(0, 0)]

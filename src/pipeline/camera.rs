@@ -3,6 +3,11 @@
 //! A particle pipeline runs its own box head (its seeded dropout generators make Monte-Carlo
 //! passes repeat for the same frames); an occupancy pipeline shares the occupancy network,
 //! which holds no per-stream state.
+//!
+//! A detector whose head samples the heatmap (`DetectorMeta::membership`) gives Monte-Carlo
+//! sets that differ in which detections they hold; [`SampleScores`] says which score each box of
+//! such a set carries into the particle filter (whose `mc` mode still draws every box of the
+//! particle's pass with its calibrated probability).
 
 use std::sync::Arc;
 
@@ -10,9 +15,58 @@ use super::StepError;
 use crate::core::particle::tracker::SetMode;
 use crate::formats::config::OccupancySettings;
 use crate::formats::particle::ParticleSettings;
-use crate::inference::boxes::{BoxHead, DetectOptions};
+use crate::inference::boxes::{BoxDetections, BoxHead, DetectOptions};
 use crate::inference::occupancy::OccupancyNet;
 use crate::wire::convert::{self, FrameContent};
+
+/// The score a box of a membership-sampled Monte-Carlo set carries (the filter reads its
+/// calibrated probability, and its `mc` mode keeps the box with that probability).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum SampleScores {
+    /// The detection's frequency over the K samples: the filter's probability of the box is its
+    /// frequency (under the default `sigmoid` calibration), and the box is in the sets where it
+    /// passed. The filter's own draw then thins it once more: a particle holds it at a rate of
+    /// frequency², which a filter reading the sample's membership as given would not do.
+    #[default]
+    Frequency,
+    /// The peak as sample k saw it (the sampled heatmap value).
+    Sampled,
+    /// Probability 1 − 10⁻⁶: membership comes from the samples alone (a particle of pass k
+    /// holds exactly sample k's boxes), so a box's share of the particles is its frequency. The
+    /// tracks' reported scores lose the detector's confidence.
+    Kept,
+}
+
+impl std::str::FromStr for SampleScores {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "frequency" => Ok(SampleScores::Frequency),
+            "sampled" => Ok(SampleScores::Sampled),
+            "kept" => Ok(SampleScores::Kept),
+            other => Err(format!(
+                "sample scores {other:?}: expected frequency, sampled or kept"
+            )),
+        }
+    }
+}
+
+/// Rewrites the scores of the Monte-Carlo sets' boxes as `policy` says (only detections with
+/// a frequency, that is from a head that samples the heatmap, are touched).
+pub fn apply_sample_scores(found: &mut BoxDetections, policy: SampleScores) {
+    for set in &mut found.samples {
+        for b in set.iter_mut() {
+            let Some(frequency) = found.detections[b.detection].frequency else {
+                continue;
+            };
+            b.score = match policy {
+                SampleScores::Frequency => frequency,
+                SampleScores::Sampled => b.score,
+                SampleScores::Kept => 1.0,
+            };
+        }
+    }
+}
 
 /// A detector attached to a pipeline, with the settings it runs under.
 pub enum Camera {
@@ -23,6 +77,7 @@ pub enum Camera {
         /// Only these detector classes are tracked; `None` = all.
         tracked: Option<Vec<String>>,
         monte_carlo: bool,
+        sample_scores: SampleScores,
     },
     /// The occupancy network: a probability map.
     Occupancy {
@@ -39,7 +94,16 @@ impl Camera {
             options: DetectOptions::from(&settings.camera),
             tracked: settings.camera.classes.clone(),
             monte_carlo: settings.tracker.detection_sets == SetMode::MonteCarlo,
+            sample_scores: SampleScores::default(),
         }
+    }
+
+    /// The same stage with another [`SampleScores`] (box detectors only).
+    pub fn with_sample_scores(mut self, policy: SampleScores) -> Self {
+        if let Camera::Boxes { sample_scores, .. } = &mut self {
+            *sample_scores = policy;
+        }
+        self
     }
 
     /// An occupancy pipeline's camera stage.
@@ -65,10 +129,14 @@ impl Camera {
                 options,
                 tracked,
                 monte_carlo,
+                sample_scores,
             } => {
-                let found = head
+                let mut found = head
                     .detect_rgb(width, height, rgb, options)
                     .map_err(detector)?;
+                if *monte_carlo {
+                    apply_sample_scores(&mut found, *sample_scores);
+                }
                 Ok(convert::camera_boxes(
                     &found,
                     &head.meta().classes,
