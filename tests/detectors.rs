@@ -54,11 +54,25 @@ fn synthetic_detector_samples_are_random_within_a_frame_and_repeat_across_runs()
     assert_eq!((found.width, found.height), (320, 240));
     assert!(!found.detections.is_empty());
     assert_eq!(found.samples.len(), 8);
+    // The head samples the heatmap too (issue #19): a set holds the detections whose peak
+    // passes in that sample, with the peak it had there; a detection's confidence is its
+    // frequency over the sets.
+    assert!(detector.meta.membership);
+    let mut count = vec![0usize; found.detections.len()];
     for set in &found.samples {
-        assert_eq!(set.len(), found.detections.len());
+        for b in set {
+            count[b.detection] += 1;
+            assert_eq!(b.class, found.detections[b.detection].class);
+            assert!(b.score >= 0.3 && b.score <= 1.0, "{b:?}");
+        }
+    }
+    for (d, &c) in found.detections.iter().zip(&count) {
+        assert!(c >= 1, "{d:?}");
+        assert_eq!(d.frequency, Some(c as f32 / 8.0));
+        assert_eq!(d.score, c as f32 / 8.0);
+        assert!(d.peak >= DetectOptions::default().candidates());
     }
     for d in &found.detections {
-        assert!(d.score >= 0.3 && d.score <= 1.0);
         assert!(d.box_xyxy[2] > d.box_xyxy[0] && d.box_xyxy[3] > d.box_xyxy[1]);
         for a in 0..4 {
             assert!(d.cov_xyxy[a * 4 + a] > 0.0, "{d:?}");
@@ -81,7 +95,17 @@ fn synthetic_detector_samples_are_random_within_a_frame_and_repeat_across_runs()
     let b = detect(&mut again, &img, &off);
     assert!(a.samples.is_empty());
     assert_eq!(a, b);
-    assert_eq!(a.detections.len(), found.detections.len());
+    // MC off: the deterministic peaks at or above min_score, as before issue #19; MC on finds
+    // them among its candidates, with the same peak.
+    assert!(a.detections.iter().all(|d| d.frequency.is_none() && d.score == d.peak));
+    for d in found.detections.iter().filter(|d| d.peak >= 0.3) {
+        assert!(
+            a.detections
+                .iter()
+                .any(|o| o.class == d.class && o.peak == d.peak),
+            "{d:?}"
+        );
+    }
 }
 
 struct Truth {
@@ -129,7 +153,8 @@ fn synthetic_detector_finds_the_objects_and_its_covariance_covers_the_truth() {
         let mut head = detector.head().unwrap();
         let found = detect(&mut head, &rgb(&dir.join(name)), &options);
         let mut used = vec![false; objects.len()];
-        for d in &found.detections {
+        // The confidence is the frequency over the 30 samples: the same threshold as the peak's.
+        for d in found.detections.iter().filter(|d| d.score >= options.min_score) {
             let best = objects
                 .iter()
                 .enumerate()
@@ -254,8 +279,13 @@ fn detect_prints_boxes_covariances_samples_and_an_overlay() {
     }
     let samples = v["samples"].as_array().unwrap();
     assert_eq!(samples.len(), 5);
-    assert_eq!(samples[0].as_array().unwrap().len(), detections.len());
+    // Sets hold the detections that pass in them; every detection's frequency is printed.
+    assert!(samples[0].as_array().unwrap().len() <= detections.len());
     assert!(samples[0][0].get("cov").is_none());
+    for d in detections {
+        let f = d["frequency"].as_f64().unwrap();
+        assert!(f > 0.0 && f <= 1.0 && d["score"].as_f64() == Some(f), "{d}");
+    }
     let drawn = ::image::open(&overlay).unwrap();
     assert_eq!((drawn.width(), drawn.height()), (320, 240));
 }

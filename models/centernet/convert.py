@@ -631,6 +631,9 @@ def convert(g: TfGraph, box_dropout: float = 0.1) -> Converted:
         "tracker.input_multiple": str(input_multiple),
         "tracker.head_receptive_field": str(rf),
         "tracker.box_dropout": repr(float(box_dropout)),
+        # The capability flag of docs/DETECTORS.md: dropout sits only in front of the box
+        # branch, the heatmap is deterministic, so every Monte-Carlo sample holds every peak.
+        "tracker.mc_membership": "fixed",
         "tracker.source": SOURCE,
     }
     for name in COCO_CLASSES:

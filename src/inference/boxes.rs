@@ -280,36 +280,18 @@ fn read_meta(
             format!("covariance scale must be positive, got {covariance_scale}"),
         ));
     }
-    let membership = match meta_value(session, path, "tracker.mc_membership")?.as_deref() {
-        None | Some("fixed") => Membership::Fixed,
-        Some("heatmap") => Membership::Heatmap,
-        Some(other) => {
-            return Err(ModelError::contract(
-                path,
-                format!("metadata `tracker.mc_membership` = {other:?}: must be `fixed` or `heatmap`"),
-            ))
-        }
+    let declared = meta_value(session, path, "tracker.mc_membership")?;
+    let heat_rf = match declared.as_deref() {
+        Some("heatmap") => Some(meta_number(
+            session,
+            path,
+            "tracker.heatmap_receptive_field",
+            None,
+        )?),
+        _ => None,
     };
-    if membership == Membership::Heatmap {
-        let rf: usize = meta_number(session, path, "tracker.heatmap_receptive_field", None)?;
-        if rf % 2 == 0 || rf + 2 > receptive_field {
-            return Err(ModelError::contract(
-                path,
-                format!("heatmap receptive field must be odd and at most the head's receptive field − 2 ({}), got {rf}: the crop must hold every sample's 3 × 3 peak window", receptive_field.saturating_sub(2)),
-            ));
-        }
-        if !heatmap_output {
-            return Err(ModelError::contract(
-                &path.with_file_name(HEAD_FILE),
-                "metadata `tracker.mc_membership` = \"heatmap\" but the box head has no `heatmap` output",
-            ));
-        }
-    } else if heatmap_output {
-        return Err(ModelError::contract(
-            &path.with_file_name(HEAD_FILE),
-            "the box head has a `heatmap` output: metadata `tracker.mc_membership` must be \"heatmap\" (with `tracker.heatmap_receptive_field`)",
-        ));
-    }
+    let membership = membership_of(declared.as_deref(), heat_rf, receptive_field, heatmap_output)
+        .map_err(|message| ModelError::contract(path, message))?;
     Ok(DetectorMeta {
         classes,
         stride,
@@ -320,6 +302,40 @@ fn read_meta(
         membership: membership == Membership::Heatmap,
         source: meta_value(session, path, "tracker.source")?.unwrap_or_default(),
     })
+}
+
+/// What `tracker.mc_membership` (and, for `heatmap`, `tracker.heatmap_receptive_field`) say,
+/// checked against the head's receptive field P and whether the head has a `heatmap` output.
+fn membership_of(
+    declared: Option<&str>,
+    heat_rf: Option<usize>,
+    receptive_field: usize,
+    heatmap_output: bool,
+) -> Result<Membership, String> {
+    match (declared, heatmap_output) {
+        (None | Some("fixed"), false) => Ok(Membership::Fixed),
+        (None | Some("fixed"), true) => Err(
+            "the box head has a `heatmap` output: metadata `tracker.mc_membership` must be \
+             \"heatmap\" (with `tracker.heatmap_receptive_field`)"
+                .into(),
+        ),
+        (Some("heatmap"), false) => Err(
+            "metadata `tracker.mc_membership` = \"heatmap\" but the box head has no `heatmap` output"
+                .into(),
+        ),
+        (Some("heatmap"), true) => match heat_rf {
+            Some(rf) if rf % 2 == 1 && rf + 2 <= receptive_field => Ok(Membership::Heatmap),
+            other => Err(format!(
+                "metadata `tracker.heatmap_receptive_field` must be odd and at most the head's \
+                 receptive field − 2 ({}), got {other:?}: the crops must hold every sample's \
+                 3 × 3 peak window",
+                receptive_field.saturating_sub(2)
+            )),
+        },
+        (Some(other), _) => Err(format!(
+            "metadata `tracker.mc_membership` = {other:?}: must be `fixed` or `heatmap`"
+        )),
+    }
 }
 
 /// The head session, whether it has `box_log_var` and whether it has `heatmap`.
@@ -830,6 +846,26 @@ mod tests {
             peaks.iter().map(|p| (p.class, p.col)).collect::<Vec<_>>(),
             vec![(0, 0)]
         );
+    }
+
+    #[test]
+    fn membership_metadata_must_match_the_head() {
+        use Membership::{Fixed, Heatmap};
+        assert_eq!(membership_of(None, None, 5, false), Ok(Fixed));
+        assert_eq!(membership_of(Some("fixed"), None, 5, false), Ok(Fixed));
+        assert_eq!(membership_of(Some("heatmap"), Some(3), 5, true), Ok(Heatmap));
+        // A heatmap output that the metadata does not declare, and the other way round.
+        assert!(membership_of(None, None, 5, true)
+            .unwrap_err()
+            .contains("tracker.mc_membership"));
+        assert!(membership_of(Some("heatmap"), Some(3), 5, false)
+            .unwrap_err()
+            .contains("no `heatmap` output"));
+        // The crop must hold the 3 × 3 window of every sample: RF + 2 <= P, odd.
+        for rf in [Some(5), Some(2), None] {
+            assert!(membership_of(Some("heatmap"), rf, 5, true).is_err());
+        }
+        assert!(membership_of(Some("sometimes"), None, 5, false).is_err());
     }
 
     #[test]
