@@ -95,6 +95,22 @@ fn synthetic_detector_samples_are_random_within_a_frame_and_repeat_across_runs()
     let b = detect(&mut again, &img, &off);
     assert!(a.samples.is_empty());
     assert_eq!(a, b);
+    // Heatmap samples ignored: every set holds every deterministic peak >= min_score.
+    let fixed = detect(
+        &mut detector.head().unwrap(),
+        &img,
+        &DetectOptions {
+            sample_membership: false,
+            ..mc
+        },
+    );
+    for set in &fixed.samples {
+        assert_eq!(set.len(), fixed.detections.len());
+    }
+    assert!(fixed
+        .detections
+        .iter()
+        .all(|d| d.frequency.is_none() && d.score == d.peak && d.peak >= 0.3));
     // MC off: the deterministic peaks at or above min_score, as before issue #19; MC on finds
     // them among its candidates, with the same peak.
     assert!(a.detections.iter().all(|d| d.frequency.is_none() && d.score == d.peak));

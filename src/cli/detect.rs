@@ -234,6 +234,7 @@ fn run_boxes(args: &DetectArgs, dir: &Path) -> Result<BoxReport> {
         samples,
         min_score: args.min_score,
         candidate_score: None,
+        sample_membership: true,
         max_detections: 100,
         downscale: args.downscale,
     };

@@ -152,6 +152,9 @@ pub struct DetectOptions {
     /// With heatmap sampling and K ≥ 1: the deterministic peaks at or above this are the
     /// candidates whose peak each sample tests (`None`: a third of `min_score`).
     pub candidate_score: Option<f32>,
+    /// Use the head's heatmap samples when it has them (`false`: every sample holds every
+    /// detection, scored by its deterministic peak, as with a `fixed` head).
+    pub sample_membership: bool,
     pub max_detections: usize,
     /// [`BoxHead::detect_rgb`] shrinks the image this many times before the network (box
     /// filter) and scales boxes and covariances back: about f² times less work.
@@ -164,6 +167,7 @@ impl Default for DetectOptions {
             samples: 20,
             min_score: 0.3,
             candidate_score: None,
+            sample_membership: true,
             max_detections: 100,
             downscale: 1,
         }
@@ -171,6 +175,11 @@ impl Default for DetectOptions {
 }
 
 impl DetectOptions {
+    /// Whether this run samples membership: a `heatmap` head, K ≥ 1 and `sample_membership`.
+    pub fn membership(&self, meta: &DetectorMeta) -> bool {
+        meta.membership && self.sample_membership && self.samples > 0
+    }
+
     /// The candidates' threshold under heatmap sampling: `candidate_score`, else a third of
     /// `min_score`, never above `min_score`.
     pub fn candidates(&self) -> f32 {
@@ -186,6 +195,7 @@ impl From<&crate::formats::particle::CameraDetector> for DetectOptions {
             samples: c.samples,
             min_score: c.min_score as f32,
             candidate_score: None,
+            sample_membership: true,
             max_detections: c.max_detections,
             downscale: c.downscale,
         }
@@ -440,7 +450,7 @@ impl BoxDetector {
         let channels = feat_shape[1] as usize;
         let rows = image.height.div_ceil(s).min(gh);
         let cols = image.width.div_ceil(s).min(gw);
-        let threshold = if self.meta.membership && options.samples > 0 {
+        let threshold = if options.membership(&self.meta) {
             options.candidates()
         } else {
             options.min_score
@@ -671,7 +681,7 @@ impl BoxHead {
         };
         // Heatmap sampling: the sampled heatmap of every crop, when the head has one and
         // dropout is on.
-        let sampled_heat = match (meta.membership && options.samples > 0, outputs.get("heatmap")) {
+        let sampled_heat = match (options.membership(meta), outputs.get("heatmap")) {
             (true, Some(v)) => {
                 let (shape, heat) = v.try_extract_tensor::<f32>().map_err(run)?;
                 let want = [n as i64, meta.classes.len() as i64, p as i64, p as i64];
@@ -819,6 +829,7 @@ mod tests {
             samples: 0,
             min_score: 0.3,
             candidate_score: None,
+            sample_membership: true,
             max_detections: 10,
             downscale: 1,
         };

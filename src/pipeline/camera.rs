@@ -23,18 +23,23 @@ use crate::wire::convert::{self, FrameContent};
 /// calibrated probability, and its `mc` mode keeps the box with that probability).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum SampleScores {
+    /// The peak as sample k saw it (the sampled heatmap value): the issue's reading, and the
+    /// best of the three on the generated camera sequences
+    /// (`docs/results-issue19-membership.md`).
+    #[default]
+    Sampled,
     /// The detection's frequency over the K samples: the filter's probability of the box is its
     /// frequency (under the default `sigmoid` calibration), and the box is in the sets where it
     /// passed. The filter's own draw then thins it once more: a particle holds it at a rate of
     /// frequency², which a filter reading the sample's membership as given would not do.
-    #[default]
     Frequency,
-    /// The peak as sample k saw it (the sampled heatmap value).
-    Sampled,
     /// Probability 1 − 10⁻⁶: membership comes from the samples alone (a particle of pass k
     /// holds exactly sample k's boxes), so a box's share of the particles is its frequency. The
     /// tracks' reported scores lose the detector's confidence.
     Kept,
+    /// The head's heatmap samples are not used: every set holds every detection (the
+    /// deterministic peaks at or above `min_score`) with its peak, as from a `fixed` head.
+    Fixed,
 }
 
 impl std::str::FromStr for SampleScores {
@@ -44,8 +49,9 @@ impl std::str::FromStr for SampleScores {
             "frequency" => Ok(SampleScores::Frequency),
             "sampled" => Ok(SampleScores::Sampled),
             "kept" => Ok(SampleScores::Kept),
+            "fixed" => Ok(SampleScores::Fixed),
             other => Err(format!(
-                "sample scores {other:?}: expected frequency, sampled or kept"
+                "sample scores {other:?}: expected sampled, frequency, kept or fixed"
             )),
         }
     }
@@ -63,6 +69,7 @@ pub fn apply_sample_scores(found: &mut BoxDetections, policy: SampleScores) {
                 SampleScores::Frequency => frequency,
                 SampleScores::Sampled => b.score,
                 SampleScores::Kept => 1.0,
+                SampleScores::Fixed => b.score,
             };
         }
     }
@@ -100,8 +107,14 @@ impl Camera {
 
     /// The same stage with another [`SampleScores`] (box detectors only).
     pub fn with_sample_scores(mut self, policy: SampleScores) -> Self {
-        if let Camera::Boxes { sample_scores, .. } = &mut self {
+        if let Camera::Boxes {
+            sample_scores,
+            options,
+            ..
+        } = &mut self
+        {
             *sample_scores = policy;
+            options.sample_membership = policy != SampleScores::Fixed;
         }
         self
     }
