@@ -113,7 +113,10 @@ fn synthetic_detector_samples_are_random_within_a_frame_and_repeat_across_runs()
         .all(|d| d.frequency.is_none() && d.score == d.peak && d.peak >= 0.3));
     // MC off: the deterministic peaks at or above min_score, as before issue #19; MC on finds
     // them among its candidates, with the same peak.
-    assert!(a.detections.iter().all(|d| d.frequency.is_none() && d.score == d.peak));
+    assert!(a
+        .detections
+        .iter()
+        .all(|d| d.frequency.is_none() && d.score == d.peak));
     for d in found.detections.iter().filter(|d| d.peak >= 0.3) {
         assert!(
             a.detections
@@ -170,7 +173,11 @@ fn synthetic_detector_finds_the_objects_and_its_covariance_covers_the_truth() {
         let found = detect(&mut head, &rgb(&dir.join(name)), &options);
         let mut used = vec![false; objects.len()];
         // The confidence is the frequency over the 30 samples: the same threshold as the peak's.
-        for d in found.detections.iter().filter(|d| d.score >= options.min_score) {
+        for d in found
+            .detections
+            .iter()
+            .filter(|d| d.score >= options.min_score)
+        {
             let best = objects
                 .iter()
                 .enumerate()

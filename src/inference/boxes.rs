@@ -300,8 +300,13 @@ fn read_meta(
         )?),
         _ => None,
     };
-    let membership = membership_of(declared.as_deref(), heat_rf, receptive_field, heatmap_output)
-        .map_err(|message| ModelError::contract(path, message))?;
+    let membership = membership_of(
+        declared.as_deref(),
+        heat_rf,
+        receptive_field,
+        heatmap_output,
+    )
+    .map_err(|message| ModelError::contract(path, message))?;
     Ok(DetectorMeta {
         classes,
         stride,
@@ -742,9 +747,8 @@ impl BoxHead {
                     .collect(),
                 None => vec![Some(peak.score); k],
             };
-            let frequency = sampled_heat.map(|_| {
-                scores.iter().filter(|q| q.is_some()).count() as f32 / k as f32
-            });
+            let frequency = sampled_heat
+                .map(|_| scores.iter().filter(|q| q.is_some()).count() as f32 / k as f32);
             if frequency == Some(0.0) {
                 continue; // a candidate that passes in no sample
             }
@@ -864,7 +868,10 @@ mod tests {
         use Membership::{Fixed, Heatmap};
         assert_eq!(membership_of(None, None, 5, false), Ok(Fixed));
         assert_eq!(membership_of(Some("fixed"), None, 5, false), Ok(Fixed));
-        assert_eq!(membership_of(Some("heatmap"), Some(3), 5, true), Ok(Heatmap));
+        assert_eq!(
+            membership_of(Some("heatmap"), Some(3), 5, true),
+            Ok(Heatmap)
+        );
         // A heatmap output that the metadata does not declare, and the other way round.
         assert!(membership_of(None, None, 5, true)
             .unwrap_err()
