@@ -25,7 +25,7 @@ use crate::wire::convert::{self, FrameContent};
 pub enum SampleScores {
     /// The peak as sample k saw it (the sampled heatmap value): the issue's reading, and the
     /// best of the three on the generated camera sequences
-    /// (`docs/results-issue19-membership.md`).
+    /// (`docs/RESULTS.md`, issue #19).
     #[default]
     Sampled,
     /// The detection's frequency over the K samples: the filter's probability of the box is its
