@@ -104,11 +104,16 @@ impl PixelSet {
         if near.is_empty() {
             return;
         }
+        let mut rivals = Vec::new();
         for run in &cluster.runs {
-            let y = i64::from(run.y);
+            let (y, a, b) = (i64::from(run.y), i64::from(run.x1), i64::from(run.x2));
+            run_rivals(&own, &near, y, a, b, &mut rivals);
+            if rivals.is_empty() {
+                continue;
+            }
             let row = (y - y0) as usize * rw;
-            for x in i64::from(run.x1)..i64::from(run.x2) {
-                if owner_is_other(&own, &near, x, y) {
+            for x in a..b {
+                if owner_is_other(&own, &rivals, x, y) {
                     local[row + (x - x0) as usize] = NOT_MEMBER;
                 }
             }
@@ -165,6 +170,37 @@ fn near_boxes(others: &[PixelBox], region: PixelBox) -> Vec<PixelBox> {
         .collect()
 }
 
+/// The boxes of `near` that may be strictly nearer than `own` to some pixel of the run
+/// `a..b` of row `y`, into `out`: a box whose distance to every pixel of the run is at least
+/// the largest distance of `own` to one (its ring distance along a row is convex, so the
+/// largest is at an end of the run) can be nearer to none. For most runs none can, and the
+/// pixel-by-pixel test is skipped: the split is the same, only cheaper.
+fn run_rivals(own: &PixelBox, near: &[PixelBox], y: i64, a: i64, b: i64, out: &mut Vec<PixelBox>) {
+    out.clear();
+    if a >= b || near.is_empty() {
+        return;
+    }
+    let gap = |lo: i64, hi: i64, v: i64| (lo - v).max(v + 1 - hi).max(0);
+    let own_far =
+        gap(own.y1, own.y2, y)
+            .max(gap(own.x1, own.x2, a))
+            .max(gap(own.x1, own.x2, b - 1));
+    if own_far == 0 {
+        return;
+    }
+    out.extend(near.iter().copied().filter(|o| {
+        // The nearest a pixel of the run comes to `o` along x: 0 if the run meets its columns.
+        let dx = if b <= o.x1 {
+            o.x1 - (b - 1)
+        } else if a >= o.x2 {
+            a + 1 - o.x2
+        } else {
+            0
+        };
+        gap(o.y1, o.y2, y).max(dx) < own_far
+    }));
+}
+
 /// Whether pixel (x, y) is strictly nearer (in L∞ rings) to one of `others` than to `own`.
 #[inline]
 fn owner_is_other(own: &PixelBox, others: &[PixelBox], x: i64, y: i64) -> bool {
@@ -190,10 +226,17 @@ pub(super) fn shared_guide_box(
     };
     let near = near_boxes(others, bounds);
     let (mut x1, mut y1, mut x2, mut y2) = (i64::MAX, i64::MAX, i64::MIN, i64::MIN);
+    let mut rivals = Vec::new();
     for run in &c.runs {
-        let y = i64::from(run.y);
-        for x in i64::from(run.x1)..i64::from(run.x2) {
-            if !owner_is_other(&own, &near, x, y) {
+        let (y, a, b) = (i64::from(run.y), i64::from(run.x1), i64::from(run.x2));
+        run_rivals(&own, &near, y, a, b, &mut rivals);
+        if rivals.is_empty() {
+            (x1, x2) = (x1.min(a), x2.max(b));
+            (y1, y2) = (y1.min(y), y2.max(y + 1));
+            continue;
+        }
+        for x in a..b {
+            if !owner_is_other(&own, &rivals, x, y) {
                 (x1, x2) = (x1.min(x), x2.max(x + 1));
                 (y1, y2) = (y1.min(y), y2.max(y + 1));
             }
@@ -234,6 +277,7 @@ pub(super) fn extent_box(
     let own = pixel_box(m);
     let near = near_boxes(others, limit);
     let (mut x1, mut y1, mut x2, mut y2) = (i64::MAX, i64::MAX, i64::MIN, i64::MIN);
+    let mut rivals = Vec::new();
     for run in &c.runs {
         let y = i64::from(run.y);
         if y < limit.y1 || y >= limit.y2 {
@@ -243,15 +287,17 @@ pub(super) fn extent_box(
             i64::from(run.x1).max(limit.x1),
             i64::from(run.x2).min(limit.x2),
         );
-        if near.is_empty() {
-            if a < b {
-                (x1, x2) = (x1.min(a), x2.max(b));
-                (y1, y2) = (y1.min(y), y2.max(y + 1));
-            }
+        if a >= b {
+            continue;
+        }
+        run_rivals(&own, &near, y, a, b, &mut rivals);
+        if rivals.is_empty() {
+            (x1, x2) = (x1.min(a), x2.max(b));
+            (y1, y2) = (y1.min(y), y2.max(y + 1));
             continue;
         }
         for x in a..b {
-            if !owner_is_other(&own, &near, x, y) {
+            if !owner_is_other(&own, &rivals, x, y) {
                 (x1, x2) = (x1.min(x), x2.max(x + 1));
                 (y1, y2) = (y1.min(y), y2.max(y + 1));
             }
