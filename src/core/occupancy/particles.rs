@@ -365,6 +365,45 @@ fn lower_times(out: &mut Vector4<f64>, mean: &Vector4<f64>, l: &Matrix4<f64>, z:
     }
 }
 
+/// The log likelihood ratio of a frame for a track's existence, with each hypothesis' pixel
+/// evidence counted as at most `evidence_pixels` independent pixels: log mean over the
+/// hypotheses of exp(log prior ratio + c·pixel gain), c = min(1, evidence_pixels / box area).
+/// A map's pixels are not independent readings: when a network's belief about an object
+/// wavers, all its pixels waver together, and thousands of pixels at p = 0.45 would otherwise
+/// add up to hundreds of nats against an object the network is merely unsure of. Each box's
+/// evidence becomes its mean per-pixel log ratio times at most `evidence_pixels`: certain
+/// absence (≈ −1.2 nats a pixel) still ends a track in one frame, an uncertain frame (≈ −0.1)
+/// lowers its existence a little. `gains` are the full log weights, `pixel_gains` their pixel
+/// part; `capped` is scratch space.
+fn capped_log_factor(
+    evidence_pixels: f64,
+    boxes: &[PixelBox],
+    gains: &[f64],
+    pixel_gains: &[f64],
+    capped: &mut Vec<f64>,
+) -> f64 {
+    capped.clear();
+    capped.extend(
+        boxes
+            .iter()
+            .zip(gains)
+            .zip(pixel_gains)
+            .map(|((b, &g), &p)| {
+                let area = ((b.x2 - b.x1) * (b.y2 - b.y1)).max(1) as f64;
+                g - p + p * (evidence_pixels / area).min(1.0)
+            }),
+    );
+    let max = capped.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    if !max.is_finite() {
+        return max;
+    }
+    for v in capped.iter_mut() {
+        *v -= max;
+    }
+    exp_nonpositive_in_place(capped);
+    max + (capped.iter().sum::<f64>() / capped.len() as f64).ln()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -420,43 +459,4 @@ mod tests {
             }
         }
     }
-}
-
-/// The log likelihood ratio of a frame for a track's existence, with each hypothesis' pixel
-/// evidence counted as at most `evidence_pixels` independent pixels: log mean over the
-/// hypotheses of exp(log prior ratio + c·pixel gain), c = min(1, evidence_pixels / box area).
-/// A map's pixels are not independent readings: when a network's belief about an object
-/// wavers, all its pixels waver together, and thousands of pixels at p = 0.45 would otherwise
-/// add up to hundreds of nats against an object the network is merely unsure of. Each box's
-/// evidence becomes its mean per-pixel log ratio times at most `evidence_pixels`: certain
-/// absence (≈ −1.2 nats a pixel) still ends a track in one frame, an uncertain frame (≈ −0.1)
-/// lowers its existence a little. `gains` are the full log weights, `pixel_gains` their pixel
-/// part; `capped` is scratch space.
-fn capped_log_factor(
-    evidence_pixels: f64,
-    boxes: &[PixelBox],
-    gains: &[f64],
-    pixel_gains: &[f64],
-    capped: &mut Vec<f64>,
-) -> f64 {
-    capped.clear();
-    capped.extend(
-        boxes
-            .iter()
-            .zip(gains)
-            .zip(pixel_gains)
-            .map(|((b, &g), &p)| {
-                let area = ((b.x2 - b.x1) * (b.y2 - b.y1)).max(1) as f64;
-                g - p + p * (evidence_pixels / area).min(1.0)
-            }),
-    );
-    let max = capped.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-    if !max.is_finite() {
-        return max;
-    }
-    for v in capped.iter_mut() {
-        *v -= max;
-    }
-    exp_nonpositive_in_place(capped);
-    max + (capped.iter().sum::<f64>() / capped.len() as f64).ln()
 }
