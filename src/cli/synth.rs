@@ -22,6 +22,7 @@ use thiserror::Error;
 
 use crate::formats::mot;
 use crate::formats::occupancy::{self, OccupancyFileError, MAX_PIXELS};
+use crate::synth::boxes::{self, BoxSceneConfig};
 use crate::synth::crossing::{CrossingConfig, CrossingScene, Phenomena};
 use crate::synth::occupancy::{SequenceGenerator, SynthConfig};
 
@@ -33,6 +34,129 @@ pub enum SynthCommand {
     /// objects whose blobs merge and split, weak objects, one-frame uncertainty dropouts,
     /// clutter and pixel noise, each of which can be left out.
     Crossing(CrossingArgs),
+    /// Detector-output sequences for particle mode (MOTChallenge `det/det.txt`, `gt/gt.txt`,
+    /// `seqinfo.ini`; 1242 × 375, 10 Hz): moving boxes, noisy detections with runs of misses,
+    /// Poisson false boxes, logit-like scores that overlap between true and false boxes.
+    Boxes(BoxesArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct BoxesArgs {
+    /// Where to write the `box-<NNNN>/` sequence folders (created if missing).
+    #[arg(long)]
+    pub output: PathBuf,
+    #[arg(long, default_value_t = 3)]
+    pub sequences: usize,
+    /// Frames per sequence.
+    #[arg(long, default_value_t = 200)]
+    pub frames: usize,
+    /// Objects in view at a time (a leaving object is replaced).
+    #[arg(long, default_value_t = 8)]
+    pub objects: usize,
+    /// Expected false boxes per frame (Poisson).
+    #[arg(long, default_value_t = 1.0)]
+    pub clutter: f64,
+    /// Chance per frame that a visible object's detection is missing.
+    #[arg(long, default_value_t = 0.05)]
+    pub miss: f64,
+    /// Mean raw score (logit) of true boxes; false boxes have mean −0.5, both spread 1.5.
+    #[arg(long, default_value_t = 3.0)]
+    pub true_score: f64,
+    /// Seed: the same flags and seed write the same files, byte for byte.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+impl BoxesArgs {
+    pub fn validate(&self) -> Result<BoxSceneConfig> {
+        if !(1..=MAX_FRAMES).contains(&self.frames) {
+            bail!("--frames {} is outside 1..={MAX_FRAMES}", self.frames);
+        }
+        if !(1..=MAX_SEQUENCES).contains(&self.sequences) {
+            bail!("--sequences {} is outside 1..={MAX_SEQUENCES}", self.sequences);
+        }
+        if !(1..=MAX_BOX_OBJECTS).contains(&self.objects) {
+            bail!("--objects {} is outside 1..={MAX_BOX_OBJECTS}", self.objects);
+        }
+        if !(0.0..=50.0).contains(&self.clutter) {
+            bail!("--clutter {} is outside [0, 50]", self.clutter);
+        }
+        if !(0.0..=1.0).contains(&self.miss) {
+            bail!("--miss {} is outside [0, 1]", self.miss);
+        }
+        if !(self.true_score.is_finite() && self.true_score.abs() <= 50.0) {
+            bail!("--true-score {} is outside [-50, 50]", self.true_score);
+        }
+        Ok(BoxSceneConfig {
+            frames: self.frames as u32,
+            objects: self.objects,
+            clutter_per_frame: self.clutter,
+            miss: self.miss,
+            true_score: (self.true_score, BoxSceneConfig::default().true_score.1),
+            ..BoxSceneConfig::default()
+        })
+    }
+}
+
+/// More objects than the particle tracker's 128 boxes a pass would be cut.
+pub const MAX_BOX_OBJECTS: usize = 100;
+
+/// The folder name of `tracker synth boxes`'s sequence `index`.
+pub fn boxes_name(index: usize) -> String {
+    format!("box-{index:04}")
+}
+
+/// Writes one `tracker synth boxes` sequence folder.
+fn write_box_sequence(
+    dir: &Path,
+    config: &BoxSceneConfig,
+    seed: u64,
+) -> Result<SequenceSummary, SynthError> {
+    if dir.exists() {
+        return Err(SynthError::Exists(dir.to_path_buf()));
+    }
+    let name = dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let scene = boxes::generate(config, seed);
+    let mut det = String::new();
+    for (k, frame) in scene.frames.iter().enumerate() {
+        for d in frame {
+            let b = d.bbox.to_xywh();
+            det.push_str(&format!(
+                "{},-1,{},{},{},{},{},-1,-1,-1\n",
+                k + 1,
+                b.x,
+                b.y,
+                b.w,
+                b.h,
+                d.score
+            ));
+        }
+    }
+    for sub in ["det", "gt"] {
+        let d = dir.join(sub);
+        fs::create_dir_all(&d).map_err(io_error(&d))?;
+    }
+    let det_path = dir.join("det/det.txt");
+    fs::write(&det_path, det).map_err(io_error(&det_path))?;
+    let gt_path = dir.join("gt/gt.txt");
+    let mut gt = Vec::new();
+    mot::write_ground_truth(&mut gt, &scene.ground_truth).map_err(io_error(&gt_path))?;
+    fs::write(&gt_path, gt).map_err(io_error(&gt_path))?;
+    let ini = format!(
+        "[Sequence]\nname={name}\nframeRate=10\nseqLength={}\nimWidth={}\nimHeight={}\n",
+        config.frames, config.width_px, config.height_px
+    );
+    let ini_path = dir.join("seqinfo.ini");
+    fs::write(&ini_path, ini).map_err(io_error(&ini_path))?;
+    Ok(SequenceSummary {
+        name,
+        dir: dir.to_path_buf(),
+        frames: config.frames as usize,
+        boxes: scene.ground_truth.len(),
+    })
 }
 
 #[derive(Debug, Args)]
@@ -345,6 +469,19 @@ pub fn run(cmd: &SynthCommand, stdout: &mut impl Write) -> Result<()> {
                             .map(|f| (f.probability, f.ground_truth)),
                         |path, values| occupancy::write_probability_png16(path, w, h, values),
                     )
+                },
+                stdout,
+            )
+        }
+        SynthCommand::Boxes(args) => {
+            let config = args.validate()?;
+            write_all(
+                &args.output,
+                boxes_name,
+                args.sequences,
+                |index| {
+                    let seed = crate::core::rng::sequence_seed(args.seed, &boxes_name(index));
+                    write_box_sequence(&args.output.join(boxes_name(index)), &config, seed)
                 },
                 stdout,
             )
