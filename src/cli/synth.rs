@@ -73,10 +73,16 @@ impl BoxesArgs {
             bail!("--frames {} is outside 1..={MAX_FRAMES}", self.frames);
         }
         if !(1..=MAX_SEQUENCES).contains(&self.sequences) {
-            bail!("--sequences {} is outside 1..={MAX_SEQUENCES}", self.sequences);
+            bail!(
+                "--sequences {} is outside 1..={MAX_SEQUENCES}",
+                self.sequences
+            );
         }
         if !(1..=MAX_BOX_OBJECTS).contains(&self.objects) {
-            bail!("--objects {} is outside 1..={MAX_BOX_OBJECTS}", self.objects);
+            bail!(
+                "--objects {} is outside 1..={MAX_BOX_OBJECTS}",
+                self.objects
+            );
         }
         if !(0.0..=50.0).contains(&self.clutter) {
             bail!("--clutter {} is outside [0, 50]", self.clutter);

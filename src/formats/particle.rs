@@ -147,6 +147,10 @@ struct Section {
     survival: Option<f64>,
     detection: Option<f64>,
     clutter_per_frame: Option<f64>,
+    rate_memory_frames: Option<f64>,
+    rate_prior_weight: Option<f64>,
+    score_memory_frames: Option<f64>,
+    score_prior_weight: Option<f64>,
     birth_per_frame: Option<f64>,
     gate_mahalanobis2: Option<f64>,
     measurement_std_position: Option<f64>,
@@ -322,6 +326,10 @@ fn apply(variant: Variant, s: Section, path: &Path) -> Result<ParticleSettings, 
                     })?
                     .1;
                 out.calibration_file = Some(full);
+                // A map fitted on labelled sequences is not refined online unless asked.
+                if s.score_memory_frames.is_none() {
+                    t.score_memory_frames = 0.0;
+                }
                 calibration
             }
         };
@@ -340,6 +348,10 @@ fn apply(variant: Variant, s: Section, path: &Path) -> Result<ParticleSettings, 
         survival,
         detection,
         clutter_per_frame,
+        rate_memory_frames,
+        rate_prior_weight,
+        score_memory_frames,
+        score_prior_weight,
         birth_per_frame,
         gate_mahalanobis2,
         measurement_std_position,
@@ -532,6 +544,70 @@ mod tests {
         );
         assert_eq!(b.tracker.survival, 0.9);
         assert_eq!(b.tracker.cut_boxes, CutBoxes::Measured);
+    }
+
+    #[test]
+    fn the_online_estimates_read_and_are_checked() {
+        let text = "[particle]\nrate_memory_frames = 300\nrate_prior_weight = 4\nscore_memory_frames = 50\nscore_prior_weight = 7\n";
+        let p = parse(text, Path::new("c.toml"), Variant::Particle).unwrap();
+        let t = &p.tracker;
+        assert_eq!(
+            (
+                t.rate_memory_frames,
+                t.rate_prior_weight,
+                t.score_memory_frames,
+                t.score_prior_weight
+            ),
+            (300.0, 4.0, 50.0, 7.0)
+        );
+        let d = ParticleConfig::default();
+        assert_eq!((d.rate_memory_frames, d.score_memory_frames), (0.0, 2000.0));
+        let bad = |text: &str| {
+            parse(text, Path::new("c.toml"), Variant::Particle)
+                .unwrap_err()
+                .to_string()
+        };
+        for (text, name) in [
+            (
+                "[particle]\nrate_memory_frames = 0.5\n",
+                "rate_memory_frames",
+            ),
+            ("[particle]\nrate_prior_weight = -1\n", "rate_prior_weight"),
+            (
+                "[particle]\nscore_memory_frames = -3\n",
+                "score_memory_frames",
+            ),
+            (
+                "[particle]\nscore_prior_weight = inf\n",
+                "score_prior_weight",
+            ),
+        ] {
+            let e = bad(text);
+            assert!(e.contains(name) && e.contains("[particle]"), "{e}");
+        }
+        // A fitted map is not refined unless asked; the built-in maps are.
+        let dir = tempfile::tempdir().unwrap();
+        let cal = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/configs/calibration/kitti_pointrcnn_car.toml"
+        );
+        for (extra, memory) in [("", 0.0), ("score_memory_frames = 10\n", 10.0)] {
+            let c = dir.path().join("c.toml");
+            std::fs::write(&c, format!("[particle]\ncalibration = \"{cal}\"\n{extra}")).unwrap();
+            assert_eq!(
+                read(&c, Variant::Particle)
+                    .unwrap()
+                    .tracker
+                    .score_memory_frames,
+                memory
+            );
+        }
+        let sig = parse(
+            "[particle]\ncalibration = \"sigmoid\"\n",
+            Path::new("c.toml"),
+            Variant::Particle,
+        );
+        assert_eq!(sig.unwrap().tracker.score_memory_frames, 2000.0);
     }
 
     #[test]

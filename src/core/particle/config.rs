@@ -81,6 +81,18 @@ pub struct ParticleConfig {
     pub detection: f64,
     /// κ, expected clutter boxes per frame.
     pub clutter_per_frame: f64,
+    /// Frames of memory of the online p_D and κ estimates ([`super::rates`]): each frame's
+    /// counts are discounted by `1 − 1/m`; 0 keeps `detection` and `clutter_per_frame` fixed.
+    pub rate_memory_frames: f64,
+    /// Weight of `detection` and `clutter_per_frame` as the estimates' prior, in
+    /// pseudo-observations (object-frames for p_D, frames for κ).
+    pub rate_prior_weight: f64,
+    /// Frames of memory of the online refinement of `calibration` ([`super::rates`]): boxes
+    /// the filter explains by confirmed objects teach it which scores are real; 0 keeps the
+    /// configured map.
+    pub score_memory_frames: f64,
+    /// Weight of the configured map as the refinement's prior, in boxes per log-odds bin.
+    pub score_prior_weight: f64,
     /// β, expected new objects per frame.
     pub birth_per_frame: f64,
     /// Squared Mahalanobis distance beyond which a box cannot be an object's detection.
@@ -144,6 +156,10 @@ impl Default for ParticleConfig {
             survival: 0.99,
             detection: 0.9,
             clutter_per_frame: 1.0,
+            rate_memory_frames: 0.0,
+            rate_prior_weight: 10.0,
+            score_memory_frames: 2000.0,
+            score_prior_weight: 20.0,
             birth_per_frame: 0.2,
             gate_mahalanobis2: 25.0,
             measurement_std_position: 0.05,
@@ -161,7 +177,7 @@ impl Default for ParticleConfig {
             label_iou: 0.5,
             label_memory_s: 1.0,
             label_memory_iou: 0.5,
-            report_min_score: None,
+            report_min_score: Some(0.0),
             score_decay: 0.8,
             score_miss: -1.0,
             max_bins: 8,
@@ -181,6 +197,13 @@ pub enum ConfigError {
 }
 
 impl ParticleConfig {
+    /// Whether the calibration is refined online: `score_memory_frames` > 0 and sets drawn by
+    /// probability (a fixed threshold on a map learnt from the boxes it lets through would never
+    /// hear of the boxes it drops, so threshold sets keep the configured map).
+    pub fn refines_scores(&self) -> bool {
+        self.score_memory_frames > 0.0 && !matches!(self.detection_sets, SetMode::Threshold { .. })
+    }
+
     /// The measurement's heavy tails (none at share 0).
     pub fn outliers(&self) -> Outliers {
         Outliers {
@@ -224,6 +247,34 @@ impl ParticleConfig {
             |name, v: f64| check(name, v, v > 0.0 && v.is_finite(), "positive and finite");
         positive("clutter_per_frame", self.clutter_per_frame)?;
         positive("birth_per_frame", self.birth_per_frame)?;
+        let m = self.rate_memory_frames;
+        check(
+            "rate_memory_frames",
+            m,
+            m == 0.0 || (1.0..=1e9).contains(&m),
+            "0 (fixed rates) or in [1, 1e9]",
+        )?;
+        let m = self.score_memory_frames;
+        check(
+            "score_memory_frames",
+            m,
+            m == 0.0 || (1.0..=1e9).contains(&m),
+            "0 (the configured map) or in [1, 1e9]",
+        )?;
+        let n0 = self.score_prior_weight;
+        check(
+            "score_prior_weight",
+            n0,
+            n0 >= 0.0 && n0.is_finite(),
+            "non-negative and finite",
+        )?;
+        let n0 = self.rate_prior_weight;
+        check(
+            "rate_prior_weight",
+            n0,
+            n0 >= 0.0 && n0.is_finite(),
+            "non-negative and finite",
+        )?;
         positive("gate_mahalanobis2", self.gate_mahalanobis2)?;
         positive("measurement_std_position", self.measurement_std_position)?;
         positive("measurement_std_size", self.measurement_std_size)?;

@@ -7,17 +7,22 @@ use nalgebra::Vector4;
 use super::clusters::MAX_MEMBERS;
 use super::config::{CutBoxes, ParticleConfig, SetMode};
 use super::motion::{Cut, Measurement, CX, CY, H, UNCUT, W};
+use super::rates::ScoreRefinement;
 use super::state::ImageSize;
 use super::tracker::{Detection, Frame, InputError};
 use crate::core::assignment::{greedy_matching, ScoredPair};
+use crate::core::calibration::logit;
 use crate::core::geometry::{iou, BoxXywh};
 
 /// One box of the frame, ready for the filter.
 #[derive(Clone, Copy, Debug)]
 pub(super) struct FrameBox {
     pub measurement: Measurement,
-    /// Calibrated probability that the box is real.
+    /// Calibrated probability that the box is real (refined online when
+    /// `score_memory_frames` > 0).
     pub probability: f64,
+    /// The log-odds of the configured calibration alone (the refinement's bin).
+    pub base_logit: f64,
     /// Birth group (origin) within the frame.
     pub group: u32,
     pub pixels: BoxXywh,
@@ -66,6 +71,7 @@ impl FrameBoxes {
         frame: Frame<'_>,
         config: &ParticleConfig,
         image: ImageSize,
+        refinement: &ScoreRefinement,
     ) -> Result<usize, InputError> {
         let pass_count = pass_count(frame, &config.detection_sets)?;
         let pass = |p: usize| -> &[Detection] {
@@ -83,7 +89,9 @@ impl FrameBoxes {
         for (p, out) in self.passes.iter_mut().enumerate() {
             out.clear();
             for d in pass(p) {
-                let probability = config.calibration.probability(d.score);
+                let base = config.calibration.probability(d.score);
+                let base_logit = logit(base);
+                let probability = refinement.probability(config, base, base_logit);
                 if let SetMode::Threshold { probability: tau } = config.detection_sets {
                     if probability < tau {
                         continue;
@@ -92,6 +100,7 @@ impl FrameBoxes {
                 out.push(FrameBox {
                     measurement: measurement(d, config, image),
                     probability,
+                    base_logit,
                     group: 0,
                     pixels: d.bbox.to_xywh(),
                 });

@@ -364,12 +364,25 @@ impl Labels {
         }
     }
 
-    /// Forgets the tracks of keys no bin holds.
-    pub fn forget_unheld(&mut self, bins: &[Bin]) {
+    /// Forgets the tracks of keys no bin holds; returns the hits of those that were never
+    /// reported (their boxes were, in hindsight, clutter: the online κ counts them).
+    pub fn forget_unheld(&mut self, bins: &[Bin]) -> u32 {
+        let mut phantom_hits = 0;
         self.tracks.retain(|m| {
-            bins.iter()
-                .any(|b| b.components.iter().any(|c| c.key == m.key))
+            let held = bins
+                .iter()
+                .any(|b| b.components.iter().any(|c| c.key == m.key));
+            if !held && m.id.is_none() {
+                phantom_hits += m.hits;
+            }
+            held
         });
+        phantom_hits
+    }
+
+    /// Whether `key`'s track has been reported (has an ID): a confirmed object.
+    pub fn is_confirmed(&self, key: u64) -> bool {
+        self.tracks.iter().any(|m| m.key == key && m.id.is_some())
     }
 }
 

@@ -11,7 +11,8 @@
 //!   (survivals, detection sets, associations, births, weights), `posterior` (resampling into
 //!   P_{k+1}, existence), `output` (the output frame's candidates, reports) and [`labels`] (IDs
 //!   and label memory);
-//! - [`motion`] (the per-object Kalman model) and [`clusters`] (association sums).
+//! - [`motion`] (the per-object Kalman model) and [`clusters`] (association sums);
+//! - [`rates`]: p_D and κ estimated online from the filter's own posterior.
 
 pub mod clusters;
 pub mod config;
@@ -22,6 +23,7 @@ mod output;
 mod particles;
 mod posterior;
 mod predict;
+pub mod rates;
 pub mod state;
 pub mod tracker;
 

@@ -8,6 +8,7 @@ use super::clusters::{ClusterSolver, Mask, NONE};
 use super::config::{ParticleConfig, SetMode, Weighting};
 use super::input::FrameBoxes;
 use super::predict::Prior;
+use super::rates::Rates;
 use super::state::Bin;
 use crate::core::association::log_add;
 use crate::core::rng::Rng;
@@ -27,11 +28,14 @@ pub(super) struct WeightTerms {
 }
 
 impl WeightTerms {
-    pub fn of(c: &ParticleConfig) -> Self {
-        let ln_unassociated = (c.clutter_per_frame + c.birth_per_frame).ln();
-        let ln_miss = (1.0 - c.detection).ln();
-        let offset = c.detection.ln() - ln_miss - ln_unassociated;
-        let pd_eff = c.survival * c.detection;
+    /// The terms under the frame's p_D and κ (`rates`: the configured values, or their online
+    /// estimates, [`super::rates`]).
+    pub fn of(c: &ParticleConfig, rates: Rates) -> Self {
+        let (detection, clutter) = (rates.detection, rates.clutter_per_frame);
+        let ln_unassociated = (clutter + c.birth_per_frame).ln();
+        let ln_miss = (1.0 - detection).ln();
+        let offset = detection.ln() - ln_miss - ln_unassociated;
+        let pd_eff = c.survival * detection;
         let ln_miss_eff = (1.0 - pd_eff).ln();
         let offset_eff = pd_eff.ln() - ln_miss_eff - ln_unassociated;
         WeightTerms {
@@ -39,7 +43,7 @@ impl WeightTerms {
             ln_miss,
             ln_miss_eff,
             offsets: [offset, offset_eff],
-            birth_share: c.birth_per_frame / (c.clutter_per_frame + c.birth_per_frame),
+            birth_share: c.birth_per_frame / (clutter + c.birth_per_frame),
         }
     }
 }
@@ -114,6 +118,10 @@ pub(super) struct Particles {
     /// Where each particle's sources start in `entries`, and the end.
     pub entry_start: Vec<usize>,
     pub entries: Vec<u32>,
+    /// Per particle, the boxes of its set that no object explains (clutter or births).
+    unassociated: Vec<u32>,
+    /// Per particle, its pass and its detection set.
+    pub sets: Vec<(usize, Mask)>,
     evidence_cache: Vec<SetEvidence>,
 }
 
@@ -159,6 +167,8 @@ impl Particles {
         self.cardinality.clear();
         self.entry_start.clear();
         self.entries.clear();
+        self.unassociated.clear();
+        self.sets.clear();
         self.evidence_cache.clear();
         let n = ctx.config.particles;
         let mut systematic = SystematicBins::new(ctx.bins, n, rng.uniform());
@@ -170,6 +180,7 @@ impl Particles {
             };
             let alive = survivors(ctx, b, rng);
             let included = detection_set(ctx.config, ctx.boxes, p, rng);
+            self.sets.push((p, included));
             let mut log_w = self.associate(ctx, b, p, alive, included, rng);
             if ctx.config.weighting == Weighting::PerSet {
                 log_w -= self.set_evidence(ctx, p, included);
@@ -269,6 +280,7 @@ impl Particles {
                 .push(((base + k) * index.per_component + outcome) as u32);
         }
         let unassociated = included & !used;
+        self.unassociated.push(unassociated.count_ones());
         for j in 0..ctx.boxes.pass(p).len() {
             if unassociated >> j & 1 == 1 && rng.chance(ctx.terms.birth_share) {
                 self.entries
@@ -297,6 +309,16 @@ impl Particles {
         for w in log_weights.iter_mut() {
             *w /= sum;
         }
+    }
+
+    /// The expected number of boxes of the particle's set that no object explains (clutter or
+    /// births), under the normalised weights (after [`Particles::normalise`]).
+    pub fn unexplained(&self) -> f64 {
+        self.weight
+            .iter()
+            .zip(&self.unassociated)
+            .map(|(w, &u)| w * f64::from(u))
+            .sum()
     }
 
     /// The sources of particle `i`.

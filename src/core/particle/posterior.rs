@@ -295,13 +295,20 @@ impl Posterior {
                 }
                 let k = self.key_of_source[src];
                 self.key_existence[k] += w;
-                let flat = index.flat_box(src);
-                if let (true, Some(flat)) = (marginal, flat) {
+                if let Some(flat) = index.flat_box(src) {
+                    // Read by the marginal output and by the online p_D.
                     self.key_detected_total[k] += w;
-                    self.key_logit_total[k] += w * logit(ctx.boxes.flat(flat).probability);
+                    if marginal {
+                        self.key_logit_total[k] += w * logit(ctx.boxes.flat(flat).probability);
+                    }
                 }
             }
         }
+    }
+
+    /// The index in `keys` of source `src`'s key.
+    pub fn key_of(&self, src: usize) -> usize {
+        self.key_of_source[src]
     }
 
     /// A key's existence over all particles, at most 1 (0 for a key not of this frame).

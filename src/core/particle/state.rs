@@ -14,6 +14,7 @@ use thiserror::Error;
 use super::config::{ConfigError, ParticleConfig};
 use super::labels::Labels;
 use super::motion::BoxState;
+use super::rates::{RateEstimate, ScoreRefinement};
 use super::tracker::StepStats;
 
 /// One object of a cardinality bin: its origin key and its Gaussian.
@@ -58,6 +59,14 @@ pub struct ParticleState {
     /// Frames stepped.
     pub(super) steps: u64,
     pub(super) last: StepStats,
+    /// The discounted counts behind the online p_D and κ (zero when estimation is off; absent
+    /// from states written before it existed).
+    #[serde(default)]
+    pub(super) rates: RateEstimate,
+    /// The online refinement of the score calibration (empty when off; absent from states
+    /// written before it existed).
+    #[serde(default)]
+    pub(super) scores: ScoreRefinement,
 }
 
 impl ParticleState {
@@ -73,6 +82,8 @@ impl ParticleState {
             next_key: 0,
             steps: 0,
             last: StepStats::default(),
+            rates: RateEstimate::default(),
+            scores: ScoreRefinement::default(),
         }
     }
 
@@ -140,6 +151,9 @@ impl ParticleState {
                 return Err(StateFitError::Memory { id: m.id });
             }
         }
+        if !(self.rates.is_valid() && self.scores.is_valid()) {
+            return Err(StateFitError::Rates);
+        }
         Ok(())
     }
 }
@@ -173,4 +187,6 @@ pub enum StateFitError {
     Track { key: u64 },
     #[error("the state remembers ID {id} twice or for a time that is not finite and non-negative")]
     Memory { id: u64 },
+    #[error("the state's p_D and clutter counts are not finite and non-negative")]
+    Rates,
 }

@@ -411,6 +411,9 @@ fn a_key_that_comes_back_takes_the_id_reported_in_its_place() {
             measurement_std_size: 0.02,
             acceleration_std_position: 0.5,
             acceleration_std_size: 0.5,
+            // Two boxes of one car: the online calibration would learn that the second one
+            // is clutter, which is not what this test is about.
+            score_memory_frames: 0.0,
             ..config
         };
         let out = run(&config, &frames, 4);
@@ -468,6 +471,8 @@ fn report_min_score_holds_back_tracks_of_improbable_boxes() {
         .collect();
     let config = ParticleConfig {
         weighting: Weighting::Joint,
+        report_min_score: None,
+        score_memory_frames: 0.0,
         ..ParticleConfig::default()
     };
     let out = run(&config, &frames, 3);
@@ -508,6 +513,8 @@ fn the_marginal_output_reports_objects_the_heaviest_bin_leaves_out() {
         report_existence: 0.4,
         report_detected_share: 0.3,
         label_memory_s: 0.0,
+        report_min_score: None,
+        score_memory_frames: 0.0,
         ..ParticleConfig::default()
     };
     let marginal = ParticleConfig {
@@ -682,6 +689,14 @@ fn round_trip_configs() -> Vec<(&'static str, ParticleConfig)> {
                 measurement_outlier_share: 0.1,
                 report_min_score: Some(-1.0),
                 report_min_hits: 2,
+                ..base.clone()
+            },
+        ),
+        (
+            "adaptive p_D, clutter and calibration",
+            ParticleConfig {
+                rate_memory_frames: 30.0,
+                score_memory_frames: 20.0,
                 ..base
             },
         ),
@@ -866,4 +881,99 @@ fn a_state_that_does_not_fit_is_an_error() {
         s.labels.tracks.push(t);
     })
     .contains("track of key"));
+    assert!(broken(&|s| s.rates.clutter = f64::NAN).contains("clutter counts"));
+    assert!(broken(&|s| s.rates.missed = -1.0).contains("clutter counts"));
+}
+
+/// Runs `config` over a generated scene and returns the rates the filter ends with.
+fn learnt_rates(config: &ParticleConfig, scene: &BoxSceneConfig, seed: u64) -> Rates {
+    let scene = generate(scene, seed);
+    let mut t = ParticleTracker::new(config.clone(), 1242.0, 375.0).unwrap();
+    let mut rng = Rng::seed_from_u64(seed);
+    let mut ids = IdSource::new();
+    for f in &scene.frames {
+        t.step(0.1, Frame::Boxes(f), &mut rng, &mut ids).unwrap();
+    }
+    t.rates()
+}
+
+#[test]
+fn the_online_rates_find_the_scene_s_clutter_rate_and_detection_probability() {
+    // Every box enters the sets (threshold 0), so the clutter in the sets is the scene's; no
+    // occlusions, so an object in view is detected with 1 − miss.
+    for (clutter, miss) in [(3.0, 0.25), (0.3, 0.05), (6.0, 0.4)] {
+        let scene = BoxSceneConfig {
+            frames: 400,
+            objects: 6,
+            clutter_per_frame: clutter,
+            miss,
+            occlusion_start: 0.0,
+            ..BoxSceneConfig::default()
+        };
+        let config = ParticleConfig {
+            detection_sets: SetMode::Threshold { probability: 0.0 },
+            rate_memory_frames: 1000.0,
+            report_min_hits: 2,
+            ..ParticleConfig::default()
+        };
+        for seed in [1, 2] {
+            let r = learnt_rates(&config, &scene, seed);
+            eprintln!("clutter {clutter}, miss {miss}, seed {seed}: {r:?}");
+            assert!(
+                (r.clutter_per_frame - clutter).abs() < 0.25 * clutter + 0.1,
+                "clutter {clutter}, miss {miss}, seed {seed}: {r:?}"
+            );
+            assert!(
+                (r.detection - (1.0 - miss)).abs() < 0.1,
+                "clutter {clutter}, miss {miss}, seed {seed}: {r:?}"
+            );
+        }
+        // Fixed rates stay where they were configured.
+        let fixed = ParticleConfig {
+            rate_memory_frames: 0.0,
+            ..config
+        };
+        let r = learnt_rates(&fixed, &scene, 1);
+        assert_eq!((r.detection, r.clutter_per_frame), (0.9, 1.0));
+    }
+}
+
+#[test]
+fn the_rate_prior_holds_the_configured_values_until_data_outweighs_it() {
+    use super::rates::{FrameCounts, RateEstimate};
+    let config = ParticleConfig {
+        rate_memory_frames: 100.0,
+        rate_prior_weight: 10.0,
+        ..ParticleConfig::default()
+    };
+    let mut e = RateEstimate::default();
+    assert_eq!(
+        e.rates(&config),
+        Rates {
+            detection: 0.9,
+            clutter_per_frame: 1.0
+        }
+    );
+    // Ten frames of 4 clutter boxes and half the objects detected: Beta(9 + 10, 1 + 10) and
+    // Gamma(10 + 40, 10 + 10), with the first frames discounted by 0.99 a frame.
+    for _ in 0..10 {
+        e.observe(
+            &config,
+            FrameCounts {
+                detected: 1.0,
+                missed: 1.0,
+                clutter: 4.0,
+            },
+        );
+    }
+    let r = e.rates(&config);
+    let n = (1.0 - 0.99f64.powi(10)) / 0.01;
+    assert!(
+        (r.detection - (9.0 + n) / (10.0 + 2.0 * n)).abs() < 1e-12,
+        "{r:?}"
+    );
+    assert!(
+        (r.clutter_per_frame - (10.0 + 4.0 * n) / (10.0 + n)).abs() < 1e-12,
+        "{r:?}"
+    );
 }

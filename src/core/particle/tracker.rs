@@ -57,6 +57,8 @@ use super::output::gather_candidates;
 use super::particles::{DrawContext, Particles, SourceIndex, WeightTerms};
 use super::posterior::{Posterior, PosteriorContext};
 use super::predict::Prior;
+use super::rates::FrameCounts;
+pub use super::rates::Rates;
 use super::state::ImageSize;
 pub use super::state::{ParticleState, StateFitError};
 use crate::core::geometry::BoxCxcywh;
@@ -135,6 +137,9 @@ struct Scratch {
     particles: Particles,
     posterior: Posterior,
     reporting: Reporting,
+    /// Per flat box, the weight of the particles whose set holds it and of those that explain
+    /// it by a confirmed object (the score refinement's labels).
+    real_share: Vec<f64>,
 }
 
 /// One class's particle filter: its configuration, its state between frames, its scratch.
@@ -206,6 +211,12 @@ impl ParticleTracker {
         self.state.last
     }
 
+    /// The p_D and κ the next frame will be weighed with (the configured values, or their
+    /// online estimates: `rate_memory_frames`).
+    pub fn rates(&self) -> Rates {
+        self.state.rates.rates(&self.config)
+    }
+
     /// Cardinality bins of P_{k+1} and their weights (for tests and diagnostics).
     pub fn bins(&self) -> Vec<BinSummary> {
         self.state
@@ -231,7 +242,7 @@ impl ParticleTracker {
         }
         let (config, state, s) = (&self.config, &mut self.state, &mut self.scratch);
         let image = state.image;
-        state.last.dropped_boxes = s.boxes.prepare(frame, config, image)?;
+        state.last.dropped_boxes = s.boxes.prepare(frame, config, image, &state.scores)?;
         state.last.prior_bins = state.bins.len();
         let approximate_before = s.particles.solver.approximate;
         // 1. Predict the remembered tracks and each bin's components; objects whose box left
@@ -242,7 +253,7 @@ impl ParticleTracker {
         // pass; then births, one per box.
         let index = SourceIndex::of(s.prior.predicted.len(), s.boxes.total());
         // 2. Pair tables per (bin, pass).
-        let terms = WeightTerms::of(config);
+        let terms = WeightTerms::of(config, state.rates.rates(config));
         s.prior.build_tables(&s.boxes, config, &terms);
         // 3–4. Particles: their bins, detection sets, survivals, associations and births.
         let draw = DrawContext {
@@ -283,7 +294,36 @@ impl ParticleTracker {
         state
             .labels
             .relabel(&mut s.reporting, config, image, &mut new_bins);
-        state.labels.forget_unheld(&new_bins);
+        let phantom_hits = state.labels.forget_unheld(&new_bins);
+        // p_D and κ learnt from this frame's posterior, for the next frame.
+        if config.rate_memory_frames > 0.0 {
+            let counts = frame_counts(
+                &s.posterior,
+                &state.labels,
+                s.particles.unexplained() * (1.0 - terms.birth_share),
+                phantom_hits,
+            );
+            state.rates.observe(config, counts);
+        }
+        if config.refines_scores() {
+            observe_scores(
+                &mut s.real_share,
+                &s.particles,
+                &s.posterior,
+                &s.boxes,
+                index,
+                &state.labels,
+            );
+            let (boxes, share) = (&s.boxes, &s.real_share);
+            state.scores.observe(
+                config,
+                (0..boxes.total()).filter(|&j| share[3 * j] > 0.0).map(|j| {
+                    let held = share[3 * j];
+                    let u = boxes.flat(j).base_logit;
+                    (u, share[3 * j + 1] / held, share[3 * j + 2] / held)
+                }),
+            );
+        }
         let total: f64 = new_bins.iter().map(|b| b.weight).sum();
         for b in &mut new_bins {
             b.weight /= total;
@@ -292,6 +332,72 @@ impl ParticleTracker {
         state.next_key += s.boxes.group_count();
         state.steps += 1;
         Ok(&s.reporting.reports)
+    }
+}
+
+/// The frame's expected counts for the online p_D and κ ([`super::rates`]): detections and
+/// misses of the confirmed objects (keys with an ID), over the weight that holds each; clutter,
+/// the unexplained boxes' clutter share plus the hits of tracks that died unreported.
+fn frame_counts(
+    posterior: &Posterior,
+    labels: &super::labels::Labels,
+    unexplained_clutter: f64,
+    phantom_hits: u32,
+) -> FrameCounts {
+    let mut counts = FrameCounts {
+        clutter: unexplained_clutter + f64::from(phantom_hits),
+        ..FrameCounts::default()
+    };
+    for (k, &key) in posterior.keys.iter().enumerate() {
+        if labels.is_confirmed(key) {
+            let held = posterior.key_existence[k];
+            let detected = posterior.key_detected_total[k].min(held);
+            counts.detected += detected;
+            counts.missed += held - detected;
+        }
+    }
+    counts
+}
+
+/// Per flat box `j`, `out[3j]`: the weight of the particles whose set holds it; `out[3j + 1]`:
+/// of those, the weight that associates it with a confirmed object (a key with an ID);
+/// `out[3j + 2]`: the weight that leaves it to clutter (neither associated nor a birth).
+fn observe_scores(
+    out: &mut Vec<f64>,
+    particles: &Particles,
+    posterior: &Posterior,
+    boxes: &FrameBoxes,
+    index: SourceIndex,
+    labels: &super::labels::Labels,
+) {
+    out.clear();
+    out.resize(3 * boxes.total(), 0.0);
+    let confirmed: Vec<bool> = posterior
+        .keys
+        .iter()
+        .map(|&k| labels.is_confirmed(k))
+        .collect();
+    for (i, &(p, included)) in particles.sets.iter().enumerate() {
+        let w = particles.weight[i];
+        let base = boxes.pass_base.get(p).copied().unwrap_or(0);
+        let mut explained: super::clusters::Mask = 0;
+        for &src in particles.sources(i) {
+            let src = src as usize;
+            if let Some(flat) = index.flat_box(src) {
+                explained |= 1 << (flat - base);
+                if src < index.birth_base && confirmed[posterior.key_of(src)] {
+                    out[3 * flat + 1] += w;
+                }
+            }
+        }
+        for j in 0..boxes.pass(p).len() {
+            if included >> j & 1 == 1 {
+                out[3 * (base + j)] += w;
+                if explained >> j & 1 == 0 {
+                    out[3 * (base + j) + 2] += w;
+                }
+            }
+        }
     }
 }
 
