@@ -124,7 +124,7 @@ fn score_bin(u: f64) -> usize {
 /// The online refinement of the score calibration: per bin of the configured map's log-odds,
 /// the discounted soft counts of boxes the filter explained by a confirmed object (`real`) and
 /// by clutter (`other`), each box weighed at most once, conditioned on its being in the
-/// particles' sets. Read as the mean of a Beta posterior per bin whose prior is the configured
+/// particles' sets (the box of a birth or of an unconfirmed object counts for neither). Read as the mean of a Beta posterior per bin whose prior is the configured
 /// map with weight `score_prior_weight` (docs/PARTICLE.md, "Adaptive calibration"): with no
 /// data, the configured map itself (the identity refinement).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -152,7 +152,7 @@ impl ScoreRefinement {
 
     /// Discounts the counts by a frame and adds this frame's boxes: `(u, real, clutter)` each,
     /// the shares of the weight holding the box that explain it by a confirmed object and by
-    /// clutter (the rest — a birth, or an object not confirmed yet — teaches nothing yet).
+    /// clutter (the rest — births, unconfirmed objects — teach nothing yet).
     pub fn observe(&mut self, c: &ParticleConfig, boxes: impl Iterator<Item = (f64, f64, f64)>) {
         if !c.refines_scores() {
             return;

@@ -361,7 +361,8 @@ fn frame_counts(
 
 /// Per flat box `j`, `out[3j]`: the weight of the particles whose set holds it; `out[3j + 1]`:
 /// of those, the weight that associates it with a confirmed object (a key with an ID);
-/// `out[3j + 2]`: the weight that leaves it to clutter (neither associated nor a birth).
+/// `out[3j + 2]`: the weight that leaves it to clutter (neither associated nor a birth). The
+/// box of a birth or of an unconfirmed object is neither (undecided).
 fn observe_scores(
     out: &mut Vec<f64>,
     particles: &Particles,
@@ -372,6 +373,10 @@ fn observe_scores(
 ) {
     out.clear();
     out.resize(3 * boxes.total(), 0.0);
+    // Per key: whether it is confirmed (has an ID). An unconfirmed key's boxes are undecided:
+    // calling them false would let the score gate, which reads the refined map, teach the map
+    // (measured: on MOT15 TUD-Campus the map then fell in 5 of 10 seeds until nothing was
+    // reported).
     let confirmed: Vec<bool> = posterior
         .keys
         .iter()
@@ -384,10 +389,11 @@ fn observe_scores(
         for &src in particles.sources(i) {
             let src = src as usize;
             if let Some(flat) = index.flat_box(src) {
-                explained |= 1 << (flat - base);
+                // A birth's box, real or not, is undecided too.
                 if src < index.birth_base && confirmed[posterior.key_of(src)] {
                     out[3 * flat + 1] += w;
                 }
+                explained |= 1 << (flat - base);
             }
         }
         for j in 0..boxes.pass(p).len() {
