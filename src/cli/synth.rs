@@ -610,4 +610,49 @@ mod tests {
         let e = run(&cmd, &mut Vec::new()).unwrap_err().to_string();
         assert!(e.contains("occ-0000 already exists"), "{e}");
     }
+
+    #[test]
+    fn box_scenes_are_written_as_mot_folders_and_flags_are_checked() {
+        let dir = tempfile::tempdir().unwrap();
+        let args = |frames, clutter| BoxesArgs {
+            output: dir.path().to_path_buf(),
+            sequences: 2,
+            frames,
+            objects: 4,
+            clutter,
+            miss: 0.1,
+            true_score: 3.0,
+            seed: 5,
+        };
+        assert!(args(0, 1.0)
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("--frames 0"));
+        assert!(args(5, -1.0)
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("--clutter"));
+        let cmd = SynthCommand::Boxes(args(6, 1.0));
+        let mut out = Vec::new();
+        run(&cmd, &mut out).unwrap();
+        let text = String::from_utf8(out).unwrap();
+        assert!(
+            text.contains("box-0001: 6 frames, 24 ground-truth boxes"),
+            "{text}"
+        );
+        let seq = dir.path().join("box-0000");
+        let gt = mot::read_ground_truth(&seq.join("gt/gt.txt")).unwrap();
+        assert_eq!(gt.len(), 24);
+        let det = fs::read_to_string(seq.join("det/det.txt")).unwrap();
+        assert!(det.lines().all(|l| l.split(',').count() == 10), "{det}");
+        let ini = fs::read_to_string(seq.join("seqinfo.ini")).unwrap();
+        assert!(
+            ini.contains("imWidth=1242") && ini.contains("seqLength=6"),
+            "{ini}"
+        );
+        let e = run(&cmd, &mut Vec::new()).unwrap_err().to_string();
+        assert!(e.contains("box-0000 already exists"), "{e}");
+    }
 }
