@@ -1,11 +1,14 @@
 //! Online estimates of the detection probability p_D and the clutter rate κ, from the filter's
 //! own association posterior (docs/PARTICLE.md, "Adaptive p_D and κ").
 //!
-//! Each frame, the normalised particles say, in expectation over the posterior, how many of the
-//! objects alive in the image were detected (`D`), how many were missed (`M`), and how many boxes
-//! of the detection sets no object explains (`U`). An unexplained box is clutter or a birth in
-//! proportion κ : β (the birth draw of step 3), so its expected clutter count is `U κ/(κ + β)`
-//! (Rao-Blackwellised over the draw). These are the expected sufficient statistics of a
+//! Each frame, the normalised particles say, in expectation over the posterior, how much of the
+//! weight holding each confirmed object (a key with an ID) detected it (`D`) and missed it
+//! (`M`), and how many boxes of the detection sets no object explains (`U`). An unexplained box
+//! is clutter or a birth in proportion κ : β (the birth draw of step 3), so its expected clutter
+//! count is `U κ/(κ + β)` (Rao-Blackwellised over the draw); the boxes of a track that dies
+//! without ever being reported are, in hindsight, clutter too and are added when it is
+//! forgotten. (Counting every alive object instead let unconfirmed phantoms, born of clutter
+//! and then missed, drag p̂_D down and κ̂ with it.) These are the expected sufficient statistics of a
 //! Bernoulli detection model and a Poisson clutter count, so p_D has a conjugate Beta posterior
 //! and κ a conjugate Gamma posterior:
 //!
@@ -39,11 +42,12 @@ pub const MIN_CLUTTER: f64 = 1e-3;
 /// One frame's expected counts under the posterior.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct FrameCounts {
-    /// Objects alive in the image that were associated with a box.
+    /// Confirmed objects that were associated with a box (weight).
     pub detected: f64,
-    /// Objects alive in the image that were not.
+    /// Confirmed objects that were not.
     pub missed: f64,
-    /// Boxes of the detection sets that no object explains and that are clutter (not births).
+    /// Clutter boxes: the unexplained boxes' clutter share, plus the hits of tracks that died
+    /// unreported.
     pub clutter: f64,
 }
 
