@@ -47,6 +47,15 @@ fn frames(n: usize) -> Vec<OccupancyMap> {
 /// A tracker that has seen the first ten maps, so that all ten tracks exist and are
 /// confirmed before timing, and its generator.
 fn warmed_up(maps: &[OccupancyMap], particles: usize) -> (OccupancyTracker, Rng) {
+    let (tracker, rng) = after_warm_up(maps, particles);
+    let live = tracker.existence().len();
+    assert!(live >= OBJECTS, "{live} tracks after warm-up");
+    (tracker, rng)
+}
+
+/// A tracker with `particles` per track that has seen the first [`WARM_UP`] maps, and its
+/// generator.
+fn after_warm_up(maps: &[OccupancyMap], particles: usize) -> (OccupancyTracker, Rng) {
     let config = OccupancyConfig {
         particles,
         ..OccupancyConfig::default()
@@ -56,8 +65,6 @@ fn warmed_up(maps: &[OccupancyMap], particles: usize) -> (OccupancyTracker, Rng)
     for map in &maps[..WARM_UP] {
         tracker.step(map, 0.1, &mut rng);
     }
-    let live = tracker.existence().len();
-    assert!(live >= OBJECTS, "{live} tracks after warm-up");
     (tracker, rng)
 }
 
@@ -143,15 +150,8 @@ fn crossing_frames() -> Vec<OccupancyMap> {
 #[divan::bench(args = [500])]
 fn track_1242x375_crossing_scene(bencher: Bencher, particles: usize) {
     let maps = crossing_frames();
-    let config = OccupancyConfig {
-        particles,
-        ..OccupancyConfig::default()
-    };
-    let mut tracker = OccupancyTracker::new(config).unwrap();
-    let mut rng = Rng::seed_from_u64(1);
-    for map in &maps[..WARM_UP] {
-        tracker.step(map, 0.1, &mut rng);
-    }
+    let (mut tracker, mut rng) = after_warm_up(&maps, particles);
+    // Only the maps after the warm-up, in turn: the scene does not jump back in time.
     let timed = &maps[WARM_UP..];
     let mut k = 0;
     bencher

@@ -112,40 +112,33 @@ pub fn boxes_name(index: usize) -> String {
     format!("box-{index:04}")
 }
 
+/// The name of a sequence folder about to be written (its last component); refuses one that
+/// exists already.
+fn sequence_dir_name(dir: &Path) -> Result<String, SynthError> {
+    if dir.exists() {
+        return Err(SynthError::Exists(dir.to_path_buf()));
+    }
+    Ok(dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default())
+}
+
 /// Writes one `tracker synth boxes` sequence folder.
 fn write_box_sequence(
     dir: &Path,
     config: &BoxSceneConfig,
     seed: u64,
 ) -> Result<SequenceSummary, SynthError> {
-    if dir.exists() {
-        return Err(SynthError::Exists(dir.to_path_buf()));
-    }
-    let name = dir
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
+    let name = sequence_dir_name(dir)?;
     let scene = boxes::generate(config, seed);
-    let mut det = String::new();
-    for (k, frame) in scene.frames.iter().enumerate() {
-        for d in frame {
-            let b = d.bbox.to_xywh();
-            det.push_str(&format!(
-                "{},-1,{},{},{},{},{},-1,-1,-1\n",
-                k + 1,
-                b.x,
-                b.y,
-                b.w,
-                b.h,
-                d.score
-            ));
-        }
-    }
+    let mut det = Vec::new();
     for sub in ["det", "gt"] {
         let d = dir.join(sub);
         fs::create_dir_all(&d).map_err(io_error(&d))?;
     }
     let det_path = dir.join("det/det.txt");
+    mot::write_detections(&mut det, &scene.mot_detections()).map_err(io_error(&det_path))?;
     fs::write(&det_path, det).map_err(io_error(&det_path))?;
     let gt_path = dir.join("gt/gt.txt");
     let mut gt = Vec::new();
@@ -362,13 +355,7 @@ fn write_sequence<M>(
     frames: impl Iterator<Item = (M, Vec<mot::MotGroundTruth>)>,
     mut write_map: impl FnMut(&Path, &M) -> Result<(), OccupancyFileError>,
 ) -> Result<SequenceSummary, SynthError> {
-    if dir.exists() {
-        return Err(SynthError::Exists(dir.to_path_buf()));
-    }
-    let name = dir
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
+    let name = sequence_dir_name(dir)?;
     let gt_dir = dir.join("gt");
     fs::create_dir_all(&gt_dir).map_err(io_error(&gt_dir))?;
     let mut ground_truth = Vec::new();

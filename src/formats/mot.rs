@@ -339,6 +339,19 @@ pub fn read_results(path: &Path) -> Result<Vec<MotTrackBox>, FormatError> {
     Ok(parse_results(&read_text(path)?, path)?)
 }
 
+/// Writes detections as `frame,-1,x,y,w,h,score,-1,-1,-1` (MOTChallenge `det.txt`), numbers
+/// in their shortest exact decimal form; [`parse_detections`] reads them back.
+pub fn write_detections<W: Write>(mut out: W, boxes: &[MotDetection]) -> io::Result<()> {
+    for d in boxes {
+        writeln!(
+            out,
+            "{},-1,{},{},{},{},{},-1,-1,-1",
+            d.frame, d.bbox.x, d.bbox.y, d.bbox.w, d.bbox.h, d.score
+        )?;
+    }
+    Ok(())
+}
+
 /// Writes tracker results as `frame,id,x,y,w,h,conf,-1,-1,-1`, one line per box, numbers in
 /// their shortest exact decimal form (so a reader gets back the same `f64`s).
 pub fn write_results<W: Write>(mut out: W, boxes: &[MotTrackBox]) -> io::Result<()> {

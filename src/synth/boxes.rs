@@ -7,7 +7,7 @@
 use crate::core::geometry::{BoxCxcywh, BoxXywh};
 use crate::core::particle::tracker::Detection;
 use crate::core::rng::Rng;
-use crate::formats::mot::MotGroundTruth;
+use crate::formats::mot::{MotDetection, MotGroundTruth};
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct BoxSceneConfig {
@@ -55,6 +55,23 @@ impl Default for BoxSceneConfig {
 pub struct BoxScene {
     pub frames: Vec<Vec<Detection>>,
     pub ground_truth: Vec<MotGroundTruth>,
+}
+
+impl BoxScene {
+    /// The detections as MOTChallenge rows (frame 1 = the first frame).
+    pub fn mot_detections(&self) -> Vec<MotDetection> {
+        self.frames
+            .iter()
+            .enumerate()
+            .flat_map(|(k, frame)| {
+                frame.iter().map(move |d| MotDetection {
+                    frame: k as u32 + 1,
+                    bbox: d.bbox.to_xywh(),
+                    score: d.score,
+                })
+            })
+            .collect()
+    }
 }
 
 struct Object {

@@ -44,22 +44,9 @@ pub fn shared_data(test: &str) -> Option<PathBuf> {
 
 /// A generated box scene's detections as a MOTChallenge `det.txt`.
 pub fn mot_detections(scene: &tracker::synth::boxes::BoxScene) -> String {
-    let mut det = String::new();
-    for (k, frame) in scene.frames.iter().enumerate() {
-        for d in frame {
-            let b = d.bbox.to_xywh();
-            det.push_str(&format!(
-                "{},-1,{},{},{},{},{},-1,-1,-1\n",
-                k + 1,
-                b.x,
-                b.y,
-                b.w,
-                b.h,
-                d.score
-            ));
-        }
-    }
-    det
+    let mut det = Vec::new();
+    tracker::formats::mot::write_detections(&mut det, &scene.mot_detections()).unwrap();
+    String::from_utf8(det).unwrap()
 }
 
 /// `tracker synth occupancy` into `out`: 2 sequences of 40 maps, 400 × 200, 3 objects, seed 3.

@@ -208,73 +208,20 @@ fn owner_is_other(own: &PixelBox, others: &[PixelBox], x: i64, y: i64) -> bool {
     d_own > 0 && others.iter().any(|o| o.ring(x, y) < d_own)
 }
 
-/// A track's part of a cluster it shares: the bounding box of the cluster's occupied pixels
-/// that are not nearer to another track's predicted box (`others`) than to its own, as
-/// (cx, cy, w, h) cut to the reach of the prediction; None when the part is empty or out of
-/// reach. It guides the proposal as a whole cluster guides a track that is alone on it.
-pub(super) fn shared_guide_box(
-    c: &Cluster,
-    track: &TrackState,
-    others: &[PixelBox],
-) -> Option<Vector4<f64>> {
-    let own = pixel_box(&track.mean);
-    let bounds = PixelBox {
+/// A cluster's bounding box.
+pub(super) fn cluster_bounds(c: &Cluster) -> PixelBox {
+    PixelBox {
         x1: i64::from(c.x1),
         y1: i64::from(c.y1),
         x2: i64::from(c.x2),
         y2: i64::from(c.y2),
-    };
-    let near = near_boxes(others, bounds);
-    let (mut x1, mut y1, mut x2, mut y2) = (i64::MAX, i64::MAX, i64::MIN, i64::MIN);
-    let mut rivals = Vec::new();
-    for run in &c.runs {
-        let (y, a, b) = (i64::from(run.y), i64::from(run.x1), i64::from(run.x2));
-        run_rivals(&own, &near, y, a, b, &mut rivals);
-        if rivals.is_empty() {
-            (x1, x2) = (x1.min(a), x2.max(b));
-            (y1, y2) = (y1.min(y), y2.max(y + 1));
-            continue;
-        }
-        for x in a..b {
-            if !owner_is_other(&own, &rivals, x, y) {
-                (x1, x2) = (x1.min(x), x2.max(x + 1));
-                (y1, y2) = (y1.min(y), y2.max(y + 1));
-            }
-        }
     }
-    if x1 >= x2 || y1 >= y2 {
-        return None;
-    }
-    let part = Cluster {
-        runs: Vec::new(),
-        x1: x1 as u32,
-        y1: y1 as u32,
-        x2: x2 as u32,
-        y2: y2 as u32,
-        pixels: 0,
-    };
-    guide_box(&part, track)
 }
 
-/// What can be seen of a track's object: the bounding box of the occupied pixels of its
-/// cluster that it explains (not nearer to another track's predicted box, `others`) and that
-/// lie within its box grown by `grow` of its width and height on each side. The likelihood's
-/// best box is the one that pays least for empty pixels, so for a rounded blob it is the box
-/// inside it, not around it; the extent is the box a user compares with the object's.
-pub(super) fn extent_box(
-    c: &Cluster,
-    track: &TrackState,
-    others: &[PixelBox],
-    grow: f64,
-) -> Option<PixelBox> {
-    let m = &track.mean;
-    let limit = PixelBox::snap(
-        m[0],
-        m[1],
-        m[2] * (1.0 + 2.0 * grow),
-        m[3] * (1.0 + 2.0 * grow),
-    );
-    let own = pixel_box(m);
+/// The bounding box of the occupied pixels of `c` inside `limit` that a track with predicted
+/// box `own` explains: those not nearer to one of the other tracks' predicted boxes, `others`
+/// (the split of step 4, [`PixelSet::cluster`]). None when there are none.
+fn own_part(c: &Cluster, own: PixelBox, others: &[PixelBox], limit: PixelBox) -> Option<PixelBox> {
     let near = near_boxes(others, limit);
     let (mut x1, mut y1, mut x2, mut y2) = (i64::MAX, i64::MAX, i64::MIN, i64::MIN);
     let mut rivals = Vec::new();
@@ -306,6 +253,38 @@ pub(super) fn extent_box(
     (x1 < x2 && y1 < y2).then_some(PixelBox { x1, y1, x2, y2 })
 }
 
+/// A track's part of a cluster it shares ([`own_part`]) as the guide of its proposal, cut to
+/// the reach of the prediction as a whole cluster guides a track that is alone on it; None when
+/// the part is empty or out of reach.
+pub(super) fn shared_guide_box(
+    c: &Cluster,
+    track: &TrackState,
+    others: &[PixelBox],
+) -> Option<Vector4<f64>> {
+    own_part(c, pixel_box(&track.mean), others, cluster_bounds(c))
+        .and_then(|part| guide_box(part, track))
+}
+
+/// What can be seen of a track's object: its part of its cluster ([`own_part`]) within its box
+/// grown by `grow` of its width and height on each side. The likelihood's best box is the one
+/// that pays least for empty pixels, so for a rounded blob it is the box inside it, not around
+/// it; the extent is the box a user compares with the object's.
+pub(super) fn extent_box(
+    c: &Cluster,
+    track: &TrackState,
+    others: &[PixelBox],
+    grow: f64,
+) -> Option<PixelBox> {
+    let m = &track.mean;
+    let limit = PixelBox::snap(
+        m[0],
+        m[1],
+        m[2] * (1.0 + 2.0 * grow),
+        m[3] * (1.0 + 2.0 * grow),
+    );
+    own_part(c, pixel_box(m), others, limit)
+}
+
 /// The smallest box holding every one of `boxes` (None for none).
 pub(super) fn extent(boxes: &[PixelBox]) -> Option<PixelBox> {
     let first = *boxes.first()?;
@@ -317,17 +296,19 @@ pub(super) fn extent(boxes: &[PixelBox]) -> Option<PixelBox> {
     }))
 }
 
-/// The guide of a track's proposal: its cluster's bounding box, cut to the reach of the
-/// prediction (the predicted box grown by [`REACH_SIGMAS`] standard deviations of its edges),
-/// as (cx, cy, w, h); None when they do not meet.
-pub(super) fn guide_box(c: &Cluster, track: &TrackState) -> Option<Vector4<f64>> {
+/// The guide of a track's proposal: `bounds` (its cluster's bounding box, or its part of a
+/// shared one), cut to the reach of the prediction (the predicted box grown by
+/// [`REACH_SIGMAS`] standard deviations of its edges), as (cx, cy, w, h); None when they do
+/// not meet.
+pub(super) fn guide_box(bounds: PixelBox, track: &TrackState) -> Option<Vector4<f64>> {
     let predicted = corners(&track.mean);
     let reach_x = REACH_SIGMAS * (sd(track, 0) + sd(track, 2) / 2.0);
     let reach_y = REACH_SIGMAS * (sd(track, 1) + sd(track, 3) / 2.0);
-    let x1 = f64::from(c.x1).max(predicted.x1 - reach_x);
-    let y1 = f64::from(c.y1).max(predicted.y1 - reach_y);
-    let x2 = f64::from(c.x2).min(predicted.x2 + reach_x);
-    let y2 = f64::from(c.y2).min(predicted.y2 + reach_y);
+    // Pixel edges are small integers: exact as f64.
+    let x1 = (bounds.x1 as f64).max(predicted.x1 - reach_x);
+    let y1 = (bounds.y1 as f64).max(predicted.y1 - reach_y);
+    let x2 = (bounds.x2 as f64).min(predicted.x2 + reach_x);
+    let y2 = (bounds.y2 as f64).min(predicted.y2 + reach_y);
     (x2 - x1 >= 1.0 && y2 - y1 >= 1.0)
         .then(|| Vector4::new((x1 + x2) / 2.0, (y1 + y2) / 2.0, x2 - x1, y2 - y1))
 }

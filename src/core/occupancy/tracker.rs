@@ -39,7 +39,9 @@ pub use super::motion::STATE;
 use super::motion::{corners, pin_to_image, pixel_box, predict};
 use super::normal::Ziggurat;
 use super::particles::Particles;
-use super::region::{extent, extent_box, guide_box, shared_guide_box, ClusterEvidence, PixelSet};
+use super::region::{
+    cluster_bounds, extent, extent_box, guide_box, shared_guide_box, ClusterEvidence, PixelSet,
+};
 pub use super::state::{InvalidState, OccupancyState, TrackState};
 use crate::core::calibration::{logit, sigmoid};
 use crate::core::rng::Rng;
@@ -373,7 +375,7 @@ impl OccupancyTracker {
             );
             let guide = cluster.and_then(|c| {
                 if association.users[c] == 1 {
-                    guide_box(&clusters[c], track)
+                    guide_box(cluster_bounds(&clusters[c]), track)
                 } else {
                     shared_guide_box(&clusters[c], track, &scratch.others)
                 }
@@ -583,16 +585,7 @@ mod tests {
             let track_b = out.tracks.iter().find(|x| x.id != a_id).unwrap();
             assert!(inside(track_a, a), "frame {k}: A {track_a:?}");
             assert!(inside(track_b, b), "frame {k}: B {track_b:?}");
-            let (x1, y1, x2, y2) = b;
-            let b_iou = crate::core::geometry::iou(
-                &BoxXyxy {
-                    x1: track_b.cx - track_b.w / 2.0,
-                    y1: track_b.cy - track_b.h / 2.0,
-                    x2: track_b.cx + track_b.w / 2.0,
-                    y2: track_b.cy + track_b.h / 2.0,
-                },
-                &BoxXyxy { x1, y1, x2, y2 },
-            );
+            let b_iou = iou_with(track_b, b);
             assert!(b_iou > 0.4, "frame {k}: B IoU {b_iou}");
         }
     }
