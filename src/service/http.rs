@@ -27,7 +27,7 @@ use utoipa::OpenApi;
 use super::metrics::{self as service_metrics, Transport};
 use super::registry::{Close, Published, Registry, ServiceError};
 use crate::formats::mot::{self, MotTrackBox};
-use crate::wire::convert::FrameError;
+use crate::wire::convert::{self, FrameError};
 use crate::wire::decode::{self, FrameEncoding, SpecError};
 use crate::wire::error::ErrorCode;
 use crate::wire::message::{
@@ -149,6 +149,7 @@ pub fn router(state: AppState) -> Router {
         .route("/v1/sessions/{id}/events", get(events))
         .route("/v1/sessions/{id}/stream", get(stream_ws))
         .route("/v1/sessions/{id}/uncertainty.png", get(uncertainty_png))
+        .route("/v1/sessions/{id}/image", get(latest_image))
         .route("/v1/sessions/{id}/export", get(export))
         .route(
             "/v1/sessions/{id}/snapshot",
@@ -184,6 +185,7 @@ pub fn router(state: AppState) -> Router {
         events,
         stream_ws,
         uncertainty_png,
+        latest_image,
         export,
         get_snapshot,
         put_snapshot,
@@ -669,6 +671,43 @@ async fn uncertainty_png(
             HeaderValue::from_static(encoding::PNG),
         )],
         png,
+    )
+        .into_response())
+}
+
+/// The latest camera image through the session's trackers: a PNG or JPEG as it was sent, a
+/// raw `rgb8` frame as PNG. Its sequence number is in `X-Sequence`.
+#[utoipa::path(get, path = "/v1/sessions/{id}/image", tag = "tracks",
+    params(SessionId),
+    responses((status = 200, content_type = "image/png", description = "the image (image/png or image/jpeg)",
+               headers(("X-Sequence" = u64, description = "the frame's sequence number"))),
+              (status = 204, description = "no image yet: the session's frames are boxes or maps"),
+              (status = 404, body = ErrorBody, description = "unknown_session")))]
+async fn latest_image(
+    State(app): State<AppState>,
+    Path(SessionId { id }): Path<SessionId>,
+) -> Result<Response, ApiError> {
+    let s = session(&app.registry, &id)?;
+    let Some(frame) = s.latest_image() else {
+        return Ok(StatusCode::NO_CONTENT.into_response());
+    };
+    let sequence = frame.sequence.unwrap_or(0);
+    let file = tokio::task::spawn_blocking(move || convert::image_file(&frame))
+        .await
+        .map_err(internal)?;
+    let Some((media, bytes)) = file else {
+        return Ok(StatusCode::NO_CONTENT.into_response());
+    };
+    Ok((
+        [
+            (header::CONTENT_TYPE, HeaderValue::from_static(media)),
+            (
+                header::HeaderName::from_static("x-sequence"),
+                HeaderValue::from(sequence),
+            ),
+            (header::CACHE_CONTROL, HeaderValue::from_static("no-store")),
+        ],
+        bytes,
     )
         .into_response())
 }

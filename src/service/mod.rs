@@ -90,8 +90,11 @@ pub async fn start(settings: ServiceSettings) -> Result<RunningService, StartErr
         None => None,
     };
     let session = zenoh::open(&settings).await?;
-    let sink = Arc::new(zenoh::ZenohSink::new(session.clone(), &settings.platform));
-    let registry = Arc::new(Registry::new(settings.clone(), metrics, sink, snapshots));
+    let sinks: Vec<Arc<dyn registry::Sink>> = vec![Arc::new(zenoh::ZenohSink::new(
+        session.clone(),
+        &settings.platform,
+    ))];
+    let registry = Arc::new(Registry::new(settings.clone(), metrics, sinks, snapshots));
     if let Some(state) = &settings.state {
         let restoring = registry.clone();
         let started = std::time::Instant::now();

@@ -35,7 +35,9 @@ use crate::pipeline::{Pipeline, StateError, TrackerSettings};
 use crate::wire::convert::{self, CheckedFrame, FrameContent, FrameError, FrameLimits};
 use crate::wire::decode::{self, FrameEncoding};
 use crate::wire::error::ErrorCode;
-use crate::wire::message::{Frame, Mode, SessionInfo, SessionSpec, TrackUpdate, UncertaintyMap};
+use crate::wire::message::{
+    Frame, Mode, Payload, SessionInfo, SessionSpec, TrackUpdate, UncertaintyMap,
+};
 
 /// Why a session cannot be created or a frame cannot be taken. Each has a stable code.
 #[derive(Debug, Error)]
@@ -108,24 +110,62 @@ pub const RESUME_FRAMES: usize = 128;
 pub struct Published {
     pub update: Arc<TrackUpdate>,
     pub uncertainty: Option<Arc<UncertaintyMap>>,
+    /// The frame as it went into the trackers, with its session, sequence number and
+    /// timestamp filled in: kept for a camera image (the latest one is shown), and for every
+    /// frame while a sink or tap of the session wants frames (recordings).
+    pub frame: Option<Arc<Frame>>,
     /// When the frame reached the service.
     pub received_at: Instant,
 }
 
-/// Where sessions publish besides their own subscribers (the Zenoh side).
-pub trait Sink: Send + Sync {
-    /// Declares a session's outputs; dropping the result undeclares them.
-    fn open(&self, session: &str) -> Box<dyn SessionSink>;
+/// Where a session's outputs start: what a sink or tap is told when it opens.
+pub struct SessionStart<'a> {
+    pub id: &'a str,
+    pub mode: Mode,
+    pub seed: u64,
+    pub config: &'a serde_json::Map<String, serde_json::Value>,
+    /// The session's state before its next frame, as snapshot bytes (`service::snapshot`),
+    /// when it has processed frames already (restored, or a tap attached mid-session); `None`
+    /// for a session that starts from nothing.
+    pub resumed: Option<&'a [u8]>,
 }
 
+/// Where sessions publish besides their own subscribers (Zenoh; recordings with `--record`):
+/// opened for every session when it is created or restored.
+pub trait Sink: Send + Sync {
+    /// Declares a session's outputs; dropping the result (or [`SessionSink::close`])
+    /// undeclares them.
+    fn open(&self, start: &SessionStart<'_>) -> Box<dyn SessionSink>;
+    /// Whether its sessions' [`Published::frame`] must hold every input frame.
+    fn wants_frames(&self) -> bool {
+        false
+    }
+}
+
+/// One session's outputs. `publish` runs on a worker thread, after the frame's update is
+/// kept and before the next frame of the session starts (for a tap: while the session's
+/// pipeline is locked): it must not block for long.
 pub trait SessionSink: Send + Sync {
     fn publish(&self, published: &Published, metrics: &Metrics);
+    /// The session closed (deleted, idle or shutdown): finish what is open.
+    fn close(&self) {}
+}
+
+/// A sink attached to one running session ([`Session::attach`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct TapId(u64);
+
+struct Tap {
+    id: TapId,
+    sink: Arc<dyn SessionSink>,
+    wants_frames: bool,
 }
 
 /// A queued frame's content.
 enum Work {
-    /// Checked and numbered at the door (HTTP): ready for the trackers.
-    Ready(convert::FrameInput),
+    /// Checked and numbered at the door (HTTP): ready for the trackers, with the frame's
+    /// kept copy (see [`Published::frame`]).
+    Ready(convert::FrameInput, Option<Arc<Frame>>),
     /// A Zenoh sample as it came: decoded, checked and numbered when its turn comes, so a
     /// flood is shed (latest wins) before anything is spent on decoding it.
     Sample {
@@ -137,6 +177,24 @@ enum Work {
 struct Pending {
     work: Work,
     arrival: Arrival,
+}
+
+/// Whether a frame is an image to show: compressed (PNG or JPEG: a camera frame, or a
+/// grayscale probability map) or raw `rgb8` (a camera frame).
+pub fn is_image(frame: &Frame) -> bool {
+    match &frame.payload {
+        Payload::Image(_) => true,
+        Payload::RawImage(r) => r.encoding == "rgb8",
+        _ => false,
+    }
+}
+
+/// A kept copy of a frame at its place in the session.
+fn numbered_copy(mut frame: Frame, session: &str, input: &convert::FrameInput) -> Arc<Frame> {
+    frame.session = session.to_string();
+    frame.sequence = Some(input.sequence);
+    frame.timestamp_ns = Some(input.timestamp_ns);
+    Arc::new(frame)
 }
 
 /// Where a frame came from and who waits for its outcome.
@@ -237,7 +295,16 @@ pub struct Session {
     written: Arc<Written>,
     last_activity: Mutex<Instant>,
     closed: AtomicBool,
-    sink: Box<dyn SessionSink>,
+    /// The registry's sinks, opened for this session (Zenoh first).
+    sinks: Vec<Box<dyn SessionSink>>,
+    /// Sinks attached while the session runs (recordings started over HTTP).
+    taps: Mutex<Vec<Tap>>,
+    next_tap: AtomicU64,
+    /// Whether every input frame is kept in [`Published::frame`] (a sink or tap wants them).
+    keep_frames: AtomicBool,
+    sinks_want_frames: bool,
+    /// The last camera image through the trackers.
+    latest_image: Mutex<Option<Arc<Frame>>>,
     /// Why no track can start, once the session's boxes show it (particle sessions).
     score_misfit: Mutex<Option<String>>,
 }
@@ -266,6 +333,90 @@ impl Session {
 
     pub fn latest(&self) -> Option<Arc<Published>> {
         lock(&self.latest).clone()
+    }
+
+    /// The last camera image (compressed or raw) that went through the trackers.
+    pub fn latest_image(&self) -> Option<Arc<Frame>> {
+        lock(&self.latest_image).clone()
+    }
+
+    /// Attaches a sink to the running session, between two frames: `make` is told where the
+    /// session is (its state before the next frame, when it has processed any), and the sink
+    /// gets every frame processed after it. Returns its id for [`Session::detach`].
+    pub fn attach<E>(
+        &self,
+        wants_frames: bool,
+        make: impl FnOnce(&SessionStart<'_>) -> Result<Arc<dyn SessionSink>, E>,
+    ) -> Result<TapId, E> {
+        let tracked = lock(&self.tracked);
+        let resumed = match tracked.last_sequence {
+            Some(_) => match super::snapshot::encode(self.snapshot_of(&tracked)) {
+                Ok(bytes) => Some(bytes),
+                Err(e) => {
+                    // A snapshot is always encodable (its floats are checked finite);
+                    // should one not be, the sink starts without the state.
+                    tracing::error!(session = %self.id, "cannot encode its state: {e}");
+                    None
+                }
+            },
+            None => None,
+        };
+        let sink = make(&SessionStart {
+            id: &self.id,
+            mode: self.mode,
+            seed: self.seed,
+            config: &self.config,
+            resumed: resumed.as_deref(),
+        })?;
+        let id = TapId(self.next_tap.fetch_add(1, Ordering::Relaxed));
+        let mut taps = lock(&self.taps);
+        taps.push(Tap {
+            id,
+            sink,
+            wants_frames,
+        });
+        self.update_keep_frames(&taps);
+        drop(taps);
+        drop(tracked);
+        Ok(id)
+    }
+
+    /// Detaches a sink attached with [`Session::attach`] and closes it; `false` if it was
+    /// not attached (any more).
+    pub fn detach(&self, tap: TapId) -> bool {
+        // Between two frames, so that a closed sink misses no frame it was sent.
+        let tracked = lock(&self.tracked);
+        let mut taps = lock(&self.taps);
+        let Some(at) = taps.iter().position(|t| t.id == tap) else {
+            return false;
+        };
+        let removed = taps.remove(at);
+        self.update_keep_frames(&taps);
+        drop(taps);
+        drop(tracked);
+        removed.sink.close();
+        true
+    }
+
+    fn update_keep_frames(&self, taps: &[Tap]) {
+        let wanted = self.sinks_want_frames || taps.iter().any(|t| t.wants_frames);
+        self.keep_frames.store(wanted, Ordering::SeqCst);
+    }
+
+    /// Whether a frame of this session must be kept for [`Published::frame`].
+    fn keeps(&self, frame: &Frame) -> bool {
+        is_image(frame) || self.keep_frames.load(Ordering::SeqCst)
+    }
+
+    /// Closes every sink and tap (the session is removed).
+    fn close_sinks(&self) {
+        let taps: Vec<Tap> = lock(&self.taps).drain(..).collect();
+        for t in taps {
+            t.sink.close();
+        }
+        for s in &self.sinks {
+            s.close();
+        }
     }
 
     /// Recent updates with a sequence number after `after`, oldest first.
@@ -365,6 +516,9 @@ impl Session {
             rows.push_back((update.sequence, update.tracks.iter().map(row).collect()));
             debug_assert!(rows.len() <= self.history_frames);
         }
+        if let Some(frame) = published.frame.as_ref().filter(|f| is_image(f)) {
+            *lock(&self.latest_image) = Some(frame.clone());
+        }
         *lock(&self.latest) = Some(published.clone());
     }
 
@@ -413,7 +567,7 @@ pub struct Registry {
     settings: Arc<ServiceSettings>,
     pub metrics: Arc<Metrics>,
     sessions: RwLock<BTreeMap<String, Arc<Session>>>,
-    sink: Arc<dyn Sink>,
+    sinks: Vec<Arc<dyn Sink>>,
     draining: AtomicBool,
     next_id: AtomicU64,
     workers: Arc<Workers>,
@@ -455,12 +609,12 @@ impl Registry {
     pub fn new(
         settings: Arc<ServiceSettings>,
         metrics: Arc<Metrics>,
-        sink: Arc<dyn Sink>,
+        sinks: Vec<Arc<dyn Sink>>,
         snapshots: Option<Arc<Snapshots>>,
     ) -> Self {
         Registry {
             sessions: RwLock::new(BTreeMap::new()),
-            sink,
+            sinks,
             draining: AtomicBool::new(false),
             next_id: AtomicU64::new(1),
             workers: Workers::start(
@@ -580,6 +734,7 @@ impl Registry {
             config,
             settings,
             tracked,
+            Some(bytes),
         );
         {
             let mut q = lock(&session.queue);
@@ -594,6 +749,7 @@ impl Registry {
             Arc::new(Published {
                 update: update.clone(),
                 uncertainty: None,
+                frame: None,
                 received_at: Instant::now(),
             })
         });
@@ -660,7 +816,9 @@ impl Registry {
         Ok(())
     }
 
-    /// A new session's shell around `tracked` (not yet registered).
+    /// A new session's shell around `tracked` (not yet registered), its sinks opened;
+    /// `resumed`: the snapshot it continues from.
+    #[allow(clippy::too_many_arguments)]
     fn session(
         &self,
         id: String,
@@ -669,9 +827,24 @@ impl Registry {
         config: serde_json::Map<String, serde_json::Value>,
         settings: TrackerSettings,
         tracked: Tracked,
+        resumed: Option<&[u8]>,
     ) -> Arc<Session> {
+        let start = SessionStart {
+            id: &id,
+            mode,
+            seed,
+            config: &config,
+            resumed,
+        };
+        let sinks = self.sinks.iter().map(|s| s.open(&start)).collect();
+        let sinks_want_frames = self.sinks.iter().any(|s| s.wants_frames());
         Arc::new(Session {
-            sink: self.sink.open(&id),
+            sinks,
+            taps: Mutex::new(Vec::new()),
+            next_tap: AtomicU64::new(1),
+            keep_frames: AtomicBool::new(sinks_want_frames),
+            sinks_want_frames,
+            latest_image: Mutex::new(None),
             id,
             mode,
             seed,
@@ -777,7 +950,7 @@ impl Registry {
             last_timestamp_ns: None,
             since_snapshot: 0,
         };
-        let session = self.session(id.clone(), mode, seed, config, settings, tracked);
+        let session = self.session(id.clone(), mode, seed, config, settings, tracked, None);
         sessions.insert(id, session.clone());
         drop(sessions);
         self.metrics.session_created();
@@ -808,6 +981,7 @@ impl Registry {
                 let _ = reply.send(Err(ServiceError::SessionClosed));
             }
         }
+        session.close_sinks();
         self.metrics.session_closed(reason.as_str());
         Some(session)
     }
@@ -830,20 +1004,24 @@ impl Registry {
     /// Checks a frame for session `id` against the session's mode and the limits; a session
     /// that does not exist is created with the defaults (when allowed), but only for a frame
     /// that passes, so a bad frame never leaves a session behind.
+    /// Also returns the frame's copy when the session keeps it (see [`Published::frame`]).
     fn check_for_session(
         &self,
         id: &str,
         frame: Frame,
-    ) -> Result<(Arc<Session>, CheckedFrame), ServiceError> {
+    ) -> Result<(Arc<Session>, CheckedFrame, Option<Frame>), ServiceError> {
         check_session_name(&frame, id)?;
         let limits = &self.settings.limits;
         if let Some(s) = self.get(id) {
+            let kept = s.keeps(&frame).then(|| frame.clone());
             let checked = convert::frame_input(frame, s.mode, s.settings.default_class(), limits)?;
-            return Ok((s, checked));
+            return Ok((s, checked, kept));
         }
         if !self.settings.sessions.auto_create {
             return Err(ServiceError::UnknownSession(id.to_string()));
         }
+        let kept = (is_image(&frame) || self.sinks.iter().any(|s| s.wants_frames()))
+            .then(|| frame.clone());
         let defaults = &self.settings.sessions;
         let checked = convert::frame_input(
             frame,
@@ -863,7 +1041,7 @@ impl Registry {
                 .ok_or_else(|| ServiceError::UnknownSession(id.to_string()))?,
             Err(e) => return Err(e),
         };
-        Ok((session, checked))
+        Ok((session, checked, kept))
     }
 
     /// Checks a frame for session `id` (creating the session when allowed), numbers it if it
@@ -880,7 +1058,7 @@ impl Registry {
         if self.draining() {
             return Err(ServiceError::Draining);
         }
-        let (session, checked) = self.check_for_session(id, frame)?;
+        let (session, checked, kept) = self.check_for_session(id, frame)?;
         let (reply, outcome) = if want_outcome {
             let (tx, rx) = oneshot::channel();
             (Some(tx), Some(rx))
@@ -890,12 +1068,13 @@ impl Registry {
         let mut q = self.queue_with_room(&session)?;
         let (input, missing) = q.place(checked, unix_now_ns())?;
         session.count_missing(missing, transport, &self.metrics);
+        let kept = kept.map(|f| numbered_copy(f, id, &input));
         let sequence = input.sequence;
         let queued = self.enqueue(
             &session,
             &mut q,
             Pending {
-                work: Work::Ready(input),
+                work: Work::Ready(input, kept),
                 arrival: Arrival {
                     transport,
                     received_at,
@@ -1188,7 +1367,7 @@ fn process_one(session: &Session, workers: &Workers) -> bool {
     let next = lock(&session.queue).pending.pop_front();
     if let Some(Pending { work, arrival }) = next {
         let input = match work {
-            Work::Ready(input) => Ok(input),
+            Work::Ready(input, kept) => Ok((input, kept)),
             Work::Sample { bytes, encoding } => {
                 // The arrival time, for a frame that carries no timestamp.
                 let arrived_ns = unix_now_ns().saturating_sub(
@@ -1198,7 +1377,7 @@ fn process_one(session: &Session, workers: &Workers) -> bool {
             }
         };
         match input {
-            Ok(input) => step_and_publish(session, workers, input, arrival),
+            Ok((input, kept)) => step_and_publish(session, workers, input, kept, arrival),
             Err(e) => {
                 tracing::warn!(session = %session.id, "Zenoh frame dropped: {e}");
                 workers.metrics.dropped(arrival.transport, e.code());
@@ -1234,9 +1413,10 @@ fn take_sample(
     encoding: FrameEncoding,
     workers: &Workers,
     arrived_ns: u64,
-) -> Result<convert::FrameInput, ServiceError> {
+) -> Result<(convert::FrameInput, Option<Arc<Frame>>), ServiceError> {
     let frame = decode::decode_frame(bytes, encoding)?;
     check_session_name(&frame, &session.id)?;
+    let kept = session.keeps(&frame).then(|| frame.clone());
     let checked = convert::frame_input(
         frame,
         session.mode,
@@ -1245,7 +1425,8 @@ fn take_sample(
     )?;
     let (input, missing) = lock(&session.queue).place(checked, arrived_ns)?;
     session.count_missing(missing, Transport::Zenoh, &workers.metrics);
-    Ok(input)
+    let kept = kept.map(|f| numbered_copy(f, &session.id, &input));
+    Ok((input, kept))
 }
 
 /// Runs one numbered frame through the session's detector and trackers and publishes the
@@ -1255,6 +1436,7 @@ fn step_and_publish(
     session: &Session,
     workers: &Workers,
     input: convert::FrameInput,
+    frame: Option<Arc<Frame>>,
     arrival: Arrival,
 ) {
     let (metrics, detectors) = (workers.metrics.as_ref(), &workers.detectors);
@@ -1291,6 +1473,7 @@ fn step_and_publish(
             let published = Arc::new(Published {
                 update: Arc::new(out.update),
                 uncertainty: out.uncertainty.map(Arc::new),
+                frame,
                 received_at,
             });
             session.keep(&published);
@@ -1312,10 +1495,19 @@ fn step_and_publish(
             });
         }
     }
+    // Taps get the frame before the pipeline's lock goes, so that one attached or detached
+    // between two frames gets exactly the frames after its start (see `Session::attach`).
+    if let (Ok(published), false) = (&outcome, session.is_closed()) {
+        for tap in lock(&session.taps).iter() {
+            tap.sink.publish(published, metrics);
+        }
+    }
     drop(tracked);
     if let Ok(published) = &outcome {
         if !session.is_closed() {
-            session.sink.publish(published, metrics);
+            for sink in &session.sinks {
+                sink.publish(published, metrics);
+            }
         }
         // No receiver is fine: nobody is streaming this session.
         let _ = session.updates.send(published.clone());

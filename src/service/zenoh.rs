@@ -33,7 +33,7 @@ use zenoh::{Session, Wait};
 
 use super::config::{ServiceSettings, ZenohMode};
 use super::metrics::{Metrics, Transport};
-use super::registry::{Published, Registry, ServiceError, SessionSink, Sink};
+use super::registry::{Published, Registry, ServiceError, SessionSink, SessionStart, Sink};
 use crate::wire::convert::FrameError;
 use crate::wire::decode::FrameEncoding;
 use crate::wire::{encoding, pb};
@@ -138,8 +138,8 @@ struct ZenohSessionSink {
 }
 
 impl Sink for ZenohSink {
-    fn open(&self, session: &str) -> Box<dyn SessionSink> {
-        let base = format!("{}/sessions/{session}/out", self.prefix);
+    fn open(&self, start: &SessionStart<'_>) -> Box<dyn SessionSink> {
+        let base = format!("{}/sessions/{}/out", self.prefix, start.id);
         Box::new(ZenohSessionSink {
             session: self.session.clone(),
             tracks_key: format!("{base}/tracks"),

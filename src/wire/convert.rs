@@ -14,7 +14,7 @@ use super::message::{
     BoundingBox2D, CompressedImage, Detection, Frame, Mode, OccupancyMap as MapMsg, Payload,
     RawImage, SessionSpec, Track, TrackUpdate, UncertaintyMap,
 };
-use super::pb;
+use super::{encoding, pb};
 use crate::core::calibration::logit;
 use crate::core::geometry::{BoxCxcywh, BoxXywh};
 use crate::core::occupancy::map::{MapError, OccupancyMap};
@@ -922,6 +922,49 @@ impl UncertaintyMap {
     /// The map as an 8-bit grayscale PNG.
     pub fn png(&self) -> Vec<u8> {
         occupancy::encode_uncertainty_png(self.width as usize, self.height as usize, &self.u8)
+    }
+}
+
+/// A frame's image as a file to show: (media type, bytes). A compressed image as it came, a
+/// raw `rgb8` one as PNG; `None` for anything else (maps, boxes) or a raw image whose size
+/// does not match its data (a frame that passed [`frame_input`] always matches).
+pub fn image_file(frame: &Frame) -> Option<(&'static str, Vec<u8>)> {
+    match &frame.payload {
+        Payload::Image(image) => {
+            let media = if image.format.eq_ignore_ascii_case("png") {
+                encoding::PNG
+            } else {
+                encoding::JPEG
+            };
+            Some((media, image.data.clone()))
+        }
+        Payload::RawImage(raw) if raw.encoding == "rgb8" => {
+            let (w, h) = (raw.width as usize, raw.height as usize);
+            let row = w.checked_mul(3)?;
+            let step = if raw.step == 0 {
+                row
+            } else {
+                raw.step as usize
+            };
+            if step < row || raw.data.len() < step.checked_mul(h.checked_sub(1)?)? + row {
+                return None;
+            }
+            let mut rgb = Vec::with_capacity(row * h);
+            for y in 0..h {
+                rgb.extend_from_slice(&raw.data[y * step..y * step + row]);
+            }
+            let mut png = Vec::new();
+            ::image::ImageEncoder::write_image(
+                ::image::codecs::png::PngEncoder::new(&mut png),
+                &rgb,
+                raw.width,
+                raw.height,
+                ::image::ExtendedColorType::Rgb8,
+            )
+            .ok()?;
+            Some((encoding::PNG, png))
+        }
+        _ => None,
     }
 }
 

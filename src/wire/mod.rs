@@ -22,6 +22,11 @@ pub mod message;
 #[allow(clippy::all, missing_docs)]
 pub mod pb {
     include!(concat!(env!("OUT_DIR"), "/tracker.v1.rs"));
+
+    /// The encoded `google.protobuf.FileDescriptorSet` of `tracker.proto`: what a reader
+    /// needs to decode these messages without this crate (MCAP schemas, Foxglove channels).
+    pub const FILE_DESCRIPTOR_SET: &[u8] =
+        include_bytes!(concat!(env!("OUT_DIR"), "/tracker_descriptor_set.bin"));
 }
 
 /// Encodings of Zenoh samples and HTTP bodies.
