@@ -26,6 +26,7 @@ pub mod registry;
 pub mod session;
 pub mod snapshot;
 pub mod store;
+pub mod web;
 pub mod zenoh;
 
 use std::net::SocketAddr;

@@ -291,6 +291,8 @@ pub struct Session {
     processed: AtomicU64,
     dropped: AtomicU64,
     missing: AtomicU64,
+    /// Arrival to publication of the last processed frame, µs (`u64::MAX`: none yet).
+    latency_us: AtomicU64,
     /// The last frame the newest snapshot written to the state store includes.
     written: Arc<Written>,
     last_activity: Mutex<Instant>,
@@ -548,6 +550,10 @@ impl Session {
             snapshot_sequence: self.written.get(),
             tracks: self.latest().map_or(0, |p| p.update.tracks.len() as u64),
             idle_s: lock(&self.last_activity).elapsed().as_secs_f64(),
+            latency_ms: match self.latency_us.load(Ordering::Relaxed) {
+                u64::MAX => None,
+                us => Some(us as f64 / 1000.0),
+            },
             score_misfit: lock(&self.score_misfit).clone(),
         }
     }
@@ -861,6 +867,7 @@ impl Registry {
             processed: AtomicU64::new(0),
             dropped: AtomicU64::new(0),
             missing: AtomicU64::new(0),
+            latency_us: AtomicU64::new(u64::MAX),
             written: Arc::new(Written::default()),
             last_activity: Mutex::new(Instant::now()),
             closed: AtomicBool::new(false),
@@ -1511,7 +1518,10 @@ fn step_and_publish(
         }
         // No receiver is fine: nobody is streaming this session.
         let _ = session.updates.send(published.clone());
-        metrics.published_age(received_at.elapsed());
+        let age = received_at.elapsed();
+        metrics.published_age(age);
+        let us = u64::try_from(age.as_micros()).unwrap_or(u64::MAX - 1);
+        session.latency_us.store(us, Ordering::Relaxed);
     }
     if let Some(reply) = reply {
         let _ = reply.send(outcome);

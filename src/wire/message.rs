@@ -249,6 +249,9 @@ pub struct SessionInfo {
     pub tracks: u64,
     /// Seconds since the last frame.
     pub idle_s: f64,
+    /// Time from the last processed frame's arrival to the publication of its update,
+    /// milliseconds (null before the first frame).
+    pub latency_ms: Option<f64>,
     /// Set when (almost) every box the session has seen is below the level at which a box can
     /// start a track: the calibration or threshold does not fit the detector's scores (with
     /// the scores seen and the setting at fault). Also logged once, as a warning.

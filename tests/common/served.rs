@@ -28,7 +28,17 @@ impl Served {
     /// this process's environment (without `RUST_LOG` unless `env` sets it), and waits until
     /// `/readyz` answers 200.
     pub fn start(args: &[&str], env: &[(&str, &str)], log: Log) -> Served {
-        let (http, zenoh) = (free_port(), free_port());
+        Served::start_at(free_port(), free_port(), args, env, log)
+    }
+
+    /// [`Served::start`] on the given loopback ports (a restart where the last one ran).
+    pub fn start_at(
+        http: u16,
+        zenoh: u16,
+        args: &[&str],
+        env: &[(&str, &str)],
+        log: Log,
+    ) -> Served {
         let dir = tempfile::tempdir().unwrap();
         let mut command = Command::new(env!("CARGO_BIN_EXE_tracker"));
         command
