@@ -445,3 +445,102 @@ async fn the_page_shows_what_the_api_says_live_and_carries_on_after_a_restart() 
     screenshot(&client, "after-restart.png").await;
     client.close().await.unwrap();
 }
+
+/// What the page reads besides the stream, over curl: the latest image exactly as sent (a
+/// JPEG too), none for a boxes session, the page's files from the binary, and errors as the
+/// API's error bodies.
+#[test]
+fn the_latest_image_comes_back_as_sent_and_the_page_is_served_from_the_binary() {
+    let served = Served::start(&[], &[], Log::File);
+    for spec in [
+        json!({"id": "cam", "mode": "occupancy"}),
+        json!({"id": "boxes", "mode": "particle"}),
+    ] {
+        let (status, body) = served.post(
+            "/v1/sessions",
+            "application/json",
+            spec.to_string().as_bytes(),
+        );
+        assert_eq!(status, 201, "{body}");
+    }
+    let (status, _) = served.curl(&["/v1/sessions/cam/image"]);
+    assert_eq!(status, 204, "no image before the first frame");
+
+    let dir = tempfile::tempdir().unwrap();
+    let png =
+        std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("models/testdata/scene_2.png"))
+            .unwrap();
+    let jpeg = {
+        let image = ::image::load_from_memory(&png).unwrap().to_rgb8();
+        let mut bytes = Vec::new();
+        ::image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, 90)
+            .encode_image(&image)
+            .unwrap();
+        bytes
+    };
+    for (k, (kind, bytes)) in [("image/png", &png), ("image/jpeg", &jpeg)]
+        .iter()
+        .enumerate()
+    {
+        let (status, body) = served.post("/v1/sessions/cam/frames?wait=true", kind, bytes);
+        assert_eq!(status, 200, "{body}");
+        let out = dir.path().join(format!("got-{k}"));
+        let headers = dir.path().join(format!("headers-{k}"));
+        let fetched = Command::new("curl")
+            .args(["-s", "--fail", "--max-time", "20", "-D"])
+            .arg(&headers)
+            .arg("-o")
+            .arg(&out)
+            .arg(served.url("/v1/sessions/cam/image"))
+            .status()
+            .unwrap();
+        assert!(fetched.success());
+        assert_eq!(
+            &std::fs::read(&out).unwrap(),
+            *bytes,
+            "{kind}: the bytes as sent"
+        );
+        let headers = std::fs::read_to_string(&headers)
+            .unwrap()
+            .to_ascii_lowercase();
+        assert!(
+            headers.contains(&format!("content-type: {kind}")),
+            "{headers}"
+        );
+        assert!(
+            headers.contains(&format!("x-sequence: {}", k + 1)),
+            "{headers}"
+        );
+    }
+    let (status, body) = served.post(
+        "/v1/sessions/boxes/frames?wait=true",
+        "application/json",
+        &boxes_frame(1),
+    );
+    assert_eq!(status, 200, "{body}");
+    assert_eq!(
+        served.curl(&["/v1/sessions/boxes/image"]).0,
+        204,
+        "boxes have no image"
+    );
+    let (status, body) = served.curl(&["/v1/sessions/nobody/image"]);
+    assert_eq!(status, 404);
+    assert!(body.contains("unknown_session"), "{body}");
+
+    let (status, page) = served.curl(&["/"]);
+    assert_eq!(status, 200);
+    assert!(
+        page.contains("<script type=\"module\" src=\"/ui/app.js\">"),
+        "{page}"
+    );
+    for file in ["/ui/app.js", "/ui/style.css", "/ui/index.html"] {
+        let (status, body) = served.curl(&[file]);
+        assert_eq!(status, 200, "{file}");
+        assert!(body.len() > 500, "{file}");
+    }
+    let (status, body) = served.curl(&["/ui/../Cargo.toml"]);
+    assert_eq!(status, 404, "{body}");
+    let (status, body) = served.curl(&["/ui/missing.js"]);
+    assert_eq!(status, 404);
+    assert!(body.contains("\"code\":\"not_found\""), "{body}");
+}

@@ -680,7 +680,8 @@ async fn uncertainty_png(
 /// raw `rgb8` frame as PNG. Its sequence number is in `X-Sequence`.
 #[utoipa::path(get, path = "/v1/sessions/{id}/image", tag = "tracks",
     params(SessionId),
-    responses((status = 200, content_type = "image/png", description = "the image (image/png or image/jpeg)",
+    responses((status = 200, description = "the image: image/png, or image/jpeg for a JPEG frame",
+               content(("image/png"), ("image/jpeg")),
                headers(("X-Sequence" = u64, description = "the frame's sequence number"))),
               (status = 204, description = "no image yet: the session's frames are boxes or maps"),
               (status = 404, body = ErrorBody, description = "unknown_session")))]
