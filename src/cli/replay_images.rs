@@ -17,7 +17,7 @@ use crate::formats::occupancy::{self as frames_on_disk, OccupancyFileError};
 use crate::formats::particle::{self, ParticleFileError, Variant};
 use crate::inference::boxes::{self, BoxDetector};
 use crate::inference::model::ModelError;
-use crate::pipeline::camera::{Camera, SampleScores};
+use crate::pipeline::camera::Camera;
 use crate::pipeline::{self as pipe, Pipeline, StepError, TrackerSettings};
 
 /// A validated image replay into the particle trackers.
@@ -79,15 +79,6 @@ pub fn run(config: &ImageReplayConfig) -> Result<ImageReplayReport, ImageReplayE
         &dir,
         crate::inference::occupancy::OccupancyNet::stream_threads(),
     )?;
-    // A measurement knob (issue #19), not a config key: which score the boxes of
-    // membership-sampled Monte-Carlo sets carry (docs/DETECTORS.md).
-    let sample_scores: SampleScores = match std::env::var("TRACKER_MC_SAMPLE_SCORES") {
-        Ok(v) => v.parse().map_err(|message| ImageReplayError::Detector {
-            dir: dir.clone(),
-            message: format!("TRACKER_MC_SAMPLE_SCORES: {message}"),
-        })?,
-        Err(_) => SampleScores::default(),
-    };
     let settings = Box::new(settings);
     let tracker_settings = TrackerSettings::Particle {
         settings: settings.clone(),
@@ -110,9 +101,7 @@ pub fn run(config: &ImageReplayConfig) -> Result<ImageReplayReport, ImageReplayE
         // A fresh head per sequence: its seeded dropout masks repeat run to run.
         let mut pipeline = Pipeline::new(&name, config.seed, &tracker_settings, MAX_CLASSES)
             .expect("particle settings were validated when read");
-        pipeline.attach_camera(
-            Camera::boxes(detector.head()?, &settings).with_sample_scores(sample_scores),
-        );
+        pipeline.attach_camera(Camera::boxes(detector.head()?, &settings));
         let first_index = frames.first().map_or(0, |f| f.0);
         let (mut tracking, mut detecting) = (Duration::ZERO, Duration::ZERO);
         let mut rows = Vec::new();

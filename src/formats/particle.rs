@@ -21,6 +21,9 @@
 //! max_detections = 100
 //! classes = ["car", "person"]     # track only these detector classes (default: all)
 //! downscale = 1                   # the detector sees the frame shrunk this many times (speed)
+//! sample_scores = "sampled"       # a heatmap-sampling head's MC boxes carry: "sampled" (the
+//!                                 # peak in that sample), "frequency", "kept", or "fixed" (no
+//!                                 # heatmap sampling: every set holds every detection)
 //!
 //! [baseline]
 //! threshold = 0.7                 # the baseline always uses threshold sets
@@ -188,6 +191,7 @@ struct DetectorSection {
     max_detections: Option<usize>,
     classes: Option<Vec<String>>,
     downscale: Option<usize>,
+    sample_scores: Option<SampleScores>,
 }
 
 /// How camera frames become boxes: which box detector, how many Monte-Carlo passes, which
@@ -205,6 +209,32 @@ pub struct CameraDetector {
     pub classes: Option<Vec<String>>,
     /// The detector sees the frame shrunk this many times (1–8; speed on large frames).
     pub downscale: usize,
+    /// The score a box of a Monte-Carlo set carries, for a head that samples the heatmap.
+    pub sample_scores: SampleScores,
+}
+
+/// The score a box of a membership-sampled Monte-Carlo set carries (the filter reads its
+/// calibrated probability, and its `mc` mode keeps the box with that probability).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SampleScores {
+    /// The peak as sample k saw it (the sampled heatmap value): the issue's reading, and the
+    /// best of the three on the generated camera sequences
+    /// (`docs/RESULTS.md`, issue #19).
+    #[default]
+    Sampled,
+    /// The detection's frequency over the K samples: the filter's probability of the box is its
+    /// frequency (under the default `sigmoid` calibration), and the box is in the sets where it
+    /// passed. The filter's own draw then thins it once more: a particle holds it at a rate of
+    /// frequency², which a filter reading the sample's membership as given would not do.
+    Frequency,
+    /// Probability 1 − 10⁻⁶: membership comes from the samples alone (a particle of pass k
+    /// holds exactly sample k's boxes), so a box's share of the particles is its frequency. The
+    /// tracks' reported scores lose the detector's confidence.
+    Kept,
+    /// The head's heatmap samples are not used: every set holds every detection (the
+    /// deterministic peaks at or above `min_score`) with its peak, as from a `fixed` head.
+    Fixed,
 }
 
 /// At most this many Monte-Carlo passes per frame.
@@ -219,6 +249,7 @@ impl Default for CameraDetector {
             max_detections: 100,
             classes: None,
             downscale: 1,
+            sample_scores: SampleScores::default(),
         }
     }
 }
@@ -423,6 +454,7 @@ fn apply(variant: Variant, s: Section, path: &Path) -> Result<ParticleSettings, 
                 c.min_score
             )));
         }
+        c.sample_scores = d.sample_scores.unwrap_or(c.sample_scores);
         c.max_detections = d.max_detections.unwrap_or(c.max_detections);
         if !(1..=1000).contains(&c.max_detections) {
             return Err(value_error(format!(
@@ -516,6 +548,16 @@ mod tests {
         assert!(bad("[particle.detector]\nmin_score = 0\n").contains("min_score"));
         assert!(bad("[particle.detector]\nclasses = []\n").contains("classes"));
         assert!(bad("[particle.detector]\nshape = 1\n").contains("shape"));
+        assert!(bad("[particle.detector]\nsample_scores = \"most\"\n").contains("sample_scores"));
+        let p = |text: &str| parse(text, Path::new("c.toml"), Variant::Particle).unwrap();
+        assert_eq!(p("").camera.sample_scores, SampleScores::Sampled);
+        let fixed = p("[particle.detector]\nsample_scores = \"fixed\"\n").camera;
+        assert_eq!(fixed.sample_scores, SampleScores::Fixed);
+        let options = crate::inference::boxes::DetectOptions::from(&fixed);
+        assert!(
+            !options.sample_membership,
+            "fixed: the head's heatmap samples are not used"
+        );
     }
 
     #[test]

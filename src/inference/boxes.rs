@@ -195,7 +195,7 @@ impl From<&crate::formats::particle::CameraDetector> for DetectOptions {
             samples: c.samples,
             min_score: c.min_score as f32,
             candidate_score: None,
-            sample_membership: true,
+            sample_membership: c.sample_scores != crate::formats::particle::SampleScores::Fixed,
             max_detections: c.max_detections,
             downscale: c.downscale,
         }

@@ -15,47 +15,10 @@ use super::StepError;
 use crate::core::particle::tracker::SetMode;
 use crate::formats::config::OccupancySettings;
 use crate::formats::particle::ParticleSettings;
+pub use crate::formats::particle::SampleScores;
 use crate::inference::boxes::{BoxDetections, BoxHead, DetectOptions};
 use crate::inference::occupancy::OccupancyNet;
 use crate::wire::convert::{self, FrameContent};
-
-/// The score a box of a membership-sampled Monte-Carlo set carries (the filter reads its
-/// calibrated probability, and its `mc` mode keeps the box with that probability).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub enum SampleScores {
-    /// The peak as sample k saw it (the sampled heatmap value): the issue's reading, and the
-    /// best of the three on the generated camera sequences
-    /// (`docs/RESULTS.md`, issue #19).
-    #[default]
-    Sampled,
-    /// The detection's frequency over the K samples: the filter's probability of the box is its
-    /// frequency (under the default `sigmoid` calibration), and the box is in the sets where it
-    /// passed. The filter's own draw then thins it once more: a particle holds it at a rate of
-    /// frequency², which a filter reading the sample's membership as given would not do.
-    Frequency,
-    /// Probability 1 − 10⁻⁶: membership comes from the samples alone (a particle of pass k
-    /// holds exactly sample k's boxes), so a box's share of the particles is its frequency. The
-    /// tracks' reported scores lose the detector's confidence.
-    Kept,
-    /// The head's heatmap samples are not used: every set holds every detection (the
-    /// deterministic peaks at or above `min_score`) with its peak, as from a `fixed` head.
-    Fixed,
-}
-
-impl std::str::FromStr for SampleScores {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "frequency" => Ok(SampleScores::Frequency),
-            "sampled" => Ok(SampleScores::Sampled),
-            "kept" => Ok(SampleScores::Kept),
-            "fixed" => Ok(SampleScores::Fixed),
-            other => Err(format!(
-                "sample scores {other:?}: expected sampled, frequency, kept or fixed"
-            )),
-        }
-    }
-}
 
 /// Rewrites the scores of the Monte-Carlo sets' boxes as `policy` says (only detections with
 /// a frequency, that is from a head that samples the heatmap, are touched).
@@ -101,22 +64,8 @@ impl Camera {
             options: DetectOptions::from(&settings.camera),
             tracked: settings.camera.classes.clone(),
             monte_carlo: settings.tracker.detection_sets == SetMode::MonteCarlo,
-            sample_scores: SampleScores::default(),
+            sample_scores: settings.camera.sample_scores,
         }
-    }
-
-    /// The same stage with another [`SampleScores`] (box detectors only).
-    pub fn with_sample_scores(mut self, policy: SampleScores) -> Self {
-        if let Camera::Boxes {
-            sample_scores,
-            options,
-            ..
-        } = &mut self
-        {
-            *sample_scores = policy;
-            options.sample_membership = policy != SampleScores::Fixed;
-        }
-        self
     }
 
     /// An occupancy pipeline's camera stage.
