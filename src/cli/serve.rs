@@ -33,6 +33,11 @@ pub struct ServeArgs {
     /// snapshots every `state.snapshot_every_frames` frames, on shutdown, removed on DELETE).
     #[arg(long = "state-dir")]
     pub state_dir: Option<PathBuf>,
+    /// Serve a Foxglove WebSocket server (`foxglove.sdk.v1`) on this address, e.g.
+    /// 127.0.0.1:8765: every session's boxes, image and uncertainty map, live (config
+    /// `[foxglove] listen`) [default: off].
+    #[arg(long)]
+    pub foxglove: Option<SocketAddr>,
     /// Log lines on stderr: `text` for people, `json` (one object a line) for log collectors.
     /// The level comes from `RUST_LOG` [default: info].
     #[arg(long = "log-format", value_enum, default_value = "text")]
@@ -79,6 +84,7 @@ pub fn run(args: &ServeArgs) -> Result<()> {
             zenoh_mode: args.zenoh_mode,
             platform: args.platform.clone(),
             state_dir: args.state_dir.clone(),
+            foxglove: args.foxglove,
         },
     )?;
     let _log_guard = init_logging(args.log_format);

@@ -54,6 +54,13 @@ struct File {
     sessions: Option<SessionsSection>,
     limits: Option<LimitsSection>,
     state: Option<StateSection>,
+    foxglove: Option<FoxgloveSection>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FoxgloveSection {
+    listen: Option<String>,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -179,6 +186,9 @@ pub struct ServiceSettings {
     pub limits: FrameLimits,
     /// `None`: sessions live in memory only.
     pub state: Option<StateSettings>,
+    /// Where the Foxglove WebSocket server listens (`[foxglove] listen`, `--foxglove`);
+    /// `None`: no server.
+    pub foxglove: Option<SocketAddr>,
 }
 
 /// Flags of `tracker serve` that override the file.
@@ -190,6 +200,7 @@ pub struct Overrides {
     pub zenoh_mode: Option<ZenohMode>,
     pub platform: Option<String>,
     pub state_dir: Option<PathBuf>,
+    pub foxglove: Option<SocketAddr>,
 }
 
 /// A name usable as one key-expression chunk: snake_case-safe, no wildcards or separators
@@ -435,6 +446,15 @@ fn resolve(
         dir,
         snapshot_every_frames: every,
     });
+    let foxglove = match overrides.foxglove {
+        Some(addr) => Some(addr),
+        None => file
+            .foxglove
+            .and_then(|f| f.listen)
+            .filter(|l| !l.is_empty())
+            .map(|l| l.parse().map_err(|e| value(format!("foxglove.listen: {e}"))))
+            .transpose()?,
+    };
     let l = file.limits.unwrap_or_default();
     let limits = FrameLimits {
         max_image_pixels: l.max_image_pixels.unwrap_or(1 << 24).max(1),
@@ -454,6 +474,7 @@ fn resolve(
         )?,
         limits,
         state,
+        foxglove,
     })
 }
 
@@ -509,5 +530,6 @@ mod tests {
         assert!(bad("[sessions]\ntracker_config = \"missing.toml\"").contains("missing.toml"));
         assert!(bad("colour = 1").contains("colour"));
         assert!(bad("[state]\nsnapshot_every_frames = 0").contains("snapshot_every_frames"));
+        assert!(bad("[foxglove]\nlisten = \"8765\"").contains("foxglove.listen"));
     }
 }

@@ -16,10 +16,12 @@
 //!
 //! Shutdown ([`RunningService::shutdown`]): readiness goes false and intake stops (HTTP frames
 //! get 503 `draining`, the Zenoh subscriber is undeclared), queued frames finish, streams end,
-//! the HTTP server stops, every session is snapshotted (with a state dir), then every Zenoh
-//! declaration is undone and the Zenoh session closed.
+//! the HTTP server stops, every session is snapshotted (with a state dir), the Foxglove server
+//! (with `--foxglove`) closes its connections, then every Zenoh declaration is undone and the
+//! Zenoh session closed.
 
 pub mod config;
+pub mod foxglove;
 pub mod http;
 pub mod metrics;
 pub mod registry;
@@ -49,6 +51,12 @@ pub enum StartError {
         #[source]
         source: std::io::Error,
     },
+    #[error("cannot start the Foxglove WebSocket server on {addr}: {source}")]
+    Foxglove {
+        addr: SocketAddr,
+        #[source]
+        source: ::foxglove::FoxgloveError,
+    },
     #[error("cannot listen for HTTP on {addr}: {source}")]
     Http {
         addr: SocketAddr,
@@ -63,6 +71,9 @@ const DRAIN_TIMEOUT: Duration = Duration::from_secs(10);
 /// A started service.
 pub struct RunningService {
     pub http_addr: SocketAddr,
+    /// Where the Foxglove WebSocket server listens, when it runs.
+    pub foxglove_addr: Option<SocketAddr>,
+    foxglove: Option<foxglove::FoxgloveServer>,
     registry: Arc<Registry>,
     bridge: zenoh::ZenohBridge,
     shutdown: watch::Sender<bool>,
@@ -90,10 +101,21 @@ pub async fn start(settings: ServiceSettings) -> Result<RunningService, StartErr
         None => None,
     };
     let session = zenoh::open(&settings).await?;
-    let sinks: Vec<Arc<dyn registry::Sink>> = vec![Arc::new(zenoh::ZenohSink::new(
+    let mut sinks: Vec<Arc<dyn registry::Sink>> = vec![Arc::new(zenoh::ZenohSink::new(
         session.clone(),
         &settings.platform,
     ))];
+    let foxglove = match settings.foxglove {
+        Some(addr) => {
+            let server = foxglove::FoxgloveServer::start(addr, &settings.platform)
+                .await
+                .map_err(|source| StartError::Foxglove { addr, source })?;
+            tracing::info!("Foxglove WebSocket on ws://{}", server.local_addr());
+            sinks.push(server.sink());
+            Some(server)
+        }
+        None => None,
+    };
     let registry = Arc::new(Registry::new(settings.clone(), metrics, sinks, snapshots));
     if let Some(state) = &settings.state {
         let restoring = registry.clone();
@@ -147,6 +169,8 @@ pub async fn start(settings: ServiceSettings) -> Result<RunningService, StartErr
     tracing::info!("HTTP on http://{http_addr}");
     Ok(RunningService {
         http_addr,
+        foxglove_addr: foxglove.as_ref().map(foxglove::FoxgloveServer::local_addr),
+        foxglove,
         registry,
         bridge,
         shutdown,
@@ -182,6 +206,9 @@ impl RunningService {
         let _ = tokio::task::spawn_blocking(move || registry.snapshot_all_and_stop()).await;
         for s in self.registry.list() {
             self.registry.remove(&s.id, registry::Close::Shutdown);
+        }
+        if let Some(server) = self.foxglove.take() {
+            server.stop().await;
         }
         self.bridge.close().await;
         tracing::info!(drained, "stopped");
