@@ -16,7 +16,9 @@ use std::time::{Duration, Instant};
 use base64::Engine;
 use common::net::free_port;
 use common::served::{clients_bin, Log, Served};
+use prost::Message;
 use serde_json::{json, Value};
+use tracker::wire::pb;
 
 const PREFIX: &str = "tracker/@v1/default/sessions";
 
@@ -34,7 +36,7 @@ impl Client {
         let mut child = Command::new(python)
             .arg(script)
             .arg(format!("ws://127.0.0.1:{port}"))
-            .args(["--max-s", "120"])
+            .args(["--max-s", "120", "--exact-floats"])
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())
@@ -110,13 +112,13 @@ fn topic(session: &str, rest: &str) -> String {
     format!("{PREFIX}/{session}/{rest}")
 }
 
-fn json_of(body: &str) -> Value {
-    serde_json::from_str(body).unwrap_or_else(|e| panic!("not JSON ({e}): {body}"))
-}
-
-/// proto3 JSON leaves out zeros and writes 64-bit integers as strings.
+/// proto3 JSON leaves out zeros; the client writes floats as exact text (`--exact-floats`).
 fn f64_of(v: &Value) -> f64 {
-    v.as_f64().unwrap_or(0.0)
+    match v {
+        Value::String(s) => s.parse().unwrap(),
+        Value::Null => 0.0,
+        v => panic!("a float as text expected, got {v}"),
+    }
 }
 
 fn u64_of(v: &Value) -> u64 {
@@ -147,13 +149,24 @@ fn boxes_frame(k: u64) -> String {
     .to_string()
 }
 
+/// `GET /v1/sessions/{session}/tracks` as protobuf: the floats exactly as the service has them.
+fn get_tracks(s: &Served, session: &str) -> pb::TrackUpdate {
+    let out = Command::new("curl")
+        .args(["-s", "--max-time", "20", "-f"])
+        .arg(s.url(&format!("/v1/sessions/{session}/tracks?format=protobuf")))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "GET tracks of {session}");
+    pb::TrackUpdate::decode(out.stdout.as_slice()).unwrap()
+}
+
 /// Checks one session's annotations against the tracks `GET .../tracks` gave per sequence: the
-/// box corners, ids, classes and existence probabilities, the log time, and that every frame
-/// arrived. Returns how many boxes were compared.
+/// box corners, ids, classes and existence probabilities (bit for bit), the log time, and that
+/// every frame arrived. Returns how many boxes were compared.
 fn check_annotations(
     client: &Client,
     session: &str,
-    expected: &BTreeMap<u64, Value>,
+    expected: &BTreeMap<u64, pb::TrackUpdate>,
     timestamp_ns: impl Fn(u64) -> u64,
 ) -> usize {
     let mut compared = 0;
@@ -164,21 +177,20 @@ fn check_annotations(
         let sequence: u64 = metadata(a, "sequence").parse().unwrap();
         assert_eq!(metadata(a, "session"), session);
         assert_eq!(u64_of(&m["log_time"]), timestamp_ns(sequence), "{m}");
-        let tracks = expected[&sequence]["tracks"].as_array().unwrap();
+        let tracks = &expected[&sequence].tracks;
         let points = a["points"].as_array().cloned().unwrap_or_default();
         let texts = a["texts"].as_array().cloned().unwrap_or_default();
         assert_eq!(points.len(), tracks.len(), "sequence {sequence}: {a}");
         assert_eq!(texts.len(), tracks.len(), "sequence {sequence}: {a}");
         for ((p, text), track) in points.iter().zip(&texts).zip(tracks) {
             assert_eq!(p["type"], "LINE_LOOP");
-            assert_eq!(metadata(p, "id"), track["id"].to_string());
-            assert_eq!(metadata(text, "id"), track["id"].to_string());
-            assert_eq!(metadata(p, "class_id"), track["class_id"].as_str().unwrap());
+            assert_eq!(metadata(p, "id"), track.id.to_string());
+            assert_eq!(metadata(text, "id"), track.id.to_string());
+            assert_eq!(metadata(p, "class_id"), track.class_id);
             let existence: f64 = metadata(p, "existence_probability").parse().unwrap();
-            assert_eq!(existence, track["existence_probability"].as_f64().unwrap());
-            let b = &track["bbox"];
-            let (cx, cy) = (f64_of(&b["center_x"]), f64_of(&b["center_y"]));
-            let (w, h) = (f64_of(&b["size_x"]), f64_of(&b["size_y"]));
+            assert_eq!(existence, track.existence_probability, "track {}", track.id);
+            let b = track.bbox.as_ref().unwrap();
+            let (cx, cy, w, h) = (b.center_x, b.center_y, b.size_x, b.size_y);
             let corners: Vec<(f64, f64)> = p["points"]
                 .as_array()
                 .unwrap()
@@ -186,7 +198,7 @@ fn check_annotations(
                 .map(|q| (f64_of(&q["x"]), f64_of(&q["y"])))
                 .collect();
             let (x0, y0, x1, y1) = (cx - w / 2.0, cy - h / 2.0, cx + w / 2.0, cy + h / 2.0);
-            assert_eq!(corners, [(x0, y0), (x1, y0), (x1, y1), (x0, y1)], "{track}");
+            assert_eq!(corners, [(x0, y0), (x1, y0), (x1, y1), (x0, y1)], "{track:?}");
             compared += 1;
         }
         sequences.insert(sequence);
@@ -237,10 +249,8 @@ fn a_foxglove_client_sees_what_get_tracks_shows_images_and_uncertainty_maps() {
             boxes_frame(k).as_bytes(),
         );
         assert_eq!(status, 200, "{body}");
-        let (status, body) = s.curl(&["/v1/sessions/boxes/tracks"]);
-        assert_eq!(status, 200, "{body}");
-        let tracks = json_of(&body);
-        assert_eq!(tracks["sequence"], k);
+        let tracks = get_tracks(&s, "boxes");
+        assert_eq!(tracks.sequence, k);
         boxes.insert(k, tracks);
     }
 
@@ -258,8 +268,9 @@ fn a_foxglove_client_sees_what_get_tracks_shows_images_and_uncertainty_maps() {
         );
         let (status, body) = s.post(&path, "image/png", &png);
         assert_eq!(status, 200, "{body}");
-        let (_, body) = s.curl(&["/v1/sessions/cam/tracks"]);
-        cam.insert(k, json_of(&body));
+        let tracks = get_tracks(&s, "cam");
+        assert_eq!(tracks.sequence, k);
+        cam.insert(k, tracks);
         if k == 1 {
             client.subscribed(&[topic("cam", "in/image")]);
         }
@@ -305,12 +316,7 @@ fn a_foxglove_client_sees_what_get_tracks_shows_images_and_uncertainty_maps() {
             .iter()
             .map(|t| u64_of(&t["id"]))
             .collect();
-        let want: Vec<u64> = expected["tracks"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|t| t["id"].as_u64().unwrap())
-            .collect();
+        let want: Vec<u64> = expected.tracks.iter().map(|t| t.id).collect();
         assert_eq!(ids, want);
     }
 

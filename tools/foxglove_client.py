@@ -4,6 +4,7 @@
 protobuf payloads decoded with the descriptor set each channel advertises.
 
     foxglove_client.py ws://127.0.0.1:8765 [--topic-prefix P] [--max-s 60] [--count-only]
+                       [--exact-floats]
 
 It connects (retrying for up to 20 s while the server starts), subscribes to every channel
 advertised whose topic starts with the prefix, also those advertised later, and prints one JSON
@@ -15,7 +16,8 @@ object a line on stdout:
     {"event": "unadvertised", "topic": ...}
 
 `message` is proto3 JSON (`MessageToDict`, field names as in the .proto; bytes in base64,
-64-bit integers as strings). With `--count-only` nothing is decoded and one line
+64-bit integers as strings; with `--exact-floats` every float too, in Python's shortest exact
+form, for readers whose JSON floats may be off in the last bit). With `--count-only` nothing is decoded and one line
 `{"event": "counts", "messages": {topic: n}, "bytes": n}` is printed at the end (for load runs).
 It stops when stdin closes, after --max-s, or on SIGTERM/SIGINT.
 """
@@ -67,6 +69,16 @@ def message_class(schema_name, schema_b64):
     return _classes[key]
 
 
+def floats_as_text(value):
+    if isinstance(value, float):
+        return repr(value)
+    if isinstance(value, dict):
+        return {k: floats_as_text(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [floats_as_text(v) for v in value]
+    return value
+
+
 async def connect(url, deadline):
     while True:
         try:
@@ -113,6 +125,8 @@ async def run(args, stop):
                     decoded = MessageToDict(
                         cls.FromString(payload), preserving_proto_field_name=True
                     )
+                    if args.exact_floats:
+                        decoded = floats_as_text(decoded)
                 emit(
                     {
                         "event": "message",
@@ -169,6 +183,7 @@ def main():
     parser.add_argument("--topic-prefix", default="")
     parser.add_argument("--max-s", type=float, default=60.0)
     parser.add_argument("--count-only", action="store_true")
+    parser.add_argument("--exact-floats", action="store_true")
     args = parser.parse_args()
     stop = threading.Event()
 
