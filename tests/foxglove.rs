@@ -198,7 +198,11 @@ fn check_annotations(
                 .map(|q| (f64_of(&q["x"]), f64_of(&q["y"])))
                 .collect();
             let (x0, y0, x1, y1) = (cx - w / 2.0, cy - h / 2.0, cx + w / 2.0, cy + h / 2.0);
-            assert_eq!(corners, [(x0, y0), (x1, y0), (x1, y1), (x0, y1)], "{track:?}");
+            assert_eq!(
+                corners,
+                [(x0, y0), (x1, y0), (x1, y1), (x0, y1)],
+                "{track:?}"
+            );
             compared += 1;
         }
         sequences.insert(sequence);
@@ -217,9 +221,14 @@ fn a_foxglove_client_sees_what_get_tracks_shows_images_and_uncertainty_maps() {
         return;
     };
     let port = free_port();
-    let s = Served::start(&["--foxglove", &format!("127.0.0.1:{port}")], &[], Log::File);
+    let s = Served::start(
+        &["--foxglove", &format!("127.0.0.1:{port}")],
+        &[],
+        Log::File,
+    );
     assert!(
-        s.log().contains(&format!("Foxglove WebSocket on ws://127.0.0.1:{port}")),
+        s.log()
+            .contains(&format!("Foxglove WebSocket on ws://127.0.0.1:{port}")),
         "{}",
         s.log()
     );
@@ -227,7 +236,11 @@ fn a_foxglove_client_sees_what_get_tracks_shows_images_and_uncertainty_maps() {
         json!({"id": "boxes", "mode": "particle"}),
         json!({"id": "cam", "mode": "occupancy"}),
     ] {
-        let (status, body) = s.post("/v1/sessions", "application/json", spec.to_string().as_bytes());
+        let (status, body) = s.post(
+            "/v1/sessions",
+            "application/json",
+            spec.to_string().as_bytes(),
+        );
         assert_eq!(status, 201, "{body}");
     }
     let mut client = Client::start(&bin.join("python"), port);
@@ -326,7 +339,10 @@ fn a_foxglove_client_sees_what_get_tracks_shows_images_and_uncertainty_maps() {
         let r = &m["message"];
         assert_eq!(m["schema_name"], "foxglove.RawImage");
         assert_eq!(r["encoding"], "mono8");
-        assert_eq!((r["width"].as_u64(), r["height"].as_u64()), (Some(320), Some(240)));
+        assert_eq!(
+            (r["width"].as_u64(), r["height"].as_u64()),
+            (Some(320), Some(240))
+        );
         assert_eq!(r["step"].as_u64(), Some(320));
         assert_eq!(r["frame_id"], "cam");
     }
@@ -335,7 +351,9 @@ fn a_foxglove_client_sees_what_get_tracks_shows_images_and_uncertainty_maps() {
     let data = base64::engine::general_purpose::STANDARD
         .decode(last["message"]["data"].as_str().unwrap())
         .unwrap();
-    let served = image::load_from_memory(&uncertainty_png).unwrap().to_luma8();
+    let served = image::load_from_memory(&uncertainty_png)
+        .unwrap()
+        .to_luma8();
     assert_eq!(data, served.into_raw());
 
     // The camera frame, with the bytes that were sent.
@@ -350,7 +368,11 @@ fn a_foxglove_client_sees_what_get_tracks_shows_images_and_uncertainty_maps() {
         assert!(data == png, "the image's bytes differ from those sent");
     }
     // A session of boxes shows no image topic.
-    assert!(!has_event(&client.seen, "subscribed", &topic("boxes", "in/image")));
+    assert!(!has_event(
+        &client.seen,
+        "subscribed",
+        &topic("boxes", "in/image")
+    ));
 
     // A deleted session's channels go away.
     let (status, _) = s.curl(&["/v1/sessions/boxes", "-X", "DELETE"]);
@@ -359,7 +381,11 @@ fn a_foxglove_client_sees_what_get_tracks_shows_images_and_uncertainty_maps() {
         has_event(seen, "unadvertised", &topic("boxes", "out/annotations"))
             && has_event(seen, "unadvertised", &topic("boxes", "out/tracks"))
     });
-    assert!(!has_event(&client.seen, "unadvertised", &topic("cam", "out/annotations")));
+    assert!(!has_event(
+        &client.seen,
+        "unadvertised",
+        &topic("cam", "out/annotations")
+    ));
     drop(client);
     let (status, _, log) = s.terminate(Duration::from_secs(20));
     assert!(status.success(), "{log}");
@@ -399,7 +425,11 @@ fn without_the_flag_nothing_listens_but_http_and_zenoh() {
     assert_eq!(listening_ports(s.pid()), BTreeSet::from([s.http, s.zenoh]));
     assert!(!s.log().contains("Foxglove"), "{}", s.log());
     let port = free_port();
-    let f = Served::start(&["--foxglove", &format!("127.0.0.1:{port}")], &[], Log::File);
+    let f = Served::start(
+        &["--foxglove", &format!("127.0.0.1:{port}")],
+        &[],
+        Log::File,
+    );
     assert_eq!(
         listening_ports(f.pid()),
         BTreeSet::from([f.http, f.zenoh, port])

@@ -452,7 +452,10 @@ fn resolve(
             .foxglove
             .and_then(|f| f.listen)
             .filter(|l| !l.is_empty())
-            .map(|l| l.parse().map_err(|e| value(format!("foxglove.listen: {e}"))))
+            .map(|l| {
+                l.parse()
+                    .map_err(|e| value(format!("foxglove.listen: {e}")))
+            })
             .transpose()?,
     };
     let l = file.limits.unwrap_or_default();

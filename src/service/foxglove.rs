@@ -429,7 +429,10 @@ mod tests {
         };
         let a = annotations(&update, timestamp(5));
         let corners: Vec<_> = a.points[0].points.iter().map(|p| (p.x, p.y)).collect();
-        assert_eq!(corners, [(8.0, 17.0), (12.0, 17.0), (12.0, 23.0), (8.0, 23.0)]);
+        assert_eq!(
+            corners,
+            [(8.0, 17.0), (12.0, 17.0), (12.0, 23.0), (8.0, 23.0)]
+        );
         let p: f64 = a.points[0].metadata[2].value.parse().unwrap();
         assert_eq!(p, 0.1 + 0.2);
         assert_eq!(a.texts[0].text, "7 car 0.30");
