@@ -62,22 +62,92 @@ impl Client {
         }
     }
 
-    /// Takes lines until `done` holds for everything seen so far, for up to 30 s.
-    fn until(&mut self, what: &str, done: impl Fn(&[Value]) -> bool) {
-        let deadline = Instant::now() + Duration::from_secs(30);
+    /// Takes lines until `done` holds for everything seen so far, for up to `limit`; whether
+    /// it came to hold.
+    fn within(&mut self, limit: Duration, done: impl Fn(&[Value]) -> bool) -> bool {
+        let deadline = Instant::now() + limit;
         while !done(&self.seen) {
             let left = deadline.saturating_duration_since(Instant::now());
             match self.lines.recv_timeout(left) {
                 Ok(v) => self.seen.push(v),
-                Err(_) => panic!(
-                    "the Foxglove client did not see {what} within 30 s; it saw: {:#?}",
-                    self.seen
-                        .iter()
-                        .map(|v| (v["event"].clone(), v["topic"].clone()))
-                        .collect::<Vec<_>>()
-                ),
+                Err(_) => return false,
             }
         }
+        true
+    }
+
+    /// Takes lines until `done` holds for everything seen so far, for up to 30 s.
+    fn until(&mut self, what: &str, done: impl Fn(&[Value]) -> bool) {
+        if !self.within(Duration::from_secs(30), done) {
+            panic!(
+                "the Foxglove client did not see {what} within 30 s; it saw: {:#?}",
+                self.seen
+                    .iter()
+                    .map(|v| (v["event"].clone(), v["topic"].clone()))
+                    .collect::<Vec<_>>()
+            );
+        }
+    }
+
+    /// Frames 1, 2, … through `send` (the frame, then `GET .../tracks`) until a message of
+    /// each of `topics` has arrived (the protocol acknowledges no subscription, so the first
+    /// frames may go out before the server has taken it; at most 10 such frames), then `more`
+    /// frames: the tracks by sequence, and the frames every topic must show (those after).
+    fn feed(
+        &mut self,
+        topics: &[String],
+        more: u64,
+        mut send: impl FnMut(u64) -> pb::TrackUpdate,
+    ) -> (
+        BTreeMap<u64, pb::TrackUpdate>,
+        std::ops::RangeInclusive<u64>,
+    ) {
+        let mut tracks = BTreeMap::new();
+        let mut k = 0;
+        loop {
+            k += 1;
+            assert!(
+                k <= 10,
+                "no message of each of {topics:?} after 10 frames; the client saw {:#?}",
+                self.seen
+                    .iter()
+                    .map(|v| (
+                        v["event"].clone(),
+                        v["topic"].clone(),
+                        v["log_time"].clone()
+                    ))
+                    .collect::<Vec<_>>()
+            );
+            tracks.insert(k, send(k));
+            let all = |seen: &[Value]| {
+                topics.iter().all(|t| {
+                    seen.iter()
+                        .any(|v| v["event"] == "message" && &v["topic"] == t)
+                })
+            };
+            if self.within(Duration::from_secs(2), all) {
+                break;
+            }
+        }
+        for j in k + 1..=k + more {
+            tracks.insert(j, send(j));
+        }
+        (tracks, k + 1..=k + more)
+    }
+
+    /// Waits until each of `topics` has shown every frame of `required` (by log time).
+    fn shown(&mut self, topics: &[String], required: &std::ops::RangeInclusive<u64>) {
+        let want: BTreeSet<u64> = required.clone().map(|k| k * 100_000_000).collect();
+        self.until(&format!("frames {required:?} on {topics:?}"), |seen| {
+            topics.iter().all(|t| {
+                let got: BTreeSet<u64> = seen
+                    .iter()
+                    .filter(|v| v["event"] == "message" && &v["topic"] == t)
+                    .map(|v| u64_of(&v["log_time"]))
+                    .collect();
+                want.is_subset(&got)
+            })
+        });
     }
 
     fn subscribed(&mut self, topics: &[String]) {
@@ -167,6 +237,7 @@ fn check_annotations(
     client: &Client,
     session: &str,
     expected: &BTreeMap<u64, pb::TrackUpdate>,
+    required: &std::ops::RangeInclusive<u64>,
     timestamp_ns: impl Fn(u64) -> u64,
 ) -> usize {
     let mut compared = 0;
@@ -207,10 +278,9 @@ fn check_annotations(
         }
         sequences.insert(sequence);
     }
-    assert_eq!(
-        sequences,
-        expected.keys().copied().collect::<BTreeSet<_>>(),
-        "{session}: an annotation per frame"
+    assert!(
+        required.clone().all(|k| sequences.contains(&k)),
+        "{session}: an annotation per frame of {required:?}, got {sequences:?}"
     );
     compared
 }
@@ -254,8 +324,11 @@ fn a_foxglove_client_sees_what_get_tracks_shows_images_and_uncertainty_maps() {
     ]);
 
     // A particle session fed with boxes.
-    let mut boxes = BTreeMap::new();
-    for k in 1..=6u64 {
+    let boxes_topics = [
+        topic("boxes", "out/annotations"),
+        topic("boxes", "out/tracks"),
+    ];
+    let (boxes, boxes_required) = client.feed(&boxes_topics, 6, |k| {
         let (status, body) = s.post(
             "/v1/sessions/boxes/frames?wait=true",
             "application/json",
@@ -264,17 +337,21 @@ fn a_foxglove_client_sees_what_get_tracks_shows_images_and_uncertainty_maps() {
         assert_eq!(status, 200, "{body}");
         let tracks = get_tracks(&s, "boxes");
         assert_eq!(tracks.sequence, k);
-        boxes.insert(k, tracks);
-    }
+        tracks
+    });
 
     // An occupancy session fed with camera images: the first frame advertises the image
-    // channel; the client subscribes before the next ones.
+    // channel.
     let png =
         std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("models/testdata/scene_1.png"))
             .unwrap();
-    let mut cam = BTreeMap::new();
-    let mut uncertainty_png = Vec::new();
-    for k in 1..=3u64 {
+    let cam_topics = [
+        topic("cam", "out/annotations"),
+        topic("cam", "out/tracks"),
+        topic("cam", "out/uncertainty"),
+        topic("cam", "in/image"),
+    ];
+    let (cam, cam_required) = client.feed(&cam_topics, 3, |k| {
         let path = format!(
             "/v1/sessions/cam/frames?wait=true&sequence={k}&timestamp_ns={}",
             k * 100_000_000
@@ -283,37 +360,24 @@ fn a_foxglove_client_sees_what_get_tracks_shows_images_and_uncertainty_maps() {
         assert_eq!(status, 200, "{body}");
         let tracks = get_tracks(&s, "cam");
         assert_eq!(tracks.sequence, k);
-        cam.insert(k, tracks);
-        if k == 1 {
-            client.subscribed(&[topic("cam", "in/image")]);
-        }
-        if k == 3 {
-            let out = Command::new("curl")
-                .args(["-s", "--max-time", "20"])
-                .arg(s.url("/v1/sessions/cam/uncertainty.png"))
-                .output()
-                .unwrap();
-            uncertainty_png = out.stdout;
-        }
-    }
-
-    client.until("every frame's annotations, tracks and images", |seen| {
-        let count = |t: &str| {
-            seen.iter()
-                .filter(|v| v["event"] == "message" && v["topic"] == t)
-                .count()
-        };
-        count(&topic("boxes", "out/annotations")) == 6
-            && count(&topic("boxes", "out/tracks")) == 6
-            && count(&topic("cam", "out/annotations")) == 3
-            && count(&topic("cam", "out/uncertainty")) == 3
-            && count(&topic("cam", "in/image")) >= 2
+        tracks
     });
+    let last_cam = *cam_required.end();
+    let out = Command::new("curl")
+        .args(["-s", "--max-time", "20"])
+        .arg(s.url("/v1/sessions/cam/uncertainty.png"))
+        .output()
+        .unwrap();
+    let uncertainty_png = out.stdout;
+    client.shown(&boxes_topics, &boxes_required);
+    client.shown(&cam_topics, &cam_required);
 
     // Boxes, ids and existence probabilities as GET /tracks showed them, frame by frame.
-    let compared = check_annotations(&client, "boxes", &boxes, |k| k * 100_000_000);
+    let compared = check_annotations(&client, "boxes", &boxes, &boxes_required, |k| {
+        k * 100_000_000
+    });
     assert!(compared >= 6, "the boxes became tracks: {boxes:?}");
-    let cam_boxes = check_annotations(&client, "cam", &cam, |k| k * 100_000_000);
+    let cam_boxes = check_annotations(&client, "cam", &cam, &cam_required, |k| k * 100_000_000);
     assert!(cam_boxes > 0, "the scene's vehicles became tracks: {cam:?}");
 
     // The project's own TrackUpdate channel, decoded with the advertised descriptor set.
@@ -347,7 +411,7 @@ fn a_foxglove_client_sees_what_get_tracks_shows_images_and_uncertainty_maps() {
         assert_eq!(r["frame_id"], "cam");
     }
     let last = maps.last().unwrap();
-    assert_eq!(u64_of(&last["log_time"]), 300_000_000);
+    assert_eq!(u64_of(&last["log_time"]), last_cam * 100_000_000);
     let data = base64::engine::general_purpose::STANDARD
         .decode(last["message"]["data"].as_str().unwrap())
         .unwrap();

@@ -164,6 +164,22 @@ async def run(args, stop):
                                     "encoding": c["encoding"],
                                 }
                             )
+            elif op == "status" and msg.get("message", "").startswith("Unknown channel ID: "):
+                # foxglove 0.30.3 queues an advertisement before it records the channel for
+                # the connection, so a quick subscribe to a channel advertised while we are
+                # connected can be refused as unknown: ask again.
+                cid = int(msg["message"].rsplit(" ", 1)[1])
+                if cid in channels:
+                    await asyncio.sleep(0.05)
+                    subscriptions[next_sub] = cid
+                    await ws.send(
+                        json.dumps(
+                            {"op": "subscribe", "subscriptions": [{"id": next_sub, "channelId": cid}]}
+                        )
+                    )
+                    next_sub += 1
+                    if not args.count_only:
+                        emit({"event": "resubscribed", "topic": channels[cid]["topic"]})
             elif op == "unadvertise":
                 for cid in msg["channelIds"]:
                     c = channels.pop(cid, None)
