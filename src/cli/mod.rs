@@ -10,6 +10,8 @@ pub mod load;
 pub mod replay;
 pub mod replay_boxes;
 pub mod replay_images;
+pub mod replay_mcap;
+pub mod record;
 pub mod router;
 pub mod serve;
 pub mod setup;
@@ -53,6 +55,9 @@ pub enum Command {
     Serve(serve::ServeArgs),
     /// Run a Zenoh router (for services and detectors in client mode) until SIGINT or SIGTERM.
     Router(router::RouterArgs),
+    /// Record a session's Zenoh traffic (any key expression) into an MCAP file, from outside
+    /// the service.
+    Record(record::RecordArgs),
     /// Drive N sessions at R frames/s over Zenoh or HTTP; report rate, latency and accounting.
     Load(load::LoadArgs),
     /// Exit 0 when the service at --url answers 200 (for container health checks: no curl needed).
@@ -78,6 +83,9 @@ pub enum ReplayFormatArg {
     Mot,
     /// KITTI PointRCNN detection CSVs (a file or a folder of `<seq>.txt`).
     Kitti,
+    /// A session's MCAP recording (`tracker serve --record`): settings from the file, tracks
+    /// to `<output>/<session id>.txt`, as the session's export. No other flag applies.
+    Mcap,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -97,8 +105,9 @@ pub struct ReplayArgs {
     pub input: PathBuf,
     #[arg(long, value_enum)]
     pub format: ReplayFormatArg,
+    /// Which tracker (every format but mcap, whose recording names it).
     #[arg(long, value_enum)]
-    pub tracker: TrackerArg,
+    pub tracker: Option<TrackerArg>,
     /// KITTI class to track (default car).
     #[arg(long, value_enum)]
     pub class: Option<ClassArg>,
@@ -357,18 +366,44 @@ pub fn run(cli: Cli, stdout: &mut impl Write, stderr: &mut impl Write) -> Result
             let progress = std::io::stderr().is_terminal();
             if args.detector.is_some()
                 && !(args.format == ReplayFormatArg::Images
-                    && args.tracker != TrackerArg::Occupancy)
+                    && args.tracker != Some(TrackerArg::Occupancy))
             {
                 bail!("--detector applies to --format images with --tracker particle or baseline");
             }
-            let report = match (args.format, args.tracker) {
+            if args.format == ReplayFormatArg::Mcap {
+                if args.tracker.is_some()
+                    || args.config.is_some()
+                    || args.class.is_some()
+                    || args.uncertainty.is_some()
+                    || args.detector.is_some()
+                    || args.seed != 0
+                {
+                    bail!("--format mcap takes the session's settings from the recording: only --input, --output and --json apply");
+                }
+                let report = replay_mcap::run(&replay_mcap::McapReplayConfig {
+                    input: args.input.clone(),
+                    output: args.output.clone(),
+                })?;
+                if let Some(damage) = &report.damage {
+                    writeln!(
+                        stderr,
+                        "warning: {}: replayed up to the damage: {damage}",
+                        args.input.display()
+                    )?;
+                }
+                return emit(stdout, args.json, &report, report.table());
+            }
+            let Some(tracker) = args.tracker else {
+                bail!("--tracker is required for this --format");
+            };
+            let report = match (args.format, tracker) {
                 (ReplayFormatArg::Images, TrackerArg::Particle | TrackerArg::Baseline) => {
                     if args.class.is_some() || args.uncertainty.is_some() {
                         bail!("--class and --uncertainty do not apply to camera images in particle mode: the config's detector.classes picks the classes");
                     }
                     let report = replay_images::run(&replay_images::ImageReplayConfig {
                         input: args.input.clone(),
-                        variant: if args.tracker == TrackerArg::Particle { Variant::Particle } else { Variant::Baseline },
+                        variant: if tracker == TrackerArg::Particle { Variant::Particle } else { Variant::Baseline },
                         config: args.config.clone(),
                         detector: args.detector.clone(),
                         seed: args.seed,
@@ -412,7 +447,7 @@ pub fn run(cli: Cli, stdout: &mut impl Write, stderr: &mut impl Write) -> Result
                         input: args.input.clone(),
                         format,
                         class,
-                        variant: if args.tracker == TrackerArg::Particle { Variant::Particle } else { Variant::Baseline },
+                        variant: if tracker == TrackerArg::Particle { Variant::Particle } else { Variant::Baseline },
                         config: args.config.clone(),
                         seed: args.seed,
                         output: args.output.clone(),
@@ -435,6 +470,10 @@ pub fn run(cli: Cli, stdout: &mut impl Write, stderr: &mut impl Write) -> Result
         Command::Detect(args) => {
             let report = detect::run(&args)?;
             emit(stdout, args.json, &report, report.table())
+        }
+        Command::Record(args) => {
+            let report = record::run(&args)?;
+            emit(stdout, false, &report, report.table())
         }
         Command::Load(args) => {
             let report = load::run(&args)?;

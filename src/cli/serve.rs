@@ -33,6 +33,11 @@ pub struct ServeArgs {
     /// snapshots every `state.snapshot_every_frames` frames, on shutdown, removed on DELETE).
     #[arg(long = "state-dir")]
     pub state_dir: Option<PathBuf>,
+    /// Record every session as an MCAP file `DIR/<session id>.mcap` (config `[record] dir`):
+    /// input frames, track updates and uncertainty maps, for Foxglove or `tracker replay
+    /// --format mcap`.
+    #[arg(long = "record")]
+    pub record: Option<PathBuf>,
     /// Log lines on stderr: `text` for people, `json` (one object a line) for log collectors.
     /// The level comes from `RUST_LOG` [default: info].
     #[arg(long = "log-format", value_enum, default_value = "text")]
@@ -79,6 +84,7 @@ pub fn run(args: &ServeArgs) -> Result<()> {
             zenoh_mode: args.zenoh_mode,
             platform: args.platform.clone(),
             state_dir: args.state_dir.clone(),
+            record_dir: args.record.clone(),
         },
     )?;
     let _log_guard = init_logging(args.log_format);

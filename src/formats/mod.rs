@@ -8,6 +8,7 @@ pub mod calibration;
 pub mod config;
 pub mod kitti;
 pub mod layout;
+pub mod mcap;
 pub mod mot;
 pub mod occupancy;
 pub mod particle;

@@ -54,6 +54,15 @@ struct File {
     sessions: Option<SessionsSection>,
     limits: Option<LimitsSection>,
     state: Option<StateSection>,
+    record: Option<RecordSection>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RecordSection {
+    dir: Option<PathBuf>,
+    every_session: Option<bool>,
+    chunk_interval_s: Option<f64>,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -167,6 +176,20 @@ pub struct StateSettings {
     pub snapshot_every_frames: u64,
 }
 
+/// Where and how sessions are recorded as MCAP files (`[record]`, `--record`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct RecordSettings {
+    pub dir: PathBuf,
+    /// Every session from its start (else only those started by `POST …/recording`).
+    pub every_session: bool,
+    /// A recording's open chunk is finished (and written out) at least this often, so a
+    /// killed service loses at most about this much of it.
+    pub chunk_interval_s: f64,
+    /// The tracker config file of sessions without a config (`sessions.tracker_config`), so
+    /// that a recording names where its defaults came from.
+    pub tracker_config: Option<PathBuf>,
+}
+
 /// The validated configuration of a running service.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ServiceSettings {
@@ -179,6 +202,8 @@ pub struct ServiceSettings {
     pub limits: FrameLimits,
     /// `None`: sessions live in memory only.
     pub state: Option<StateSettings>,
+    /// `None`: nothing is recorded (`POST …/recording` is refused: there is no folder).
+    pub record: Option<RecordSettings>,
 }
 
 /// Flags of `tracker serve` that override the file.
@@ -190,6 +215,7 @@ pub struct Overrides {
     pub zenoh_mode: Option<ZenohMode>,
     pub platform: Option<String>,
     pub state_dir: Option<PathBuf>,
+    pub record_dir: Option<PathBuf>,
 }
 
 /// A name usable as one key-expression chunk: snake_case-safe, no wildcards or separators
@@ -359,9 +385,12 @@ fn resolve(
         path: path.to_path_buf(),
         source: Box::new(source),
     };
-    let (particle, occupancy) = match s.tracker_config.filter(|p| !p.as_os_str().is_empty()) {
+    let tracker_config = s
+        .tracker_config
+        .filter(|p| !p.as_os_str().is_empty())
+        .map(|file| base_dir.join(file));
+    let (particle, occupancy) = match tracker_config.clone() {
         Some(file) => {
-            let file = base_dir.join(file);
             let particle = particle::read(&file, variant).map_err(|e| tracker_error(e.into()))?;
             let occupancy =
                 occupancy_config::read_occupancy(&file).map_err(|e| tracker_error(e.into()))?;
@@ -435,6 +464,26 @@ fn resolve(
         dir,
         snapshot_every_frames: every,
     });
+    let r = file.record.unwrap_or_default();
+    let chunk_interval_s = r.chunk_interval_s.unwrap_or(1.0);
+    if !(chunk_interval_s > 0.0 && chunk_interval_s.is_finite()) {
+        return Err(value(format!(
+            "record.chunk_interval_s must be positive and finite, got {chunk_interval_s}"
+        )));
+    }
+    let record = match overrides.record_dir {
+        Some(dir) => Some(dir),
+        None => r
+            .dir
+            .filter(|d| !d.as_os_str().is_empty())
+            .map(|d| base_dir.join(d)),
+    }
+    .map(|dir| RecordSettings {
+        dir,
+        every_session: r.every_session.unwrap_or(true),
+        chunk_interval_s,
+        tracker_config,
+    });
     let l = file.limits.unwrap_or_default();
     let limits = FrameLimits {
         max_image_pixels: l.max_image_pixels.unwrap_or(1 << 24).max(1),
@@ -454,6 +503,7 @@ fn resolve(
         )?,
         limits,
         state,
+        record,
     })
 }
 

@@ -25,6 +25,7 @@ use tokio::sync::{broadcast, watch};
 use utoipa::OpenApi;
 
 use super::metrics::{self as service_metrics, Transport};
+use super::record::{RecordError, Recorder, RecordingInfo};
 use super::registry::{Close, Published, Registry, ServiceError};
 use crate::formats::mot::{self, MotTrackBox};
 use crate::wire::convert::{self, FrameError};
@@ -50,6 +51,8 @@ pub struct AppState {
     pub registry: Arc<Registry>,
     /// Turns true when the service shuts down: streams end.
     pub shutdown: watch::Receiver<bool>,
+    /// With `--record` (`[record] dir`): starts and stops recordings.
+    pub recorder: Option<Arc<Recorder>>,
 }
 
 /// An error answer; its status is its code's ([`status_of`]).
@@ -78,9 +81,12 @@ pub fn status_of(code: ErrorCode) -> StatusCode {
         | C::InvalidSessionId
         | C::BadQuery
         | C::BadHeader => StatusCode::BAD_REQUEST,
-        C::UnknownSession | C::NotFound => StatusCode::NOT_FOUND,
+        C::UnknownSession | C::NotFound | C::NotRecording => StatusCode::NOT_FOUND,
         C::MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
-        C::SequenceConflict | C::SessionExists => StatusCode::CONFLICT,
+        C::SequenceConflict
+        | C::SessionExists
+        | C::RecordingActive
+        | C::RecordingUnavailable => StatusCode::CONFLICT,
         C::PayloadTooLarge | C::ImageTooLarge => StatusCode::PAYLOAD_TOO_LARGE,
         C::UnsupportedMediaType | C::UnsupportedImage => StatusCode::UNSUPPORTED_MEDIA_TYPE,
         C::InvalidDetection
@@ -99,7 +105,7 @@ pub fn status_of(code: ErrorCode) -> StatusCode {
         | C::SnapshotVersion => StatusCode::UNPROCESSABLE_ENTITY,
         C::UpgradeRequired => StatusCode::UPGRADE_REQUIRED,
         C::QueueFull | C::QueueOverflow | C::SessionLimit => StatusCode::TOO_MANY_REQUESTS,
-        C::Internal => StatusCode::INTERNAL_SERVER_ERROR,
+        C::Internal | C::RecordingFailed => StatusCode::INTERNAL_SERVER_ERROR,
         C::Draining | C::Timeout | C::SessionClosed => StatusCode::SERVICE_UNAVAILABLE,
     }
 }
@@ -155,6 +161,12 @@ pub fn router(state: AppState) -> Router {
             "/v1/sessions/{id}/snapshot",
             get(get_snapshot).put(put_snapshot),
         )
+        .route(
+            "/v1/sessions/{id}/recording",
+            get(get_recording)
+                .post(start_recording)
+                .delete(stop_recording),
+        )
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
@@ -189,6 +201,9 @@ pub fn router(state: AppState) -> Router {
         export,
         get_snapshot,
         put_snapshot,
+        get_recording,
+        start_recording,
+        stop_recording,
         healthz,
         readyz,
         metrics,
@@ -211,7 +226,8 @@ pub fn router(state: AppState) -> Router {
         ErrorDetail,
         ErrorCode,
         FrameAccepted,
-        ExportFormat
+        ExportFormat,
+        RecordingInfo
     ))
 )]
 pub struct ApiDoc;
@@ -309,6 +325,85 @@ async fn delete_session(
         .ok_or_else(|| ApiError::from(ServiceError::UnknownSession(id.clone())))?;
     tracing::info!(session = %id, "session deleted");
     Ok(StatusCode::NO_CONTENT)
+}
+
+impl From<RecordError> for ApiError {
+    fn from(e: RecordError) -> Self {
+        let code = match &e {
+            RecordError::Unavailable => ErrorCode::RecordingUnavailable,
+            RecordError::Active(_) => ErrorCode::RecordingActive,
+            RecordError::NotRecording(_) => ErrorCode::NotRecording,
+            RecordError::Create { .. } | RecordError::Stopped => ErrorCode::RecordingFailed,
+        };
+        ApiError::new(code, e.to_string())
+    }
+}
+
+fn recorder(app: &AppState) -> Result<Arc<Recorder>, ApiError> {
+    app.recorder
+        .clone()
+        .ok_or_else(|| RecordError::Unavailable.into())
+}
+
+/// The session's open recording (an MCAP file in the service's record folder).
+#[utoipa::path(get, path = "/v1/sessions/{id}/recording", tag = "recordings",
+    params(SessionId),
+    responses((status = 200, body = RecordingInfo),
+              (status = 404, body = ErrorBody, description = "`unknown_session`, `not_recording`"),
+              (status = 409, body = ErrorBody, description = "`recording_unavailable`")))]
+async fn get_recording(
+    State(app): State<AppState>,
+    Path(SessionId { id }): Path<SessionId>,
+) -> Result<Json<RecordingInfo>, ApiError> {
+    let recorder = recorder(&app)?;
+    session(&app.registry, &id)?;
+    recorder
+        .status(&id)
+        .map(Json)
+        .ok_or_else(|| RecordError::NotRecording(id).into())
+}
+
+/// Start recording the session, from its next frame on, to `<record dir>/<id>.mcap`
+/// (`<id>-2.mcap`, … when that exists): input frames, track updates and uncertainty maps with
+/// their protobuf schemas; mid-session, the session's snapshot is attached, so that
+/// `tracker replay --format mcap` continues from it.
+#[utoipa::path(post, path = "/v1/sessions/{id}/recording", tag = "recordings",
+    params(SessionId),
+    responses((status = 201, body = RecordingInfo),
+              (status = 404, body = ErrorBody),
+              (status = 409, body = ErrorBody, description = "`recording_active`, `recording_unavailable`"),
+              (status = 500, body = ErrorBody, description = "`recording_failed`: the file cannot be created")))]
+async fn start_recording(
+    State(app): State<AppState>,
+    Path(SessionId { id }): Path<SessionId>,
+) -> Result<(StatusCode, Json<RecordingInfo>), ApiError> {
+    let recorder = recorder(&app)?;
+    let s = session(&app.registry, &id)?;
+    // Waits for the frame being processed, then encodes the session's snapshot.
+    let info = tokio::task::spawn_blocking(move || recorder.start_session(&s))
+        .await
+        .map_err(internal)??;
+    tracing::info!(session = %id, path = %info.path, "recording started");
+    Ok((StatusCode::CREATED, Json(info)))
+}
+
+/// Stop recording the session: the file is finished (summary, index, footer) before the
+/// answer, which counts the frames written and left out.
+#[utoipa::path(delete, path = "/v1/sessions/{id}/recording", tag = "recordings",
+    params(SessionId),
+    responses((status = 200, body = RecordingInfo),
+              (status = 404, body = ErrorBody, description = "`unknown_session`, `not_recording`"),
+              (status = 409, body = ErrorBody, description = "`recording_unavailable`")))]
+async fn stop_recording(
+    State(app): State<AppState>,
+    Path(SessionId { id }): Path<SessionId>,
+) -> Result<Json<RecordingInfo>, ApiError> {
+    let recorder = recorder(&app)?;
+    let s = session(&app.registry, &id)?;
+    let info = tokio::task::spawn_blocking(move || recorder.stop_session(&s))
+        .await
+        .map_err(internal)??;
+    Ok(Json(info))
 }
 
 /// The session a route names: the schema's pattern is what [`valid_name`] accepts (ids that

@@ -22,6 +22,7 @@
 pub mod config;
 pub mod http;
 pub mod metrics;
+pub mod record;
 pub mod registry;
 pub mod session;
 pub mod snapshot;
@@ -49,6 +50,12 @@ pub enum StartError {
         #[source]
         source: std::io::Error,
     },
+    #[error("cannot open the record dir {}: {source}", dir.display())]
+    RecordDir {
+        dir: std::path::PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
     #[error("cannot listen for HTTP on {addr}: {source}")]
     Http {
         addr: SocketAddr,
@@ -68,6 +75,8 @@ pub struct RunningService {
     shutdown: watch::Sender<bool>,
     http: tokio::task::JoinHandle<std::io::Result<()>>,
     expiry: tokio::task::JoinHandle<()>,
+    /// With `[record]`: finished after the sessions close.
+    recorder: Option<Arc<record::Recorder>>,
 }
 
 /// Opens Zenoh, declares its keys, and starts the HTTP server.
@@ -90,10 +99,21 @@ pub async fn start(settings: ServiceSettings) -> Result<RunningService, StartErr
         None => None,
     };
     let session = zenoh::open(&settings).await?;
-    let sinks: Vec<Arc<dyn registry::Sink>> = vec![Arc::new(zenoh::ZenohSink::new(
+    let mut sinks: Vec<Arc<dyn registry::Sink>> = vec![Arc::new(zenoh::ZenohSink::new(
         session.clone(),
         &settings.platform,
     ))];
+    let recorder = record::Recorder::start(&settings).map_err(|source| StartError::RecordDir {
+        dir: settings
+            .record
+            .as_ref()
+            .map(|r| r.dir.clone())
+            .unwrap_or_default(),
+        source,
+    })?;
+    if let Some(r) = recorder.as_ref().filter(|r| r.every_session()) {
+        sinks.push(r.clone());
+    }
     let registry = Arc::new(Registry::new(settings.clone(), metrics, sinks, snapshots));
     if let Some(state) = &settings.state {
         let restoring = registry.clone();
@@ -124,6 +144,7 @@ pub async fn start(settings: ServiceSettings) -> Result<RunningService, StartErr
     let app = http::router(http::AppState {
         registry: registry.clone(),
         shutdown: shutdown_rx.clone(),
+        recorder: recorder.clone(),
     });
     let mut stop_http = shutdown_rx.clone();
     let http = tokio::spawn(async move {
@@ -152,6 +173,7 @@ pub async fn start(settings: ServiceSettings) -> Result<RunningService, StartErr
         shutdown,
         http,
         expiry,
+        recorder,
     })
 }
 
@@ -182,6 +204,9 @@ impl RunningService {
         let _ = tokio::task::spawn_blocking(move || registry.snapshot_all_and_stop()).await;
         for s in self.registry.list() {
             self.registry.remove(&s.id, registry::Close::Shutdown);
+        }
+        if let Some(recorder) = self.recorder.take() {
+            let _ = tokio::task::spawn_blocking(move || recorder.stop()).await;
         }
         self.bridge.close().await;
         tracing::info!(drained, "stopped");

@@ -61,11 +61,17 @@ error_codes! {
     NotFound => "not_found",
     /// The route does not take that method.
     MethodNotAllowed => "method_not_allowed",
+    /// `DELETE …/recording` for a session that is not being recorded.
+    NotRecording => "not_recording",
     // Conflicts (409).
     /// A late or repeated sequence number.
     SequenceConflict => "sequence_conflict",
     /// A session of that id exists already.
     SessionExists => "session_exists",
+    /// `POST …/recording` for a session that is being recorded already.
+    RecordingActive => "recording_active",
+    /// `POST …/recording` on a service without a record folder (`--record`, `[record] dir`).
+    RecordingUnavailable => "recording_unavailable",
     // Too large (413).
     /// A body or sample above `limits.max_frame_bytes`.
     PayloadTooLarge => "payload_too_large",
@@ -119,6 +125,8 @@ error_codes! {
     // The service's side (500, 503).
     /// A bug: a task of the service failed.
     Internal => "internal",
+    /// A recording's file cannot be created (the record folder is not writable, full, …).
+    RecordingFailed => "recording_failed",
     /// The service is shutting down.
     Draining => "draining",
     /// The frame was not processed in time (`wait=true`); it stays queued.
