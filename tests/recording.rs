@@ -332,7 +332,9 @@ fn a_recording_cut_anywhere_replays_its_whole_chunks_without_a_panic() {
     for cut in cuts {
         // The library reader: only whole chunks, never more with less.
         let r = tracker::formats::mcap::read(&whole[..cut]).unwrap();
-        assert!(r.damage.is_some(), "cut at {cut}");
+        // A cut in the summary (after the data end) loses nothing.
+        let whole_data = r.messages.len() == all.messages.len();
+        assert!(r.damage.is_some() || whole_data, "cut at {cut}");
         assert!(r.messages.len() <= all.messages.len());
         assert_eq!(r.messages[..], all.messages[..r.messages.len()], "cut at {cut}");
         // The binary: a warning and the frames of the whole chunks, or a clear error when
@@ -345,7 +347,7 @@ fn a_recording_cut_anywhere_replays_its_whole_chunks_without_a_panic() {
             assert_eq!(last_frames, 0, "cut at {cut}: a longer file fails after a shorter read");
             continue;
         }
-        assert!(stderr.contains("warning"), "cut at {cut}: {stderr}");
+        assert!(stderr.contains("warning") || whole_data, "cut at {cut}: {stderr}");
         let frames: u64 = stdout
             .split_whitespace()
             .zip(stdout.split_whitespace().skip(1))
