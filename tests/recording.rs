@@ -57,7 +57,11 @@ fn send(s: &Served, id: &str, body: &str) {
 }
 
 fn create(s: &Served, spec: Value) {
-    let (status, body) = s.post("/v1/sessions", "application/json", spec.to_string().as_bytes());
+    let (status, body) = s.post(
+        "/v1/sessions",
+        "application/json",
+        spec.to_string().as_bytes(),
+    );
     assert_eq!(status, 201, "{body}\n{}", s.log());
 }
 
@@ -167,31 +171,54 @@ fn a_recorded_session_decodes_in_python_and_replays_to_its_export() {
     let file = rec.join("boxes.mcap");
     let read = python_read(&bin, &file);
     assert_eq!(read["complete"], true, "{read}");
-    assert_eq!(update_sequences(&read), (1..=40).collect::<Vec<_>>(), "one update a frame");
+    assert_eq!(
+        update_sequences(&read),
+        (1..=40).collect::<Vec<_>>(),
+        "one update a frame"
+    );
     assert_eq!(sequences(&read["frames"]), (1..=40).collect::<Vec<_>>());
     let prefix = "tracker/@v1/default/sessions/boxes";
-    assert_eq!(read["schemas"][format!("{prefix}/out/tracks")], "tracker.v1.TrackUpdate");
-    assert_eq!(read["schemas"][format!("{prefix}/in/frames")], "tracker.v1.Frame");
+    assert_eq!(
+        read["schemas"][format!("{prefix}/out/tracks")],
+        "tracker.v1.TrackUpdate"
+    );
+    assert_eq!(
+        read["schemas"][format!("{prefix}/in/frames")],
+        "tracker.v1.Frame"
+    );
     let meta = &read["metadata"]["tracker.session"];
     assert_eq!(meta["id"], "boxes", "{read}");
     assert_eq!(meta["mode"], "particle");
     assert_eq!(meta["seed"], "7");
     assert_eq!(meta["resumed"], "false");
-    assert_eq!(read["metadata"]["tracker.recording_end"]["frames_recorded"], "40");
+    assert_eq!(
+        read["metadata"]["tracker.recording_end"]["frames_recorded"],
+        "40"
+    );
     assert!(
-        read["updates"].as_array().unwrap().iter().any(|u| u[1].as_u64().unwrap() > 0),
+        read["updates"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|u| u[1].as_u64().unwrap() > 0),
         "tracks were recorded: {read}"
     );
     let maps = python_read(&bin, &rec.join("maps.mcap"));
     assert_eq!(update_sequences(&maps), (1..=12).collect::<Vec<_>>());
-    assert_eq!(sequences(&maps["uncertainty"]), (1..=12).collect::<Vec<_>>());
+    assert_eq!(
+        sequences(&maps["uncertainty"]),
+        (1..=12).collect::<Vec<_>>()
+    );
 
     // Replays equal the exports, byte for byte.
     let out = s.dir.path().join("replayed");
     for id in ["boxes", "maps"] {
         let (ok, stdout, stderr) = replay(&rec.join(format!("{id}.mcap")), &out);
         assert!(ok, "{stderr}");
-        assert!(stdout.contains("updates differing from the recorded ones: 0"), "{stdout}");
+        assert!(
+            stdout.contains("updates differing from the recorded ones: 0"),
+            "{stdout}"
+        );
         let replayed = std::fs::read_to_string(out.join(format!("{id}.txt"))).unwrap();
         let exported = export(&s, id);
         assert!(!exported.is_empty());
@@ -201,7 +228,13 @@ fn a_recorded_session_decodes_in_python_and_replays_to_its_export() {
     // Started again mid-session: a new file (the old one stays), carrying the snapshot.
     let (status, body) = s.curl(&["/v1/sessions/boxes/recording", "-X", "POST"]);
     assert_eq!(status, 201, "{body}\n{}", s.log());
-    assert!(json_of(&body)["path"].as_str().unwrap().ends_with("boxes-2.mcap"), "{body}");
+    assert!(
+        json_of(&body)["path"]
+            .as_str()
+            .unwrap()
+            .ends_with("boxes-2.mcap"),
+        "{body}"
+    );
     for k in 41..=60 {
         send(&s, "boxes", &boxes_frame(k));
     }
@@ -215,10 +248,20 @@ fn a_recorded_session_decodes_in_python_and_replays_to_its_export() {
     assert_eq!(read["attachments"], json!(["tracker.snapshot"]));
     let (ok, stdout, stderr) = replay(&second, &out);
     assert!(ok, "{stderr}");
-    assert!(stdout.contains("updates differing from the recorded ones: 0"), "{stdout}");
+    assert!(
+        stdout.contains("updates differing from the recorded ones: 0"),
+        "{stdout}"
+    );
     let replayed = std::fs::read_to_string(out.join("boxes.txt")).unwrap();
-    assert_eq!(replayed, export(&s, "boxes"), "mid-session recording: replay = export");
-    assert!(std::fs::metadata(&file).unwrap().len() > 0, "the first file stays");
+    assert_eq!(
+        replayed,
+        export(&s, "boxes"),
+        "mid-session recording: replay = export"
+    );
+    assert!(
+        std::fs::metadata(&file).unwrap().len() > 0,
+        "the first file stays"
+    );
 }
 
 #[test]
@@ -239,7 +282,11 @@ fn recordings_over_http_need_a_record_folder_and_name_their_errors() {
     create(&s, json!({"id": "b"}));
     send(&s, "b", &boxes_frame(1));
     let rec = dir.path().join("rec");
-    assert_eq!(std::fs::read_dir(&rec).unwrap().count(), 0, "nothing before the POST");
+    assert_eq!(
+        std::fs::read_dir(&rec).unwrap().count(),
+        0,
+        "nothing before the POST"
+    );
     let (status, body) = s.curl(&["/v1/sessions/b/recording", "-X", "DELETE"]);
     assert_eq!(status, 404, "{body}");
     assert_eq!(json_of(&body)["error"]["code"], "not_recording");
@@ -290,13 +337,23 @@ fn a_killed_service_leaves_a_recording_read_to_its_last_chunk() {
     assert!(ok, "{stderr}");
     assert!(stderr.contains("warning"), "the cut is reported: {stderr}");
     let replayed = std::fs::read_to_string(out.join("k.txt")).unwrap();
-    assert_eq!(lines_up_to(&replayed, 30), exported, "frames 1-30: replay = export");
-    assert!(stdout.contains("updates differing from the recorded ones: 0"), "{stdout}");
+    assert_eq!(
+        lines_up_to(&replayed, 30),
+        exported,
+        "frames 1-30: replay = export"
+    );
+    assert!(
+        stdout.contains("updates differing from the recorded ones: 0"),
+        "{stdout}"
+    );
     if let Some(bin) = bin {
         let read = python_read(&bin, &file);
         assert_eq!(read["complete"], false, "{read}");
         let got = update_sequences(&read);
-        assert!(got.len() >= 30, "the Python reader reads the whole chunks: {read}");
+        assert!(
+            got.len() >= 30,
+            "the Python reader reads the whole chunks: {read}"
+        );
         assert_eq!(got, (1..=got.len() as u64).collect::<Vec<_>>());
         assert_eq!(read["metadata"]["tracker.session"]["id"], "k");
     }
@@ -307,7 +364,11 @@ fn a_recording_cut_anywhere_replays_its_whole_chunks_without_a_panic() {
     let dir = tempfile::tempdir().unwrap();
     let config = dir.path().join("service.toml");
     // Short chunks: many cut points fall between and inside them.
-    std::fs::write(&config, "[record]\ndir = \"rec\"\nchunk_interval_s = 0.05\n").unwrap();
+    std::fs::write(
+        &config,
+        "[record]\ndir = \"rec\"\nchunk_interval_s = 0.05\n",
+    )
+    .unwrap();
     let s = Served::start(&["--config", config.to_str().unwrap()], &[], Log::File);
     create(&s, json!({"id": "c", "mode": "particle", "seed": 2}));
     for k in 1..=40 {
@@ -336,7 +397,11 @@ fn a_recording_cut_anywhere_replays_its_whole_chunks_without_a_panic() {
         let whole_data = r.messages.len() == all.messages.len();
         assert!(r.damage.is_some() || whole_data, "cut at {cut}");
         assert!(r.messages.len() <= all.messages.len());
-        assert_eq!(r.messages[..], all.messages[..r.messages.len()], "cut at {cut}");
+        assert_eq!(
+            r.messages[..],
+            all.messages[..r.messages.len()],
+            "cut at {cut}"
+        );
         // The binary: a warning and the frames of the whole chunks, or a clear error when
         // the cut comes before the session's description.
         std::fs::write(&cut_file, &whole[..cut]).unwrap();
@@ -344,10 +409,16 @@ fn a_recording_cut_anywhere_replays_its_whole_chunks_without_a_panic() {
         let (ok, stdout, stderr) = replay(&cut_file, &out);
         if !ok {
             assert!(stderr.contains("tracker.session"), "cut at {cut}: {stderr}");
-            assert_eq!(last_frames, 0, "cut at {cut}: a longer file fails after a shorter read");
+            assert_eq!(
+                last_frames, 0,
+                "cut at {cut}: a longer file fails after a shorter read"
+            );
             continue;
         }
-        assert!(stderr.contains("warning") || whole_data, "cut at {cut}: {stderr}");
+        assert!(
+            stderr.contains("warning") || whole_data,
+            "cut at {cut}: {stderr}"
+        );
         let frames: u64 = stdout
             .split_whitespace()
             .zip(stdout.split_whitespace().skip(1))
@@ -357,7 +428,11 @@ fn a_recording_cut_anywhere_replays_its_whole_chunks_without_a_panic() {
         assert!(frames >= last_frames, "cut at {cut}");
         last_frames = frames;
         let replayed = std::fs::read_to_string(out.join("c.txt")).unwrap();
-        assert_eq!(replayed, lines_up_to(&exported, frames), "cut at {cut}: a prefix of the export");
+        assert_eq!(
+            replayed,
+            lines_up_to(&exported, frames),
+            "cut at {cut}: a prefix of the export"
+        );
     }
     assert!(last_frames > 0, "some cut kept frames");
     // Not an MCAP file at all: a clear error.
@@ -402,23 +477,41 @@ session.close()
         .args(["-c", &script, &format!("tcp/127.0.0.1:{}", s.zenoh)])
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let started = Instant::now();
     let status = loop {
         if let Some(status) = recorder.try_wait().unwrap() {
             break status;
         }
-        assert!(started.elapsed() < Duration::from_secs(30), "tracker record does not stop");
+        assert!(
+            started.elapsed() < Duration::from_secs(30),
+            "tracker record does not stop"
+        );
         std::thread::sleep(Duration::from_millis(100));
     };
     let output = recorder.wait_with_output().unwrap();
-    assert!(status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    assert!(
+        status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
     let read = python_read(&bin, &file);
     assert_eq!(read["complete"], true, "{read}");
-    assert_eq!(update_sequences(&read), (1..=10).collect::<Vec<_>>(), "{read}");
+    assert_eq!(
+        update_sequences(&read),
+        (1..=10).collect::<Vec<_>>(),
+        "{read}"
+    );
     assert_eq!(
         read["raw"]["tracker/@v1/default/sessions/ext/in/frames"], 1,
         "the undecodable sample is kept raw: {read}"
     );
-    assert_eq!(read["metadata"]["tracker.recorder"]["key"], "tracker/@v1/default/sessions/ext/**");
+    assert_eq!(
+        read["metadata"]["tracker.recorder"]["key"],
+        "tracker/@v1/default/sessions/ext/**"
+    );
 }

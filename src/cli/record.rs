@@ -132,7 +132,12 @@ pub fn run(args: &RecordArgs) -> Result<RecordReport> {
         .write(true)
         .create_new(true)
         .open(&args.output)
-        .with_context(|| format!("creating {} (an existing file is never overwritten)", args.output.display()))?;
+        .with_context(|| {
+            format!(
+                "creating {} (an existing file is never overwritten)",
+                args.output.display()
+            )
+        })?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
@@ -171,7 +176,11 @@ async fn record(
         .collect(),
     })?;
     mcap.flush()?;
-    eprintln!("recording {key} from {} to {}", args.zenoh, args.output.display());
+    eprintln!(
+        "recording {key} from {} to {}",
+        args.zenoh,
+        args.output.display()
+    );
     let deadline = args
         .duration_s
         .map(|d| tokio::time::Instant::now() + Duration::from_secs_f64(d));

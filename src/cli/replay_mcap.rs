@@ -207,8 +207,7 @@ fn camera_for(settings: &TrackerSettings) -> Result<Camera, String> {
     Ok(match settings {
         TrackerSettings::Occupancy(o) => Camera::occupancy(
             Arc::new(
-                crate::inference::occupancy::OccupancyNet::shipped(1)
-                    .map_err(|e| e.to_string())?,
+                crate::inference::occupancy::OccupancyNet::shipped(1).map_err(|e| e.to_string())?,
             ),
             o,
         ),
@@ -309,9 +308,8 @@ pub fn run(config: &McapReplayConfig) -> Result<McapReplayReport, McapReplayErro
                 sequence,
                 message,
             };
-            let checked =
-                convert::frame_input(frame, mode, settings.default_class(), &limits)
-                    .map_err(|e| frame_error(e.to_string()))?;
+            let checked = convert::frame_input(frame, mode, settings.default_class(), &limits)
+                .map_err(|e| frame_error(e.to_string()))?;
             let input = checked.numbered(sequence, timestamp_ns);
             if matches!(input.content, FrameContent::Camera { .. }) && !pipeline.has_camera() {
                 pipeline.attach_camera(camera_for(&settings).map_err(frame_error)?);
@@ -330,10 +328,7 @@ pub fn run(config: &McapReplayConfig) -> Result<McapReplayReport, McapReplayErro
                 })
                 .collect();
             rows.push((sequence, kept));
-            last = Some((
-                sequence,
-                pb::TrackUpdate::from(&out.update).encode_to_vec(),
-            ));
+            last = Some((sequence, pb::TrackUpdate::from(&out.update).encode_to_vec()));
             frames += 1;
         } else if tracks_topic(&m.topic) && m.schema == encoding::TRACK_UPDATE_SCHEMA {
             match last.take() {

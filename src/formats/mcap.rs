@@ -136,8 +136,7 @@ pub fn read(bytes: &[u8]) -> Result<Recording, McapFileError> {
                         }
                     }
                     Err(e) => {
-                        out.damage =
-                            Some(format!("chunk {} is damaged: {e}", out.chunks + 1));
+                        out.damage = Some(format!("chunk {} is damaged: {e}", out.chunks + 1));
                         break;
                     }
                 }
@@ -281,7 +280,10 @@ mod tests {
             damaged[at] ^= 0x5a;
             if let Ok(r) = read(&damaged) {
                 let n = r.messages.len();
-                assert!(n <= 20 && r.messages[..] == whole.messages[..n], "byte {at}");
+                assert!(
+                    n <= 20 && r.messages[..] == whole.messages[..n],
+                    "byte {at}"
+                );
             }
         }
     }

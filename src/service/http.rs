@@ -83,10 +83,9 @@ pub fn status_of(code: ErrorCode) -> StatusCode {
         | C::BadHeader => StatusCode::BAD_REQUEST,
         C::UnknownSession | C::NotFound | C::NotRecording => StatusCode::NOT_FOUND,
         C::MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
-        C::SequenceConflict
-        | C::SessionExists
-        | C::RecordingActive
-        | C::RecordingUnavailable => StatusCode::CONFLICT,
+        C::SequenceConflict | C::SessionExists | C::RecordingActive | C::RecordingUnavailable => {
+            StatusCode::CONFLICT
+        }
         C::PayloadTooLarge | C::ImageTooLarge => StatusCode::PAYLOAD_TOO_LARGE,
         C::UnsupportedMediaType | C::UnsupportedImage => StatusCode::UNSUPPORTED_MEDIA_TYPE,
         C::InvalidDetection

@@ -210,10 +210,7 @@ impl SessionSink for RecordingSink {
             return;
         }
         let bytes = published.frame.as_deref().map_or(0, payload_bytes)
-            + published
-                .uncertainty
-                .as_ref()
-                .map_or(0, |u| u.u8.len())
+            + published.uncertainty.as_ref().map_or(0, |u| u.u8.len())
             + 64 * published.update.tracks.len();
         if !r.queue.take(bytes) {
             if r.dropped.fetch_add(1, Ordering::SeqCst) == 0 {
@@ -352,7 +349,10 @@ impl Recorder {
                     .map(|p| absolute(p).display().to_string())
                     .unwrap_or_default(),
             ),
-            ("base_dir", absolute(&defaults.base_dir).display().to_string()),
+            (
+                "base_dir",
+                absolute(&defaults.base_dir).display().to_string(),
+            ),
             ("history_frames", defaults.history_frames.to_string()),
             ("max_classes", limits.max_classes.to_string()),
             ("max_detections", limits.max_detections.to_string()),
