@@ -23,6 +23,7 @@ use crate::formats::particle::{self, Variant};
 use crate::pipeline::camera::Camera;
 use crate::pipeline::{Pipeline, TrackerSettings};
 use crate::service::registry::MotRow;
+use crate::service::snapshot::History;
 use crate::wire::convert::{self, FrameContent, FrameLimits};
 use crate::wire::message::{Frame, Mode};
 use crate::wire::{encoding, pb};
@@ -254,7 +255,7 @@ pub fn run(config: &McapReplayConfig) -> Result<McapReplayReport, McapReplayErro
         path: path.to_path_buf(),
         message,
     };
-    let (mut pipeline, mut rows): (Pipeline, Vec<(u64, Arc<[MotRow]>)>) = if resumed {
+    let (mut pipeline, mut rows): (Pipeline, History) = if resumed {
         let bytes = recording
             .attachment(mcap::SNAPSHOT_ATTACHMENT)
             .ok_or_else(|| snapshot_error("missing (the metadata says resumed)".into()))?;
