@@ -10,8 +10,8 @@
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
-use ::mcap::read::{ChunkReader, LinearReader, Options};
-use ::mcap::records::Record;
+use ::mcap::read::{LinearReader, Options};
+use ::mcap::records::{ChunkHeader, Record};
 use thiserror::Error;
 
 /// Name of the metadata record that describes the recorded session: `id`, `mode`, `seed`,
@@ -32,6 +32,10 @@ pub const PROTOBUF: &str = "protobuf";
 pub const FRAMES_SUFFIX: &str = "in/frames";
 pub const TRACKS_SUFFIX: &str = "out/tracks";
 pub const UNCERTAINTY_SUFFIX: &str = "out/uncertainty";
+
+/// The largest chunk read (uncompressed): recordings' chunks are about 1 MiB, or one frame
+/// of at most `limits.max_frame_bytes` (16 MiB by default) with its outputs.
+pub const MAX_CHUNK_BYTES: u64 = 1 << 30;
 
 #[derive(Debug, Error)]
 pub enum McapFileError {
@@ -123,9 +127,16 @@ pub fn read(bytes: &[u8]) -> Result<Recording, McapFileError> {
         };
         match record {
             Record::Chunk { header, data } => {
-                let inner: Result<Vec<Record<'_>>, _> =
-                    ChunkReader::new(header, &data).and_then(|r| r.collect());
-                match inner {
+                // The reader allocates what the header claims: a damaged size must not reach it.
+                if header.uncompressed_size > MAX_CHUNK_BYTES {
+                    out.damage = Some(format!(
+                        "chunk {} is damaged: it claims {} bytes uncompressed (at most {MAX_CHUNK_BYTES})",
+                        out.chunks + 1,
+                        header.uncompressed_size
+                    ));
+                    break;
+                }
+                match unpack(&header, &data) {
                     Ok(records) => {
                         out.chunks += 1;
                         for r in records {
@@ -160,6 +171,30 @@ pub fn read(bytes: &[u8]) -> Result<Recording, McapFileError> {
         ));
     }
     Ok(out)
+}
+
+/// A chunk's records, once its data decompresses to the size its header gives and matches
+/// its CRC. Decompressed here, not by the `mcap` reader, which sizes its buffers by what the
+/// damaged bytes say (a flipped bit can ask for exabytes).
+fn unpack(header: &ChunkHeader, data: &[u8]) -> Result<Vec<Record<'static>>, String> {
+    let size = usize::try_from(header.uncompressed_size).map_err(|e| e.to_string())?;
+    let plain = match header.compression.as_str() {
+        "" => data.to_vec(),
+        "zstd" => zstd::bulk::decompress(data, size).map_err(|e| format!("zstd: {e}"))?,
+        other => return Err(format!("compression {other:?} is not read here")),
+    };
+    if plain.len() != size {
+        return Err(format!(
+            "{} bytes uncompressed, its header says {size}",
+            plain.len()
+        ));
+    }
+    if header.uncompressed_crc != 0 && crc32fast::hash(&plain) != header.uncompressed_crc {
+        return Err("its CRC does not match".into());
+    }
+    LinearReader::sans_magic(&plain)
+        .map(|r| r.map(Record::into_owned).map_err(|e| e.to_string()))
+        .collect()
 }
 
 /// Takes one record (top level or from a chunk).
@@ -269,21 +304,24 @@ mod tests {
     }
 
     #[test]
-    fn a_damaged_chunk_ends_the_reading_there() {
+    fn a_damaged_byte_anywhere_never_panics_and_reads_only_written_messages() {
         let bytes = recording(20, 5);
         let whole = read(&bytes).unwrap();
         assert_eq!(whole.messages.len(), 20);
-        // Flip every byte in turn: never a panic, and what is read is what was written (chunks
-        // carry a CRC), up to where the damage stops the reading.
+        // Flip every byte in turn: never a panic (nor an allocation a damaged size asks for),
+        // and every message read is one that was written (chunks carry a CRC).
         for at in 8..bytes.len() {
             let mut damaged = bytes.clone();
             damaged[at] ^= 0x5a;
             if let Ok(r) = read(&damaged) {
                 let n = r.messages.len();
-                assert!(
-                    n <= 20 && r.messages[..] == whole.messages[..n],
-                    "byte {at}"
-                );
+                // Record lengths carry no CRC: a damaged one can hide a whole chunk, but what is
+                // read was written, in order.
+                assert!(n <= 20, "byte {at}: {n} messages");
+                let mut written = whole.messages.iter();
+                for got in &r.messages {
+                    assert!(written.any(|m| m == got), "byte {at}: {got:?}");
+                }
             }
         }
     }
