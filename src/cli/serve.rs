@@ -38,6 +38,11 @@ pub struct ServeArgs {
     /// `[foxglove] listen`) [default: off].
     #[arg(long)]
     pub foxglove: Option<SocketAddr>,
+    /// Record every session as an MCAP file `DIR/<session id>.mcap` (config `[record] dir`):
+    /// input frames, track updates and uncertainty maps, for Foxglove or `tracker replay
+    /// --format mcap`.
+    #[arg(long = "record")]
+    pub record: Option<PathBuf>,
     /// Log lines on stderr: `text` for people, `json` (one object a line) for log collectors.
     /// The level comes from `RUST_LOG` [default: info].
     #[arg(long = "log-format", value_enum, default_value = "text")]
@@ -85,6 +90,7 @@ pub fn run(args: &ServeArgs) -> Result<()> {
             platform: args.platform.clone(),
             state_dir: args.state_dir.clone(),
             foxglove: args.foxglove,
+            record_dir: args.record.clone(),
         },
     )?;
     let _log_guard = init_logging(args.log_format);

@@ -24,6 +24,7 @@ pub mod config;
 pub mod foxglove;
 pub mod http;
 pub mod metrics;
+pub mod record;
 pub mod registry;
 pub mod session;
 pub mod snapshot;
@@ -58,6 +59,12 @@ pub enum StartError {
         #[source]
         source: ::foxglove::FoxgloveError,
     },
+    #[error("cannot open the record dir {}: {source}", dir.display())]
+    RecordDir {
+        dir: std::path::PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
     #[error("cannot listen for HTTP on {addr}: {source}")]
     Http {
         addr: SocketAddr,
@@ -80,6 +87,8 @@ pub struct RunningService {
     shutdown: watch::Sender<bool>,
     http: tokio::task::JoinHandle<std::io::Result<()>>,
     expiry: tokio::task::JoinHandle<()>,
+    /// With `[record]`: finished after the sessions close.
+    recorder: Option<Arc<record::Recorder>>,
 }
 
 /// Opens Zenoh, declares its keys, and starts the HTTP server.
@@ -117,6 +126,17 @@ pub async fn start(settings: ServiceSettings) -> Result<RunningService, StartErr
         }
         None => None,
     };
+    let recorder = record::Recorder::start(&settings).map_err(|source| StartError::RecordDir {
+        dir: settings
+            .record
+            .as_ref()
+            .map(|r| r.dir.clone())
+            .unwrap_or_default(),
+        source,
+    })?;
+    if let Some(r) = recorder.as_ref().filter(|r| r.every_session()) {
+        sinks.push(r.clone());
+    }
     let registry = Arc::new(Registry::new(settings.clone(), metrics, sinks, snapshots));
     if let Some(state) = &settings.state {
         let restoring = registry.clone();
@@ -147,6 +167,7 @@ pub async fn start(settings: ServiceSettings) -> Result<RunningService, StartErr
     let app = http::router(http::AppState {
         registry: registry.clone(),
         shutdown: shutdown_rx.clone(),
+        recorder: recorder.clone(),
     });
     let mut stop_http = shutdown_rx.clone();
     let http = tokio::spawn(async move {
@@ -177,6 +198,7 @@ pub async fn start(settings: ServiceSettings) -> Result<RunningService, StartErr
         shutdown,
         http,
         expiry,
+        recorder,
     })
 }
 
@@ -210,6 +232,9 @@ impl RunningService {
         }
         if let Some(server) = self.foxglove.take() {
             server.stop().await;
+        }
+        if let Some(recorder) = self.recorder.take() {
+            let _ = tokio::task::spawn_blocking(move || recorder.stop()).await;
         }
         self.bridge.close().await;
         tracing::info!(drained, "stopped");
