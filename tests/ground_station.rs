@@ -227,8 +227,11 @@ fn boxes_frame(k: u64) -> Vec<u8> {
         .into_bytes()
 }
 
-/// The tracks of `GET /tracks` as the table shows them (id, class, existence, x, y, w, h).
-fn tracks_of(served: &Served, session: &str) -> (u64, Vec<(u64, String, f64, [f64; 4])>) {
+/// A track as the table shows it: id, class, existence, (x, y, w, h).
+type Row = (u64, String, f64, [f64; 4]);
+
+/// The tracks of `GET /tracks` as the table shows them, with the update's sequence number.
+fn tracks_of(served: &Served, session: &str) -> (u64, Vec<Row>) {
     let (status, body) = served.curl(&[&format!("/v1/sessions/{session}/tracks")]);
     assert_eq!(status, 200, "{body}");
     let update: Value = serde_json::from_str(&body).unwrap();
