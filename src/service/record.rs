@@ -375,7 +375,12 @@ impl Recorder {
             let (queue, interval) = (queue.clone(), context.chunk_interval);
             std::thread::Builder::new()
                 .name("tracker-record".into())
-                .spawn(move || write_loop(rx, queue, interval))?
+                .spawn(move || {
+                    // Background work: below the workers, so that compressing every session's
+                    // chunk at once never delays a frame (the queue budget bounds the backlog).
+                    super::registry::lower_priority(WRITER_NICE);
+                    write_loop(rx, queue, interval)
+                })?
         };
         Ok(Some(Arc::new(Recorder {
             context,
@@ -677,6 +682,9 @@ impl FileWriter {
         Ok(())
     }
 }
+
+/// The writer thread's nice value: above the workers' (10), below nothing that serves frames.
+const WRITER_NICE: i32 = 15;
 
 /// The writer thread: opens, writes and finishes files; every `interval`, finishes the open
 /// chunk of each file that has new messages.
