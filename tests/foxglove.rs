@@ -306,12 +306,7 @@ fn a_foxglove_client_sees_what_get_tracks_shows_images_and_uncertainty_maps() {
         json!({"id": "boxes", "mode": "particle"}),
         json!({"id": "cam", "mode": "occupancy"}),
     ] {
-        let (status, body) = s.post(
-            "/v1/sessions",
-            "application/json",
-            spec.to_string().as_bytes(),
-        );
-        assert_eq!(status, 201, "{body}");
+        s.create(&spec);
     }
     let mut client = Client::start(&bin.join("python"), port);
     // Advertised when the sessions open, before their first frame.

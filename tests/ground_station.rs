@@ -326,12 +326,7 @@ async fn the_page_shows_what_the_api_says_live_and_carries_on_after_a_restart() 
         json!({"id": "gs-boxes", "mode": "particle", "seed": 7}),
         json!({"id": "gs-camera", "mode": "occupancy", "seed": 8}),
     ] {
-        let (status, body) = served.post(
-            "/v1/sessions",
-            "application/json",
-            spec.to_string().as_bytes(),
-        );
-        assert_eq!(status, 201, "{body}");
+        served.create(&spec);
     }
 
     let driver = Driver::start(&driver_path);
@@ -459,12 +454,7 @@ fn the_latest_image_comes_back_as_sent_and_the_page_is_served_from_the_binary() 
         json!({"id": "cam", "mode": "occupancy"}),
         json!({"id": "boxes", "mode": "particle"}),
     ] {
-        let (status, body) = served.post(
-            "/v1/sessions",
-            "application/json",
-            spec.to_string().as_bytes(),
-        );
-        assert_eq!(status, 201, "{body}");
+        served.create(&spec);
     }
     let (status, _) = served.curl(&["/v1/sessions/cam/image"]);
     assert_eq!(status, 204, "no image before the first frame");

@@ -109,6 +109,16 @@ impl Served {
         self.curl(&[path, "-X", "POST", "-H", &header, "--data-binary", &data])
     }
 
+    /// Creates a session from a JSON spec; panics unless the answer is 201.
+    pub fn create(&self, spec: &serde_json::Value) {
+        let (status, body) = self.post(
+            "/v1/sessions",
+            "application/json",
+            spec.to_string().as_bytes(),
+        );
+        assert_eq!(status, 201, "{body}");
+    }
+
     /// A counter of `/metrics` (0 when absent).
     pub fn metric(&self, line_start: &str) -> f64 {
         let (_, text) = self.curl(&["/metrics"]);
